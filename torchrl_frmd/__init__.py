@@ -1,0 +1,38 @@
+"""torchrl_frmd: TorchRL-native Fast Robot Motion Diffusion (FRMD).
+
+ProDMP action-chunk decoding, an MPD teacher (diffusion over ProDMP-decoded chunks) and its one-step
+consistency-distilled student ``FRMDActor``, with MetaWorld/ManiSkill envs, demo datasets, one training
+engine and an evaluation harness. Heavy submodules load on first use, so ``import torchrl_frmd`` is cheap.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+from torchrl_frmd.prodmp import ProDMPDecoder
+
+__version__ = "0.1.0"
+
+# public name -> submodule that defines it (imported lazily; keeps the import graph acyclic and fast)
+_LAZY = {
+    "Normalizer": "torchrl_frmd.normalize",
+    "MPDDenoiser": "torchrl_frmd.networks",
+    "MPDTeacher": "torchrl_frmd.teacher",
+    "FRMDActor": "torchrl_frmd.actor",
+    "ConsistencyModel": "torchrl_frmd.actor",
+    "MPDLoss": "torchrl_frmd.losses",
+    "ConsistencyDistillationLoss": "torchrl_frmd.losses",
+    "make_env": "torchrl_frmd.envs",
+    "DemoDataset": "torchrl_frmd.data.dataset",
+    "evaluate": "torchrl_frmd.eval",
+}
+
+__all__ = ["ProDMPDecoder", "__version__", *_LAZY]
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'torchrl_frmd' has no attribute {name!r}")

@@ -1,0 +1,114 @@
+"""Normalisation of observations and actions, carried inside every policy checkpoint.
+
+Actions are min-max scaled to [-1, 1] (MPD's ``normalize_symmetrically``); state observations are
+standardised by their demo mean and a floored std (many Meta-World dims are constant). The same module
+turns the env's previous commanded actions into the ProDMP initial conditions, so that online inputs
+equal the dataset windows (``reference/prodmp_and_mpd.md`` §3.2).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+__all__ = ["Normalizer", "init_conditions"]
+
+
+class Normalizer(nn.Module):
+    """Fixed affine normaliser for state observations and actions.
+
+    Args:
+        obs_loc, obs_scale: (S,) tensors; ``norm_obs = (obs - obs_loc) / obs_scale``.
+        action_min, action_max: (D,) tensors; actions are mapped to [-1, 1].
+
+    Examples:
+        >>> import torch
+        >>> obs, act = torch.randn(100, 5), torch.rand(100, 2) * 4 - 1
+        >>> norm = Normalizer.from_data(obs, act)
+        >>> a = norm.normalize_action(act)
+        >>> bool(a.min() >= -1 - 1e-6 and a.max() <= 1 + 1e-6)
+        True
+        >>> torch.allclose(norm.unnormalize_action(a), act, atol=1e-5)
+        True
+    """
+
+    def __init__(self, obs_loc: torch.Tensor, obs_scale: torch.Tensor, action_min: torch.Tensor,
+                 action_max: torch.Tensor):
+        super().__init__()
+        if (obs_scale <= 0).any():
+            raise ValueError("obs_scale must be strictly positive")
+        self.register_buffer("obs_loc", obs_loc.detach().float().clone())
+        self.register_buffer("obs_scale", obs_scale.detach().float().clone())
+        self.register_buffer("action_min", action_min.detach().float().clone())
+        self.register_buffer("action_max", action_max.detach().float().clone())
+
+    @classmethod
+    def from_data(cls, observations: torch.Tensor, actions: torch.Tensor, *, std_floor: float = 1e-2,
+                  range_floor: float = 1e-4) -> "Normalizer":
+        """Statistics from flat ``observations`` (T, S) and ``actions`` (T, D).
+
+        ``std_floor`` keeps constant observation dims from blowing up; ``range_floor`` widens constant
+        action dims symmetrically so their normalised value is 0.
+        """
+        if not torch.isfinite(observations).all() or not torch.isfinite(actions).all():
+            raise ValueError("observations/actions contain NaN or inf")
+        obs = observations.double().reshape(-1, observations.shape[-1])
+        act = actions.double().reshape(-1, actions.shape[-1])
+        loc, std = obs.mean(0), obs.std(0, unbiased=False).clamp_min(std_floor)
+        amin, amax = act.min(0).values, act.max(0).values
+        mid, half = (amin + amax) / 2, ((amax - amin) / 2).clamp_min(range_floor)
+        return cls(loc, std, mid - half, mid + half)
+
+    @classmethod
+    def identity(cls, obs_dim: int, action_dim: int) -> "Normalizer":
+        """A normaliser that changes nothing (obs) and maps [-1, 1] actions to themselves."""
+        return cls(torch.zeros(obs_dim), torch.ones(obs_dim), -torch.ones(action_dim), torch.ones(action_dim))
+
+    @property
+    def obs_dim(self) -> int:
+        return self.obs_loc.shape[-1]
+
+    @property
+    def action_dim(self) -> int:
+        return self.action_min.shape[-1]
+
+    def normalize_obs(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.obs_loc) / self.obs_scale
+
+    def normalize_action(self, action: torch.Tensor) -> torch.Tensor:
+        return 2 * (action - self.action_min) / (self.action_max - self.action_min) - 1
+
+    def unnormalize_action(self, action: torch.Tensor) -> torch.Tensor:
+        return (action + 1) / 2 * (self.action_max - self.action_min) + self.action_min
+
+    def extra_repr(self) -> str:
+        return f"obs_dim={self.obs_dim}, action_dim={self.action_dim}"
+
+
+def init_conditions(prev_action_norm: torch.Tensor, num_prev: torch.Tensor, dt: float):
+    """ProDMP initial conditions from the previous commanded actions (MPD's convention).
+
+    Args:
+        prev_action_norm: (*B, 2, D) normalised ``[a_{t-2}, a_{t-1}]`` (entries beyond ``num_prev`` ignored).
+        num_prev: (*B, 1) or (*B,) integer count of valid previous actions (0, 1 or 2+).
+        dt: control period of the dataset/env.
+
+    Returns:
+        ``(init_pos, init_vel)``, each (*B, D): ``init_pos = a_{t-1}`` (0 at episode start) and
+        ``init_vel = (a_{t-1} - a_{t-2}) / dt`` (0 unless two previous actions exist).
+
+    Examples:
+        >>> import torch
+        >>> prev = torch.tensor([[[0.0, 0.0], [0.1, -0.2]]])
+        >>> p, v = init_conditions(prev, torch.tensor([[2]]), dt=0.1)
+        >>> torch.allclose(p, torch.tensor([[0.1, -0.2]])), torch.allclose(v, torch.tensor([[1.0, -2.0]]))
+        (True, True)
+        >>> p, v = init_conditions(prev, torch.tensor([[0]]), dt=0.1)
+        >>> bool((p == 0).all() and (v == 0).all())
+        True
+    """
+    n = num_prev.reshape(*prev_action_norm.shape[:-2], 1).to(prev_action_norm.dtype)
+    last, before = prev_action_norm[..., -1, :], prev_action_norm[..., -2, :]
+    init_pos = last * (n >= 1)
+    init_vel = (last - before) / dt * (n >= 2)
+    return init_pos, init_vel
