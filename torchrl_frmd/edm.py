@@ -241,7 +241,8 @@ def sample(denoiser: Denoiser, x: torch.Tensor, sigmas: torch.Tensor, method: st
     full = lambda v: x.new_full((x.shape[0],) + (1,) * (x.ndim - 1), v)  # noqa: E731
     if method in ("euler", "ddim", "heun"):
         for s, s_next in zip(sig[:-1], sig[1:]):
-            x = ode_step(denoiser, x, full(s), full(s_next), "heun" if method == "heun" else "euler")
+            solver = "heun" if method == "heun" and s_next > 0 else "euler"  # Alg. 2: Euler on the last step
+            x = ode_step(denoiser, x, full(s), full(s_next), solver)
         return x
     prev_x0, prev_h = None, None
     for s, s_next in zip(sig[:-1], sig[1:]):

@@ -77,6 +77,7 @@ class ProDMPDecoder(nn.Module):
         precompute_dt: quadrature step (seconds) of the basis integrals (MPD: 0.01). It is rounded down so
             that every output time falls on a grid point. It sets the grid :meth:`decode_at` interpolates on.
         quadrature_step: trapezoid step, in units of s = t/tau, of the basis integrals. Defaults to 2e-4.
+        dtype: dtype the (float64-computed) buffers are stored in. Defaults to ``torch.get_default_dtype()``.
 
     Examples:
         >>> import torch
@@ -99,7 +100,7 @@ class ProDMPDecoder(nn.Module):
                  basis_bandwidth_factor: float = 3.0, num_basis_outside: int = 0, relative_goal: bool = True,
                  auto_scale_basis: bool = False, weights_scale: float | Sequence[float] = 1.0,
                  goal_scale: float = 1.0, precompute_dt: float = 0.01,
-                 quadrature_step: float = 2e-4):
+                 quadrature_step: float = 2e-4, dtype: torch.dtype | None = None):
         super().__init__()
         if num_dof < 1 or num_basis < 1 or traj_steps < 1:
             raise ValueError(f"num_dof, num_basis and traj_steps must be >= 1, got {num_dof}, {num_basis}, {traj_steps}")
@@ -141,6 +142,9 @@ class ProDMPDecoder(nn.Module):
         phi_w = e * (s[:, None] * p2 - p1)                                         # Eq. (4)  (G, N)
         dphi_w = -self.alpha / 2 * phi_w + e * p2                                  # Eq. (5)  (G, N)
         phi_g = 1 - (1 + self.alpha * s / 2) * torch.exp(-self.alpha * s / 2)      # goal column (G,)
+        # Phi_w solves (1) with zero initial conditions, so its second derivative is known in closed form;
+        # decode_at uses it for cubic Hermite interpolation of positions *and* velocities.
+        ddphi_w = -self.alpha * dphi_w - self.alpha ** 2 / 4 * phi_w + (x[:, None] * phi)[::refine]
 
         w_scale = torch.as_tensor(weights_scale, dtype=torch.float64).expand(self.num_basis).clone()
         g_scale = torch.tensor(self.goal_scale, dtype=torch.float64)
@@ -152,7 +156,7 @@ class ProDMPDecoder(nn.Module):
         idx = torch.arange(1, traj_steps + 1) * sub
         s_out = s[idx]
         e_out = torch.exp(-self.alpha * s_out / 2)
-        dtype = torch.get_default_dtype()
+        dtype = dtype or torch.get_default_dtype()
         reg = lambda name, t: self.register_buffer(name, t.to(dtype), persistent=False)  # noqa: E731
         reg("times", s_out * tau)                                  # (H,) seconds after the initial time
         reg("pos_w", phi_w[idx] * w_scale)                         # (H, N) scaled weight basis
@@ -163,10 +167,11 @@ class ProDMPDecoder(nn.Module):
         reg("vel_v0", (1 - self.alpha * s_out / 2) * e_out)
         reg("pos_y0", (1 + self.alpha * s_out / 2) * e_out)        # xi_1, used when the goal is absolute
         reg("vel_y0", -(self.alpha ** 2) * s_out / (4 * tau) * e_out)
-        # Dense grids for decode_at (linear interpolation, as MP_PyTorch does) and for analysis.
+        # Grids (in units of s) for decode_at: value, first and second derivative of the weight basis.
         reg("grid_s", s)
         reg("grid_pos_w", phi_w * w_scale)
-        reg("grid_vel_w", dphi_w * w_scale / tau)
+        reg("grid_dpos_w", dphi_w * w_scale)
+        reg("grid_ddpos_w", ddphi_w * w_scale)
         reg("weight_scale", w_scale)
         reg("goal_scale_total", g_scale)
 
@@ -235,28 +240,33 @@ class ProDMPDecoder(nn.Module):
                   init_vel: torch.Tensor):
         """Positions and velocities (*B, T, D) at arbitrary ``times`` (T,) in seconds after the initial time.
 
-        The weight basis is linearly interpolated on the quadrature grid (clipped at s = 6); the initial
-        condition and goal terms are exact. Use it to re-decode a chunk at a finer ``dt``.
+        The weight basis is interpolated on the quadrature grid with cubic Hermite splines built from its
+        exact first and second derivatives (times beyond s = 6 are clipped); the initial-condition and goal
+        terms are exact. Use it to re-decode a chunk at a finer ``dt``.
         """
         self._check_init(init_pos, init_vel)
         w, g = self._split(params)
         s = (times.to(self.grid_s) / self.tau).clamp(0, float(self.grid_s[-1]))
         step = self.grid_s[1] - self.grid_s[0]
         lo = (s / step).floor().long().clamp(0, self.grid_s.numel() - 2)
-        frac = (s - self.grid_s[lo]) / step
-        interp = lambda grid: grid[lo] * (1 - frac)[:, None] + grid[lo + 1] * frac[:, None]  # noqa: E731
+        u = ((s - self.grid_s[lo]) / step)[:, None]
+        h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+        hermite = lambda f, df: (h00 * f[lo] + h10 * step * df[lo] + h01 * f[lo + 1]  # noqa: E731
+                                 + h11 * step * df[lo + 1])
+        basis_pos = hermite(self.grid_pos_w, self.grid_dpos_w)
+        basis_vel = hermite(self.grid_dpos_w, self.grid_ddpos_w) / self.tau
         e = torch.exp(-self.alpha * s / 2)
         g_total = self.goal_scale_total
         pos_g = (1 - (1 + self.alpha * s / 2) * e) * g_total
         vel_g = self.alpha ** 2 * s / (4 * self.tau) * e * g_total
         pos_v0, vel_v0 = s * e * self.tau, (1 - self.alpha * s / 2) * e
         if self.relative_goal:
-            pos = self._combine(w, g, init_pos, init_vel, interp(self.grid_pos_w), pos_g, pos_v0, 1.0)
-            vel = self._combine(w, g, init_pos, init_vel, interp(self.grid_vel_w), vel_g, vel_v0, None)
+            pos = self._combine(w, g, init_pos, init_vel, basis_pos, pos_g, pos_v0, 1.0)
+            vel = self._combine(w, g, init_pos, init_vel, basis_vel, vel_g, vel_v0, None)
         else:
             pos_y0, vel_y0 = (1 + self.alpha * s / 2) * e, -(self.alpha ** 2) * s / (4 * self.tau) * e
-            pos = self._combine(w, g, init_pos, init_vel, interp(self.grid_pos_w), pos_g, pos_v0, pos_y0)
-            vel = self._combine(w, g, init_pos, init_vel, interp(self.grid_vel_w), vel_g, vel_v0, vel_y0)
+            pos = self._combine(w, g, init_pos, init_vel, basis_pos, pos_g, pos_v0, pos_y0)
+            vel = self._combine(w, g, init_pos, init_vel, basis_vel, vel_g, vel_v0, vel_y0)
         return pos, vel
 
     def basis_matrix(self) -> torch.Tensor:
