@@ -1,0 +1,356 @@
+"""``DemoDataset``: a collected demo directory as a TorchRL replay buffer of training windows.
+
+Windows (``reference/torchrl_notes.md`` §7 option B: precomputed once, then single steps sampled uniformly).
+For step t of an episode with steps 0..T-1:
+
+* ``"observation"`` (m, S): normalised ``o_{t-m+1..t}``, frames before 0 repeat ``o_0`` (what the env's
+  ``CatFrames`` yields online);
+* ``"pixels"`` (m, 3, h, w) uint8: the same frames, gathered at sample time from the memory-mapped images;
+* ``"action_chunk"`` (H, D): normalised ``a_{t..t+H-1}``, past T-1 the last action repeats and
+  ``"action_is_pad"`` (H,) is True (Diffusion-Policy padding);
+* ``("mp","init_pos")`` = normalised ``a_{t-1}`` (0 at t=0) and ``("mp","init_vel")`` =
+  ``(a_{t-1}-a_{t-2})/dt`` on normalised actions (0 for t<=1), via :func:`torchrl_frmd.normalize.init_conditions`
+  on the same ``[a_{t-2}, a_{t-1}]``/``num_prev`` the env's ``PreviousActions`` transform gives online;
+* ``"episode"``, ``"step"``: where the window comes from.
+
+Sharding for DDP: ``DemoDataset(..., rank=r, world_size=w)`` samples only windows whose index ``i`` has
+``i % w == r``, with a ``torch.Generator`` seeded by ``seed + r``; the shards are disjoint and cover the data.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import ImmutableDatasetWriter, TensorStorage
+from torchrl.data.datasets.common import BaseDatasetExperienceReplay
+from torchrl.data.replay_buffers.samplers import Sampler
+
+from torchrl_frmd import keys as K
+from torchrl_frmd.normalize import Normalizer, init_conditions
+
+__all__ = ["DemoDataset", "ShardSampler", "load_demos", "window_indices", "DatasetError", "cli_fit_report"]
+
+
+class DatasetError(ValueError):
+    """A dataset directory that cannot be used (partial, corrupt, wrong version, non-finite values)."""
+
+
+# ---------------------------------------------------------------------------------------------- loading
+def load_demos(path: str | Path, *, verify: bool = True) -> tuple[TensorDict, dict]:
+    """Open a collected dataset: ``(flat memmap TensorDict, metadata dict)``, after validation.
+
+    Raises:
+        FileNotFoundError: ``path`` does not exist.
+        DatasetError: partial (no ``metadata.json``: an interrupted collection), unreadable metadata, other
+            ``format_version``, checksum mismatch (naming the changed files), or NaN/inf values (naming the file).
+    """
+    from torchrl_frmd.data.collect import FORMAT_VERSION, content_checksum, file_checksums
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"dataset directory {path} does not exist")
+    meta_file = path / "metadata.json"
+    if ".tmp-" in path.name or not meta_file.exists():
+        raise DatasetError(f"{path} is a partial dataset: {meta_file.name} is missing (interrupted collection?); "
+                           f"collect again with `frmd collect ... --out {path} --overwrite`")
+    try:
+        with open(meta_file) as f:
+            meta = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise DatasetError(f"{meta_file}: not valid JSON ({err})") from err
+    version = meta.get("format_version")
+    if version != FORMAT_VERSION:
+        raise DatasetError(f"{meta_file}: format_version {version!r}, this torchrl_frmd reads {FORMAT_VERSION}; "
+                           f"re-collect the dataset")
+    data_dir = path / "data"
+    if not data_dir.is_dir():
+        raise DatasetError(f"{data_dir} is missing (partial dataset)")
+    if verify:
+        expected = meta.get("checksum", {})
+        if content_checksum(data_dir) != expected.get("data"):
+            files = file_checksums(data_dir)
+            known = expected.get("files", {})
+            bad = sorted(k for k in set(files) | set(known) if files.get(k) != known.get(k))
+            names = ", ".join(str(data_dir / b) for b in bad) or "unknown"
+            raise DatasetError(f"{path}: content checksum mismatch (corrupt or modified files: {names})")
+    try:
+        data = TensorDict.load_memmap(data_dir)
+    except Exception as err:  # missing/truncated memmap files
+        raise DatasetError(f"{data_dir}: cannot load memmap TensorDict ({type(err).__name__}: {err})") from err
+    for key in data.keys(include_nested=True, leaves_only=True):
+        value = data.get(key)
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            rel = key if isinstance(key, str) else "/".join(key)
+            raise DatasetError(f"{data_dir / (rel + '.memmap')}: contains NaN or inf values (key {key!r})")
+    return data, meta
+
+
+def window_indices(episode: torch.Tensor, frame_stack: int, horizon: int):
+    """Index tables of the windows of a flat table whose rows are grouped by ``episode`` (contiguous).
+
+    Returns:
+        ``obs_idx`` (N, m), ``act_idx`` (N, H), ``is_pad`` (N, H) bool, ``prev_idx`` (N, 2) and ``num_prev``
+        (N, 1) int64 (``min(t, 2)``), ``step`` (N,).
+
+    Examples:
+        >>> ep = torch.tensor([0, 0, 0, 1, 1])
+        >>> o, a, pad, prev, n, t = window_indices(ep, 3, 2)
+        >>> o[3].tolist(), a[2].tolist(), pad[2].tolist(), n[:, 0].tolist()
+        ([3, 3, 3], [2, 2], [False, True], [0, 1, 2, 0, 1])
+    """
+    n = episode.shape[0]
+    idx = torch.arange(n)
+    new = torch.ones(n, dtype=torch.bool)
+    new[1:] = episode[1:] != episode[:-1]
+    start = torch.cummax(torch.where(new, idx, torch.zeros_like(idx)), 0).values  # (N,) first row of episode
+    last_new = torch.ones(n, dtype=torch.bool)
+    last_new[:-1] = episode[1:] != episode[:-1]
+    end = torch.flip(torch.cummin(torch.flip(torch.where(last_new, idx, torch.full_like(idx, n)), [0]), 0).values,
+                     [0])  # (N,) last row of episode
+    step = idx - start
+    back = torch.arange(frame_stack - 1, -1, -1)  # (m,)
+    obs_idx = torch.maximum(idx[:, None] - back, start[:, None])  # (N, m)
+    fwd = idx[:, None] + torch.arange(horizon)  # (N, H)
+    is_pad = fwd > end[:, None]
+    act_idx = torch.minimum(fwd, end[:, None])  # (N, H)
+    prev_idx = torch.maximum(idx[:, None] - torch.tensor([2, 1]), start[:, None])  # (N, 2): [t-2, t-1]
+    num_prev = step.clamp_max(2)[:, None]  # (N, 1)
+    return obs_idx, act_idx, is_pad, prev_idx, num_prev, step
+
+
+class ShardSampler(Sampler):
+    """Uniform sampling with replacement from the indices ``i % world_size == rank``.
+
+    Examples:
+        >>> from torchrl.data import LazyTensorStorage
+        >>> st = LazyTensorStorage(10); st.set(torch.arange(10), TensorDict({"x": torch.arange(10)}, [10]))
+        >>> idx, _ = ShardSampler(rank=1, world_size=3, seed=0).sample(st, 100)
+        >>> sorted(set(idx.tolist()))
+        [1, 4, 7]
+    """
+
+    def __init__(self, rank: int = 0, world_size: int = 1, seed: int | None = None):
+        if world_size < 1 or not 0 <= rank < world_size:
+            raise ValueError(f"need 0 <= rank < world_size, got rank={rank}, world_size={world_size}")
+        self.rank, self.world_size = rank, world_size
+        self.generator = torch.Generator()
+        self.seed = seed
+        if seed is not None:
+            self.generator.manual_seed(int(seed) + rank)
+        else:
+            self.generator.seed()
+
+    def sample(self, storage, batch_size: int):
+        n = len(storage)
+        count = (n - self.rank + self.world_size - 1) // self.world_size
+        if count <= 0:
+            raise RuntimeError(f"shard {self.rank}/{self.world_size} of a storage of {n} windows is empty")
+        pick = torch.randint(count, (batch_size,), generator=self.generator)
+        return pick * self.world_size + self.rank, {}
+
+    def _empty(self):
+        pass
+
+    def dumps(self, path):
+        pass
+
+    def loads(self, path):
+        pass
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.generator.set_state(state_dict["generator"])
+
+
+class DemoDataset(BaseDatasetExperienceReplay):
+    """Training windows of a collected demo dataset (module docstring), as a TorchRL replay buffer.
+
+    Args:
+        path: dataset directory written by ``frmd collect``.
+        batch_size: windows per :meth:`sample`.
+        horizon: chunk length H.
+        frame_stack: observation history m.
+        sampler: a TorchRL sampler; default :class:`ShardSampler` (uniform, this rank's shard).
+        rank, world_size: DDP shard (ignored when ``sampler`` is given).
+        seed: sampler seed (the generator is seeded with ``seed + rank``); ``None`` = random.
+        verify: check the content checksum (reads every file once).
+        normalizer: use these statistics instead of the dataset's (e.g. a policy checkpoint's).
+        use_pixels: include ``"pixels"`` windows (default: when the dataset has them).
+        transform, prefetch, pin_memory: forwarded to the replay buffer.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from torchrl_frmd.data.collect import episodes_to_tensordict, write_dataset
+        >>> eps = [{"action": torch.randn(n, 2).numpy(), "observation": torch.randn(n, 5).numpy(),
+        ...         "next_observation": torch.randn(n, 5).numpy(), "ee_pos": torch.zeros(n, 3).numpy(),
+        ...         "next_ee_pos": torch.zeros(n, 3).numpy(),
+        ...         "next_success": torch.ones(n, 1, dtype=torch.bool).numpy(),
+        ...         "next_terminated": torch.zeros(n, 1, dtype=torch.bool).numpy(),
+        ...         "next_truncated": torch.zeros(n, 1, dtype=torch.bool).numpy(), "seed": s}
+        ...        for s, n in enumerate([7, 9])]
+        >>> d = write_dataset(tempfile.mkdtemp() + "/demo", episodes_to_tensordict(eps),
+        ...                   {"task": "toy", "dt": 0.1, "tier": None})
+        >>> ds = DemoDataset(d, batch_size=4, horizon=12, seed=0)
+        >>> b = ds.sample()
+        >>> b["observation"].shape, b["action_chunk"].shape, b["action_is_pad"].shape, b["mp", "init_vel"].shape
+        (torch.Size([4, 3, 5]), torch.Size([4, 12, 2]), torch.Size([4, 12]), torch.Size([4, 2]))
+        >>> len(ds), ds.num_episodes
+        (16, 2)
+    """
+
+    def __init__(self, path: str | Path, *, batch_size: int = 256, horizon: int = 12, frame_stack: int = 3,
+                 sampler: Sampler | None = None, rank: int = 0, world_size: int = 1, seed: int | None = None,
+                 verify: bool = True, normalizer: Normalizer | None = None, use_pixels: bool | None = None,
+                 transform=None, prefetch: int | None = None, pin_memory: bool = False):
+        if horizon < 1 or frame_stack < 1:
+            raise ValueError(f"horizon and frame_stack must be >= 1, got {horizon}, {frame_stack}")
+        self.root = Path(path)
+        raw, meta = load_demos(self.root, verify=verify)
+        self._raw, self._meta = raw, meta
+        self.horizon, self.frame_stack = horizon, frame_stack
+        self.dt = float(meta["dt"])
+        if normalizer is None:
+            normalizer = Normalizer(**{k: torch.tensor(v) for k, v in meta["normalizer"].items()})
+        self._normalizer = normalizer
+        has_state = "observation" in raw.keys()
+        has_pixels = "pixels" in raw.keys()
+        if use_pixels and not has_pixels:
+            raise DatasetError(f"{self.root} has no pixels (collected with obs={meta.get('obs_mode')!r})")
+        self.use_pixels = has_pixels if use_pixels is None else bool(use_pixels)
+        self._pixels = raw["pixels"] if self.use_pixels else None
+
+        obs_idx, act_idx, is_pad, prev_idx, num_prev, step = window_indices(raw["episode"], frame_stack, horizon)
+        actions_n = normalizer.normalize_action(raw["action"].float())  # (T, D)
+        prev = actions_n[prev_idx]  # (N, 2, D)
+        init_pos, init_vel = init_conditions(prev, num_prev, self.dt)  # (N, D) each
+        windows = {K.ACTION_CHUNK: actions_n[act_idx], K.ACTION_IS_PAD: is_pad, K.INIT_POS: init_pos,
+                   K.INIT_VEL: init_vel, K.EPISODE: raw["episode"].clone(), "step": step,
+                   "action": actions_n.clone()}
+        if has_state:
+            windows[K.OBSERVATION] = normalizer.normalize_obs(raw["observation"].float())[obs_idx]  # (N, m, S)
+        if self.use_pixels:
+            windows["pixels_index"] = obs_idx
+        data = TensorDict(windows, batch_size=[raw.shape[0]])
+        if sampler is None:
+            sampler = ShardSampler(rank, world_size, seed)
+        self.rank, self.world_size = rank, world_size
+        super().__init__(storage=TensorStorage(data), sampler=sampler, writer=ImmutableDatasetWriter(),
+                         batch_size=batch_size, transform=transform, prefetch=prefetch, pin_memory=pin_memory)
+
+    # -- BaseDatasetExperienceReplay --------------------------------------------------------------------
+    @property
+    def data_path(self) -> Path:
+        return self.root / "data"
+
+    @property
+    def data_path_root(self) -> Path:
+        return self.root
+
+    def _is_downloaded(self) -> bool:
+        return (self.root / "metadata.json").exists()
+
+    # -- sampling ---------------------------------------------------------------------------------------
+    def sample(self, batch_size: int | None = None, return_info: bool = False, **kwargs):
+        out = super().sample(batch_size, return_info=return_info, **kwargs)
+        td = out[0] if return_info else out
+        if self.use_pixels and "pixels_index" in td.keys():
+            td.set(K.PIXELS, self._pixels[td.get("pixels_index")])  # (B, m, 3, h, w) uint8
+        return out
+
+    # -- info ---------------------------------------------------------------------------------------------
+    @property
+    def normalizer(self) -> Normalizer:
+        """The dataset's :class:`~torchrl_frmd.normalize.Normalizer` (stored in ``metadata.json``)."""
+        return self._normalizer
+
+    @property
+    def metadata(self) -> dict:
+        """``metadata.json`` plus the window settings (frame_stack, horizon) and dims."""
+        meta = dict(self._meta)
+        meta.update(frame_stack=self.frame_stack, horizon=self.horizon, obs_dim=self._meta.get("obs_dim"),
+                    action_dim=self._meta.get("action_dim"), dt=self.dt, control_mode=self._meta.get("control_mode"),
+                    obs_mode=self._meta.get("obs_mode"), use_pixels=self.use_pixels)
+        return meta
+
+    @property
+    def raw(self) -> TensorDict:
+        """The flat, memory-mapped per-step table as stored (raw observation/action scale)."""
+        return self._raw
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self._meta.get("num_episodes", int(self._raw["episode"].max()) + 1))
+
+    def episode(self, i: int) -> TensorDict:
+        """Raw steps of episode ``i`` (a view on the memmap table)."""
+        where = (self._raw["episode"] == i).nonzero().squeeze(-1)
+        if where.numel() == 0:
+            raise IndexError(f"episode {i} not in dataset (0..{self.num_episodes - 1})")
+        return self._raw[int(where[0]): int(where[-1]) + 1]
+
+    @property
+    def episodes(self) -> list[TensorDict]:
+        """All raw episodes, in order."""
+        return [self.episode(i) for i in range(self.num_episodes)]
+
+    def windows(self) -> TensorDict:
+        """All precomputed windows (without pixels), one row per step."""
+        return self._storage._storage
+
+
+# ------------------------------------------------------------------------------------------------ fit report
+def fit_report(path: str | Path, num_basis=(4, 6, 8, 10, 12, 16), *, horizon: int = 12, max_windows: int = 4096,
+               seed: int = 0, auto_scale_basis: bool = False) -> list[dict]:
+    """ProDMP fit error of the dataset's normalised action chunks per ``num_basis``.
+
+    Fits every (sub-sampled) non-padded window's chunk with ``ProDMPDecoder.fit`` from its own initial
+    conditions and reports RMSE and max error of the reconstruction in normalised action units.
+    """
+    from torchrl_frmd.prodmp import ProDMPDecoder
+
+    ds = DemoDataset(path, batch_size=1, horizon=horizon)
+    w = ds.windows()
+    keep = (~w[K.ACTION_IS_PAD].any(-1)).nonzero().squeeze(-1)
+    if keep.numel() > max_windows:
+        g = torch.Generator().manual_seed(seed)
+        keep = keep[torch.randperm(keep.numel(), generator=g)[:max_windows]]
+    chunk = w[K.ACTION_CHUNK][keep].double()  # (B, H, D)
+    p0, v0 = w[K.INIT_POS][keep].double(), w[K.INIT_VEL][keep].double()  # (B, D)
+    rows = []
+    for n in num_basis:
+        dec = ProDMPDecoder(chunk.shape[-1], n, ds.dt, traj_steps=horizon, auto_scale_basis=auto_scale_basis).double()
+        params = dec.fit(chunk, p0, v0)
+        err = dec(params, p0, v0) - chunk  # (B, H, D)
+        rows.append({"num_basis": n, "rmse": float(err.pow(2).mean().sqrt()), "max_abs": float(err.abs().max()),
+                     "windows": int(keep.numel())})
+    return rows
+
+
+def cli_fit_report(argv: list[str] | None = None) -> int:
+    """``frmd fit-report --data DIR``: ProDMP fit RMSE of the dataset's chunks per number of basis functions."""
+    p = argparse.ArgumentParser(prog="frmd fit-report", description=cli_fit_report.__doc__)
+    p.add_argument("--data", required=True, help="dataset directory (frmd collect --out)")
+    p.add_argument("--num-basis", type=int, nargs="+", default=[4, 6, 8, 10, 12, 16])
+    p.add_argument("--horizon", type=int, default=12)
+    p.add_argument("--max-windows", type=int, default=4096)
+    p.add_argument("--auto-scale-basis", action="store_true")
+    a = p.parse_args(argv)
+    try:
+        rows = fit_report(a.data, a.num_basis, horizon=a.horizon, max_windows=a.max_windows,
+                          auto_scale_basis=a.auto_scale_basis)
+    except (DatasetError, FileNotFoundError) as err:
+        print(f"frmd fit-report: error: {err}", file=sys.stderr)
+        return 2
+    print(f"ProDMP fit of {rows[0]['windows']} normalised action chunks (H={a.horizon}) from {a.data}")
+    print(f"{'num_basis':>9}  {'rmse':>10}  {'max_abs':>10}")
+    for r in rows:
+        print(f"{r['num_basis']:>9}  {r['rmse']:>10.2e}  {r['max_abs']:>10.2e}")
+    return 0

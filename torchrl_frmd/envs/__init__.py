@@ -1,0 +1,142 @@
+"""One call to a correctly wrapped MetaWorld / ManiSkill env (``docs/design.md`` keys).
+
+:func:`make_env` returns a ``TransformedEnv`` with batch size ``[]``::
+
+    base env (MetaWorldEnv | ManiSkillEnv)            observation (S,), pixels (3,h,w), success, ee_pos, episode_seed
+      -> InitTracker                                   is_init
+      -> StepCounter                                   step_count (and truncation at max_steps)
+      -> UnsqueezeTransform(-2) + CatFrames(m, -2)     observation (m, S) raw, padded by repeating the reset obs
+      -> UnsqueezeTransform(-4) + CatFrames(m, -4)     pixels (m, 3, h, w) uint8, same padding
+      -> PreviousActions                               ("mp","prev_action") (2, D), ("mp","num_prev") (1,)
+
+Episodes stop at the first success when ``terminate_on_success=True`` (the default; success is any-step,
+``reference/evaluation_protocol.md`` §2-§3), otherwise they run to ``max_steps``.
+Seeding: the k-th reset uses episode seed ``seed + k * seed_stride``; ``env.set_seed(s)`` restarts the sequence
+at ``s``. The seed of the running episode is in ``"episode_seed"``.
+
+:func:`make_batched_env` builds ``num_envs`` copies in a ``SerialEnv``/``ParallelEnv`` (what
+``MultiStepActorWrapper`` needs); worker i uses seeds ``seed + i``, ``seed + i + num_envs``, ... so the
+workers together cover ``seed, seed+1, ...`` without overlap.
+"""
+
+from __future__ import annotations
+
+import functools
+
+from torchrl.envs import (CatFrames, Compose, EnvBase, InitTracker, ParallelEnv, SerialEnv, StepCounter,
+                          TransformedEnv, UnsqueezeTransform)
+
+from torchrl_frmd.envs.transforms import PreviousActions
+from torchrl_frmd.tasks import TaskSpec, get_task
+
+__all__ = ["make_env", "make_base_env", "make_batched_env", "PreviousActions", "OBS_MODES"]
+
+OBS_MODES = ("state", "pixels", "state+pixels")
+
+
+def _parse_obs(obs: str) -> tuple[bool, bool]:
+    if obs not in OBS_MODES:
+        raise ValueError(f"obs must be one of {OBS_MODES}, got {obs!r}")
+    return "state" in obs, "pixels" in obs
+
+
+def make_base_env(task: str | TaskSpec, *, obs: str = "state", seed: int = 0, seed_stride: int = 1,
+                  max_steps: int | None = None, device="cpu", image_size: int = 84,
+                  control_mode: str | None = None, terminate_on_success: bool = True,
+                  camera: str | None = None) -> EnvBase:
+    """The untransformed simulator env (flat per-step observation); see :func:`make_env` for arguments."""
+    spec = task if isinstance(task, TaskSpec) else get_task(task, control_mode=control_mode)
+    if control_mode is not None and spec.simulator == "maniskill":
+        spec = spec.with_(control_mode=control_mode)
+    state, pixels = _parse_obs(obs)
+    kw = dict(seed=seed, seed_stride=seed_stride, max_steps=max_steps, state=state, pixels=pixels,
+              image_size=image_size, terminate_on_success=terminate_on_success, device=device)
+    if camera is not None:
+        kw["camera"] = camera
+    if spec.simulator == "metaworld":
+        from torchrl_frmd.envs.metaworld import MetaWorldEnv
+
+        return MetaWorldEnv(spec, **kw)
+    if spec.simulator == "maniskill":
+        from torchrl_frmd.envs.maniskill import ManiSkillEnv
+
+        return ManiSkillEnv(spec, **kw)
+    raise ValueError(f"unknown simulator {spec.simulator!r}")  # pragma: no cover
+
+
+def frame_transforms(frame_stack: int, *, state: bool = True, pixels: bool = False) -> list:
+    """The observation-history transforms of :func:`make_env` (shared with offline window checks)."""
+    if frame_stack < 1:
+        raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
+    out = []
+    if state:
+        out += [UnsqueezeTransform(-2, in_keys=["observation"], out_keys=["observation"]),
+                CatFrames(N=frame_stack, dim=-2, in_keys=["observation"], out_keys=["observation"])]
+    if pixels:
+        out += [UnsqueezeTransform(-4, in_keys=["pixels"], out_keys=["pixels"]),
+                CatFrames(N=frame_stack, dim=-4, in_keys=["pixels"], out_keys=["pixels"])]
+    return out
+
+
+def make_env(task: str | TaskSpec, *, obs: str = "state", seed: int = 0, frame_stack: int = 3,
+             max_steps: int | None = None, device="cpu", image_size: int = 84, control_mode: str | None = None,
+             terminate_on_success: bool = True, seed_stride: int = 1, camera: str | None = None) -> TransformedEnv:
+    """A TorchRL env for ``task`` with FRMD's keys (module docstring).
+
+    Args:
+        task: task id (``"metaworld/drawer-open-v3"``, ``"maniskill/PlugCharger-v1"``) or a ``TaskSpec``.
+        obs: ``"state"``, ``"pixels"`` or ``"state+pixels"``.
+        seed: episode seed of the first reset (the k-th reset uses ``seed + k * seed_stride``).
+        frame_stack: observation history m.
+        max_steps: episode limit; default the task's (``tasks.get_task(task).max_steps``).
+        device: device of the output tensors (simulation runs on CPU).
+        image_size: square render size for ``"pixels"``.
+        control_mode: ManiSkill controller (default ``"pd_joint_pos"``); ignored by MetaWorld.
+        terminate_on_success: end the episode at the first successful step.
+        seed_stride: increment between successive episode seeds.
+        camera: render camera (MetaWorld default ``"corner2"``; ManiSkill default its sensor camera).
+
+    Raises:
+        ValueError: unknown task (close matches listed) or bad ``obs``.
+        ImportError: simulator not installed (names the ``pip install torchrl-frmd[...]`` extra).
+        RuntimeError: no rendering device (points to ``make setup`` / ``scripts/setup_system.sh``).
+
+    Examples:
+        >>> env = make_env("metaworld/reach-v3", seed=3, max_steps=20)
+        >>> td = env.rollout(5)
+        >>> td["observation"].shape, td["mp", "prev_action"].shape, td["mp", "num_prev"][:3, 0].tolist()
+        (torch.Size([5, 3, 39]), torch.Size([5, 2, 4]), [0, 1, 2])
+        >>> bool((td["observation"][0] == td["observation"][0, -1]).all())  # reset obs repeated
+        True
+    """
+    state, pixels = _parse_obs(obs)
+    base = make_base_env(task, obs=obs, seed=seed, seed_stride=seed_stride, max_steps=max_steps, device=device,
+                         image_size=image_size, control_mode=control_mode,
+                         terminate_on_success=terminate_on_success, camera=camera)
+    transforms = [InitTracker(), StepCounter()]
+    transforms += frame_transforms(frame_stack, state=state, pixels=pixels)
+    transforms.append(PreviousActions())
+    return TransformedEnv(base, Compose(*transforms))
+
+
+def make_batched_env(task: str | TaskSpec, num_envs: int, *, parallel: bool = False, seed: int = 0,
+                     **kwargs) -> SerialEnv | ParallelEnv:
+    """``num_envs`` copies of :func:`make_env` in a ``SerialEnv`` (default) or ``ParallelEnv``.
+
+    Worker i starts at episode seed ``seed + i`` with stride ``num_envs``, so episode seeds never repeat
+    across workers. Other keyword arguments go to :func:`make_env`.
+
+    Examples:
+        >>> env = make_batched_env("metaworld/reach-v3", 2, seed=10, max_steps=5)
+        >>> td = env.reset()
+        >>> td.batch_size, td["episode_seed"].flatten().tolist()
+        (torch.Size([2]), [10, 11])
+        >>> env.close()
+    """
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if "seed_stride" in kwargs:
+        raise TypeError("make_batched_env sets seed_stride itself (= num_envs)")
+    fns = [functools.partial(make_env, task, seed=seed + i, seed_stride=num_envs, **kwargs) for i in range(num_envs)]
+    cls = ParallelEnv if parallel else SerialEnv
+    return cls(num_envs, fns)
