@@ -155,7 +155,9 @@ def consistency_scalings(sigma: torch.Tensor, sigma_min: float = 0.05, beta: flo
     """
     t = (sigma - sigma_min).clamp_min(0)
     bt2 = (beta * t) ** 2
-    return gamma ** 2 / (bt2 + gamma ** 2), beta * t * (bt2 + gamma ** 2).rsqrt()
+    # c_skip as 1 / (b^2 t^2 / g^2 + 1): exactly 1 at t = 0 for every gamma (g^2 / (0 + g^2) mixes a python
+    # double with its float32 rounding and gives 0.99999994 for e.g. gamma = 1.3)
+    return 1.0 / (bt2 / gamma ** 2 + 1.0), beta * t * (bt2 + gamma ** 2).rsqrt()
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -10,8 +10,513 @@ from __future__ import annotations
 # ---------------------------------------------------------------------------------------------------
 # MPDLoss (teacher: denoising score matching)                     -- section owned by the teacher work
 # ---------------------------------------------------------------------------------------------------
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import dispatch
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.objectives import LossModule
+
+from torchrl_frmd import edm, keys as K
+
+
+class MPDLoss(LossModule):
+    """MPD's denoising score-matching loss for the teacher (FRMD Eq. 7; ``prodmp_and_mpd.md`` §5).
+
+    For each demo window (normalised chunk ``a`` (B, H, D), observations, initial conditions):
+
+    1. draw one noise level per sample, ``sigma ~`` truncated log-logistic(loc 0.5, scale 0.5) on
+       ``[sigma_min, sigma_max]`` (MPD's ``RandLogLogistic``), shape (B,) -> (B, 1, 1);
+    2. ``x = a + sigma * eps``, ``eps ~ N(0, I)`` -- drawn explicitly here, because losses run under
+       TorchRL's ``DETERMINISTIC`` exploration type (where the policies' noise would be zero);
+    3. ``loss_diffusion = mean((D(x, sigma) - a)^2)`` over (B, H, D), with no sigma weighting (MPD). With
+       ``mask_padding=True`` the padded steps of a window (``action_is_pad``) are left out of the mean; MPD
+       keeps them (its dataset pads with the last action, which a ProDMP can follow), hence the default.
+
+    ``D`` is an x0-predictor whose output is a ProDMP trajectory (``c_skip = 0``), e.g.
+    :class:`~torchrl_frmd.networks.MPDDenoiser`; it is held as TorchRL functional parameters
+    (``convert_to_functional``) so that ``loss.parameters()`` are exactly the network's.
+
+    Args:
+        actor_network: ``D(x, sigma, observation, init_pos, init_vel, pixels=None) -> (traj, params)``.
+
+    Keyword Args:
+        sigma_min, sigma_max: truncation range of the noise levels. Defaults to 0.05, 10.
+        sigma_distribution: ``"log_logistic"`` (MPD, default) or ``"log_normal"`` (EDM).
+        sigma_loc, sigma_scale: the distribution's location/scale in log-sigma (log-logistic: 0.5, 0.5;
+            log-normal: pass e.g. -1.2, 1.2).
+        sigma_split: the diagnostics ``mse_low_sigma``/``mse_high_sigma`` split samples at this sigma;
+            defaults to the distribution's median ``exp(sigma_loc)``.
+        mask_padding: leave ``action_is_pad`` steps out of the loss. Defaults to False (MPD).
+        use_state, use_pixels: read ``observation``/``pixels``; ``None`` follows the network's
+            ``uses_state``/``uses_pixels`` (state only when it has neither).
+        reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` for ``loss_diffusion``.
+
+    Attributes (tensor_keys, remap with :meth:`set_keys`):
+        observation: normalised observation history (B, m, S). Defaults to ``"observation"``.
+        pixels: raw uint8 images (B, m, [C,] 3, h, w). Defaults to ``"pixels"``.
+        action_chunk: normalised target chunk (B, H, D). Defaults to ``"action_chunk"``.
+        action_is_pad: (B, H) bool padding mask. Defaults to ``"action_is_pad"``.
+        init_pos, init_vel: (B, D) normalised initial conditions. Defaults to ``("mp","init_pos")``,
+            ``("mp","init_vel")``.
+
+    Returns:
+        A TensorDict with ``loss_diffusion`` (optimised) and detached diagnostics ``sigma_mean``,
+        ``mse_low_sigma``, ``mse_high_sigma`` (mean error of the samples below/above ``sigma_split``; 0 when
+        none) and ``pred_abs_max``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_frmd.networks import MPDDenoiser
+        >>> net = MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32)
+        >>> loss = MPDLoss(net)
+        >>> td = TensorDict({"observation": torch.randn(8, 3, 5), "action_chunk": torch.rand(8, 12, 2),
+        ...                  "action_is_pad": torch.zeros(8, 12, dtype=torch.bool),
+        ...                  ("mp", "init_pos"): torch.zeros(8, 2), ("mp", "init_vel"): torch.zeros(8, 2)}, [8])
+        >>> out = loss(td)
+        >>> out["loss_diffusion"].shape, out["loss_diffusion"].requires_grad, out["sigma_mean"].requires_grad
+        (torch.Size([]), True, False)
+        >>> loss.set_keys(action_chunk="target")
+        >>> "target" in loss.in_keys
+        True
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Default input keys (see the class docstring)."""
+
+        observation: NestedKey = K.OBSERVATION
+        pixels: NestedKey = K.PIXELS
+        action_chunk: NestedKey = K.ACTION_CHUNK
+        action_is_pad: NestedKey = K.ACTION_IS_PAD
+        init_pos: NestedKey = K.INIT_POS
+        init_vel: NestedKey = K.INIT_VEL
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    actor_network: nn.Module
+    actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+
+    out_keys = ["loss_diffusion", "sigma_mean", "mse_low_sigma", "mse_high_sigma", "pred_abs_max"]
+
+    def __init__(self, actor_network: nn.Module, *, sigma_min: float = 0.05, sigma_max: float = 10.0,
+                 sigma_distribution: str = "log_logistic", sigma_loc: float = 0.5, sigma_scale: float = 0.5,
+                 sigma_split: float | None = None, mask_padding: bool = False, use_state: bool | None = None,
+                 use_pixels: bool | None = None, reduction: str = "mean"):
+        super().__init__()
+        if sigma_distribution not in ("log_logistic", "log_normal"):
+            raise ValueError(f"sigma_distribution must be 'log_logistic' or 'log_normal', got {sigma_distribution!r}")
+        if not 0 < sigma_min < sigma_max:
+            raise ValueError(f"need 0 < sigma_min < sigma_max, got {sigma_min}, {sigma_max}")
+        if sigma_scale <= 0:
+            raise ValueError(f"sigma_scale must be > 0, got {sigma_scale}")
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
+        self.use_pixels = bool(getattr(actor_network, "uses_pixels", False) if use_pixels is None else use_pixels)
+        default_state = getattr(actor_network, "uses_state", not self.use_pixels)
+        self.use_state = bool(default_state if use_state is None else use_state)
+        self.convert_to_functional(actor_network, "actor_network")
+        self.sigma_min, self.sigma_max = float(sigma_min), float(sigma_max)
+        self.sigma_distribution, self.sigma_loc, self.sigma_scale = sigma_distribution, float(sigma_loc), float(sigma_scale)
+        self.sigma_split = math.exp(self.sigma_loc) if sigma_split is None else float(sigma_split)
+        self.mask_padding = bool(mask_padding)
+        self.reduction = reduction
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass  # no value estimator
+
+    @property
+    def in_keys(self):
+        tk = self.tensor_keys
+        keys = [tk.action_chunk, tk.init_pos, tk.init_vel]
+        keys += [tk.observation] if self.use_state else []
+        keys += [tk.pixels] if self.use_pixels else []
+        keys += [tk.action_is_pad] if self.mask_padding else []
+        return keys
+
+    def sample_sigma(self, batch: int, *, device=None, dtype=torch.float32) -> torch.Tensor:
+        """Per-sample training noise levels (B,) from the configured distribution (global torch RNG)."""
+        if self.sigma_distribution == "log_logistic":
+            return edm.sample_log_logistic((batch,), self.sigma_loc, self.sigma_scale, self.sigma_min,
+                                           self.sigma_max, device=device, dtype=dtype)
+        return edm.sample_log_normal((batch,), self.sigma_loc, self.sigma_scale, self.sigma_min, self.sigma_max,
+                                     device=device, dtype=dtype)
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tk = self.tensor_keys
+        if tensordict.batch_dims != 1:
+            tensordict = tensordict.reshape(-1)
+        target = tensordict.get(tk.action_chunk)  # (B, H, D) normalised
+        if target.ndim != 3:
+            raise ValueError(f"{tk.action_chunk!r} must be (B, H, D), got {tuple(target.shape)}")
+        b = target.shape[0]
+        obs = tensordict.get(tk.observation) if self.use_state else None  # (B, m, S)
+        pixels = tensordict.get(tk.pixels) if self.use_pixels else None  # (B, m, [C,] 3, h, w)
+        init_pos, init_vel = tensordict.get(tk.init_pos), tensordict.get(tk.init_vel)  # (B, D) each
+
+        sigma = self.sample_sigma(b, device=target.device, dtype=target.dtype)  # (B,)
+        noise = torch.randn_like(target)  # (B, H, D), explicit: losses run under DETERMINISTIC
+        x = target + sigma.reshape(b, 1, 1) * noise  # (B, H, D)
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            pred, _ = self.actor_network(x, sigma.reshape(b, 1, 1), obs, init_pos, init_vel, pixels)
+        err = (pred - target).pow(2)  # (B, H, D)
+
+        mask = None
+        if self.mask_padding:
+            mask = ~tensordict.get(tk.action_is_pad).reshape(b, -1).bool()  # (B, H)
+        loss = self._reduce_loss(err, tensordict, mask=mask)
+
+        with torch.no_grad():
+            valid = torch.ones_like(err) if mask is None else mask[..., None].expand_as(err).to(err.dtype)
+            per_sample = (err * valid).sum((1, 2)) / valid.sum((1, 2)).clamp_min(1)  # (B,)
+            low = sigma < self.sigma_split  # (B,)
+            mse_low = (per_sample * low).sum() / low.sum().clamp_min(1)
+            mse_high = (per_sample * ~low).sum() / (~low).sum().clamp_min(1)
+        return TensorDict({"loss_diffusion": loss, "sigma_mean": sigma.mean().detach(),
+                           "mse_low_sigma": mse_low, "mse_high_sigma": mse_high,
+                           "pred_abs_max": pred.detach().abs().max()}, batch_size=[])
+
+
 
 
 # ---------------------------------------------------------------------------------------------------
 # ConsistencyDistillationLoss (student)                           -- section owned by the student work
 # ---------------------------------------------------------------------------------------------------
+import contextlib as _contextlib
+import copy as _copy
+from dataclasses import dataclass as _dataclass
+from typing import Callable as _Callable
+
+import torch as _torch
+from tensordict import TensorDict as _TensorDict, TensorDictBase as _TensorDictBase, \
+    TensorDictParams as _TensorDictParams
+from tensordict.nn import dispatch as _dispatch
+from tensordict.utils import NestedKey as _NestedKey
+from torch import nn as _nn
+from torchrl.objectives import LossModule as _LossModule
+
+from torchrl_frmd import edm as _edm, keys as _K
+
+
+def consistency_grid(num_scales: int, sigma_min: float, sigma_max: float, *, schedule: str = "karras",
+                     rho: float = 7.0) -> _torch.Tensor:
+    """The CD discretisation t_1 < … < t_N on [σ_min, σ_max], **ascending** (FRMD's Algorithm 1 indexing).
+
+    Built from :func:`torchrl_frmd.edm.karras_schedule` / :func:`~torchrl_frmd.edm.exponential_schedule`
+    (which run σ_max → σ_min and append a final 0); the trailing 0 is dropped and the order reversed.
+
+    Examples:
+        >>> g = consistency_grid(40, 0.05, 10.0)
+        >>> g.shape, round(float(g[0]), 6), round(float(g[-1]), 6), bool((g[1:] > g[:-1]).all())
+        (torch.Size([40]), 0.05, 10.0, True)
+    """
+    if num_scales < 2:
+        raise ValueError(f"num_scales must be >= 2, got {num_scales}")
+    if schedule == "karras":
+        desc = _edm.karras_schedule(num_scales, sigma_min, sigma_max, rho=rho)
+    elif schedule == "exponential":
+        desc = _edm.exponential_schedule(num_scales, sigma_min, sigma_max)
+    else:
+        raise ValueError(f"schedule must be 'karras' or 'exponential', got {schedule!r}")
+    grid = _torch.as_tensor(desc, dtype=_torch.float64)[:num_scales].flip(0).float()  # (N,) ascending
+    grid[0], grid[-1] = sigma_min, sigma_max  # pin the end points (float round-off of the schedule)
+    return grid
+
+
+def pseudo_huber_distance(diff: _torch.Tensor, c: float) -> _torch.Tensor:
+    """iCT's pseudo-Huber metric over the whole sample: √(‖x − y‖² + c²) − c, one value per batch row.
+
+    Examples:
+        >>> import torch
+        >>> d = pseudo_huber_distance(torch.tensor([[3.0, 4.0], [0.0, 0.0]]), c=1.0)
+        >>> [round(v, 4) for v in d.tolist()]
+        [4.099, 0.0]
+    """
+    sq = diff.pow(2).flatten(1).sum(-1)  # (B,)
+    return _torch.sqrt(sq + c * c) - c
+
+
+@_contextlib.contextmanager
+def _eval_mode(module: _nn.Module):
+    """Run ``module`` in eval mode (no dropout), restoring its previous mode on exit."""
+    was_training = module.training
+    module.eval()
+    try:
+        yield
+    finally:
+        module.train(was_training)
+
+
+class ConsistencyDistillationLoss(_LossModule):
+    """Consistency distillation of an MPD teacher into a one-step student (Algorithm 1 of FRMD).
+
+    Per batch of normalised dataset windows (o, τ⁰):
+
+    1. n ~ U{1, …, N − k} per sample, on the ascending grid t_1 = σ_min < … < t_N = σ_max
+       (1-based as in the paper; stored 0-based, so ``σ_n = grid[n − 1]``). At n = 1 the target sits at
+       σ_min, where f(x, σ_min) = x exactly, so the target is the teacher estimate itself.
+    2. τ^{n+k} = τ⁰ + t_{n+k}·ε, ε ~ N(0, I) (drawn here: losses run under DETERMINISTIC exploration).
+    3. Teacher estimate τ̂ⁿ (Eq. 10 of FRMD) under ``no_grad`` with the teacher in eval mode:
+       ``teacher_steps="one"`` (the paper as written): one solver update from t_{n+k} to t_n;
+       ``"k"``: k successive grid updates t_{n+k} → t_{n+k−1} → … → t_n.
+    4. L = λ(t_n, t_{n+k})·d(f_θ(τ^{n+k}, o, t_{n+k}), f_θ⁻(τ̂ⁿ, o, t_n))  (Eq. 12); the online branch keeps
+       its graph, the target branch (EMA params θ⁻) runs under ``no_grad``.
+
+    The EMA θ⁻ ← μθ⁻ + (1 − μ)θ (Eq. 13) is **not** done here: build ``SoftUpdate(loss, eps=μ)`` once and
+    step it after every optimiser step.
+
+    Args:
+        actor_network: the student :class:`~torchrl_frmd.actor.ConsistencyModel` (its σ_min/σ_max span the
+            grid). Build it from the teacher with :meth:`from_teacher` (student = deep copy of the teacher).
+        teacher_network: the frozen teacher denoiser ``(x, sigma, observation, init_pos, init_vel, pixels)
+            -> (x0_hat, params)``. Its parameters are stored as buffers (no gradient, no EMA).
+
+    Keyword Args:
+        num_scales: N, the number of grid points (default 40).
+        schedule: ``"karras"`` (ρ = ``rho``) or ``"exponential"``.
+        rho: Karras ρ (7).
+        skip: k, the skipping interval (2).
+        solver: teacher ODE update: ``"euler"`` (= DDIM for this VE parameterisation), ``"heun"``, ``"ddim"``,
+            or a callable ``solver(denoiser, x, sigma, sigma_next) -> x_next`` (e.g. an exact ODE map in tests).
+        teacher_steps: ``"one"`` or ``"k"`` (see step 3).
+        metric: d: ``"l2"`` (mean squared error over the chunk) or ``"pseudo_huber"``
+            (√(‖·‖² + c²) − c over the whole sample, c = 0.00054·√(H·D)).
+        weighting: λ: ``"uniform"`` or ``"ict"`` (1/(t_{n+k} − t_n)).
+        share_dropout_rng: give the online and target evaluations the same dropout masks (see ``forward``).
+        mask_padding: exclude padded chunk steps (``action_is_pad``) from d. Off by default: the student
+            emits the whole chunk at deployment, and padded windows are valid teacher ODE trajectories.
+        use_pixels: also read ``"pixels"`` (default: read it when the tensordict has it).
+        reduction: ``"mean"`` | ``"sum"`` | ``"none"`` over the batch.
+
+    Attributes:
+        tensor_keys.observation: normalised observation frames (B, m, S); default ``"observation"``.
+        tensor_keys.pixels: camera frames (B, m, 3, h, w) uint8; default ``"pixels"``.
+        tensor_keys.action_chunk: normalised expert chunk τ⁰ (B, H, D); default ``"action_chunk"``.
+        tensor_keys.action_is_pad: (B, H) bool; default ``"action_is_pad"``.
+        tensor_keys.init_pos: ProDMP y₀ (B, D); default ``("mp", "init_pos")``.
+        tensor_keys.init_vel: ProDMP ẏ₀ (B, D); default ``("mp", "init_vel")``.
+
+    Examples:
+        >>> import torch
+        >>> from torch import nn
+        >>> from tensordict import TensorDict
+        >>> from torchrl.objectives import SoftUpdate
+        >>> class Toy(nn.Module):
+        ...     def __init__(self):
+        ...         super().__init__()
+        ...         self.lin = nn.Linear(2, 2)
+        ...     def forward(self, x, sigma, observation, init_pos, init_vel, pixels=None):
+        ...         return self.lin(x) / (1 + sigma), None
+        >>> loss = ConsistencyDistillationLoss.from_teacher(Toy(), num_scales=10)
+        >>> ema = SoftUpdate(loss, eps=0.95)
+        >>> td = TensorDict({"observation": torch.zeros(8, 3, 1), "action_chunk": torch.randn(8, 12, 2),
+        ...                  ("mp", "init_pos"): torch.zeros(8, 2), ("mp", "init_vel"): torch.zeros(8, 2)}, [8])
+        >>> out = loss(td)
+        >>> out["loss_consistency"].shape, out["loss_consistency"].requires_grad, out["sigma_n"].requires_grad
+        (torch.Size([]), True, False)
+        >>> out["loss_consistency"].backward()
+        >>> [n for n, p in loss.named_parameters()]  # only the student is trainable
+        ['actor_network_params.denoiser.lin.weight', 'actor_network_params.denoiser.lin.bias']
+    """
+
+    @_dataclass
+    class _AcceptedKeys:
+        """Tensordict keys read by the loss (see the class ``Attributes``)."""
+
+        observation: _NestedKey = _K.OBSERVATION
+        pixels: _NestedKey = _K.PIXELS
+        action_chunk: _NestedKey = _K.ACTION_CHUNK
+        action_is_pad: _NestedKey = _K.ACTION_IS_PAD
+        init_pos: _NestedKey = _K.INIT_POS
+        init_vel: _NestedKey = _K.INIT_VEL
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+    actor_network: _nn.Module
+    actor_network_params: _TensorDictParams
+    target_actor_network_params: _TensorDictParams
+    teacher_network: _nn.Module
+    teacher_network_params: _TensorDictParams
+    target_teacher_network_params: _TensorDictParams
+
+    out_keys = ["loss_consistency", "sigma_n", "sigma_nk", "cd_weight", "consistency_distance", "target_norm",
+                "teacher_step_norm", "student_x0_mse"]
+
+    def __init__(self, actor_network: _nn.Module, teacher_network: _nn.Module, *, num_scales: int = 40,
+                 schedule: str = "karras", rho: float = 7.0, skip: int = 2, solver: str | _Callable = "euler",
+                 teacher_steps: str = "one", metric: str = "l2", weighting: str = "uniform",
+                 share_dropout_rng: bool = True, mask_padding: bool = False, use_pixels: bool | None = None,
+                 reduction: str = "mean"):
+        super().__init__()
+        for name in ("sigma_min", "sigma_max"):
+            if not hasattr(actor_network, name):
+                raise TypeError(f"actor_network must be a ConsistencyModel (it has no {name!r})")
+        if not 1 <= skip < num_scales:
+            raise ValueError(f"skip k must satisfy 1 <= k < num_scales={num_scales}, got {skip}")
+        if teacher_steps not in ("one", "k"):
+            raise ValueError(f"teacher_steps must be 'one' or 'k', got {teacher_steps!r}")
+        if metric not in ("l2", "pseudo_huber"):
+            raise ValueError(f"metric must be 'l2' or 'pseudo_huber', got {metric!r}")
+        if weighting not in ("uniform", "ict"):
+            raise ValueError(f"weighting must be 'uniform' or 'ict', got {weighting!r}")
+        if not callable(solver) and solver not in ("euler", "heun", "ddim"):
+            raise ValueError(f"solver must be 'euler', 'heun', 'ddim' or a callable, got {solver!r}")
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}")
+        shared = {id(p) for p in actor_network.parameters()} & {id(p) for p in teacher_network.parameters()}
+        if shared:
+            raise ValueError("the student and the teacher share parameters: pass a deep copy of the teacher as "
+                             "the student (ConsistencyDistillationLoss.from_teacher does this)")
+        self.num_scales, self.skip, self.solver, self.teacher_steps = int(num_scales), int(skip), solver, teacher_steps
+        self.metric, self.weighting, self.reduction = metric, weighting, reduction
+        self.share_dropout_rng, self.mask_padding, self.use_pixels = share_dropout_rng, mask_padding, use_pixels
+        self.register_buffer("sigmas", consistency_grid(num_scales, actor_network.sigma_min,
+                                                        actor_network.sigma_max, schedule=schedule, rho=rho))
+        # Student: online params (trainable) + target params θ⁻ (cloned buffers, moved only by SoftUpdate).
+        self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
+        # Teacher: frozen. Its params become buffers (torchrl_notes §1.3): they follow .to(device) and the
+        # state_dict, but are not in parameters() (no optimiser, no gradient) and not EMA'd.
+        self.convert_to_functional(teacher_network, "teacher_network", create_target_params=False)
+        self.teacher_network_params = _TensorDictParams(self.teacher_network_params.data, no_convert=True)
+        self.teacher_network.eval()
+
+    @classmethod
+    def from_teacher(cls, teacher_network: _nn.Module, *, sigma_min: float = 0.05, sigma_max: float = 10.0,
+                     beta: float = 10.0, gamma: float = 0.5, **kwargs) -> "ConsistencyDistillationLoss":
+        """Student (and hence target) initialised from a deep copy of the teacher's weights (FRMD §III-D)."""
+        from torchrl_frmd.actor import ConsistencyModel
+
+        student = ConsistencyModel(_copy.deepcopy(teacher_network), sigma_min=sigma_min, sigma_max=sigma_max,
+                                   beta=beta, gamma=gamma)
+        student.train()
+        return cls(student, teacher_network, **kwargs)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass  # no value estimator in an offline distillation loss
+
+    @property
+    def in_keys(self):
+        keys = [self.tensor_keys.observation, self.tensor_keys.action_chunk, self.tensor_keys.init_pos,
+                self.tensor_keys.init_vel]
+        if self.use_pixels:
+            keys.append(self.tensor_keys.pixels)
+        if self.mask_padding:
+            keys.append(self.tensor_keys.action_is_pad)
+        return keys
+
+    def train(self, mode: bool = True):
+        """Train/eval the student (dropout) with the loss; the teacher always stays in eval mode."""
+        super().train(mode)
+        self.actor_network.train(mode)
+        self.teacher_network.eval()
+        return self
+
+    # -- pieces of Algorithm 1 ----------------------------------------------------------------------
+    def _inputs(self, tensordict: _TensorDictBase):
+        x0 = tensordict.get(self.tensor_keys.action_chunk)
+        if x0.ndim != 3:
+            raise ValueError(f"{self.tensor_keys.action_chunk!r} must be (B, H, D), got shape {tuple(x0.shape)}")
+        obs = tensordict.get(self.tensor_keys.observation, None)
+        pixels = None if self.use_pixels is False else tensordict.get(self.tensor_keys.pixels, None)
+        if self.use_pixels and pixels is None:
+            raise KeyError(f"use_pixels=True but the batch has no {self.tensor_keys.pixels!r}")
+        init_pos = tensordict.get(self.tensor_keys.init_pos)
+        init_vel = tensordict.get(self.tensor_keys.init_vel)
+        return x0, obs, pixels, init_pos, init_vel
+
+    def teacher_estimate(self, x_nk: _torch.Tensor, n: _torch.Tensor, cond: tuple) -> _torch.Tensor:
+        """τ̂ⁿ from τ^{n+k} (Eq. 10 of FRMD); ``n`` is the 1-based grid index (B,). No gradient."""
+        obs, pixels, init_pos, init_vel = cond
+
+        def denoiser(x, sigma):  # the edm.py convention: (B, H, D), (B, 1, 1) -> x0_hat (B, H, D)
+            return self.teacher_network(x, sigma, obs, init_pos, init_vel, pixels=pixels)[0]
+
+        def step(x, i_from, i_to):  # one update between 0-based grid indices (B,) -> (B,)
+            s_from = self.sigmas[i_from].view(-1, 1, 1).to(x.dtype)  # (B, 1, 1)
+            s_to = self.sigmas[i_to].view(-1, 1, 1).to(x.dtype)  # (B, 1, 1)
+            if callable(self.solver):
+                return self.solver(denoiser, x, s_from, s_to)
+            return _edm.ode_step(denoiser, x, s_from, s_to, solver=self.solver)
+
+        i_n = n - 1  # 0-based index of t_n
+        with _torch.no_grad(), _eval_mode(self.teacher_network), \
+                self.teacher_network_params.to_module(self.teacher_network, preserve_module_state=False):
+            # preserve_module_state=False: writing buffers into a module that holds Parameters would otherwise
+            # turn them into Parameter(requires_grad=True) (torchrl_notes §1.3).
+            if self.teacher_steps == "one":
+                return step(x_nk, i_n + self.skip, i_n)
+            x = x_nk
+            for j in range(self.skip, 0, -1):
+                x = step(x, i_n + j, i_n + j - 1)
+            return x
+
+    def distance(self, online: _torch.Tensor, target: _torch.Tensor, pad: _torch.Tensor | None = None):
+        """d(online, target) per sample (B,): mean squared error or whole-sample pseudo-Huber."""
+        diff = online - target  # (B, H, D)
+        if pad is not None:
+            valid = (~pad.bool()).unsqueeze(-1).to(diff.dtype)  # (B, H, 1)
+            diff = diff * valid
+            count = (valid.sum((1, 2)) * diff.shape[-1]).clamp_min(1)  # (B,)
+        else:
+            count = diff[0].numel()
+        if self.metric == "l2":
+            return diff.pow(2).sum((1, 2)) / count
+        c = 0.00054 * (diff[0].numel() ** 0.5)
+        return pseudo_huber_distance(diff, c)
+
+    def weight(self, sigma_n: _torch.Tensor, sigma_nk: _torch.Tensor) -> _torch.Tensor:
+        """λ (B,): 1 (uniform) or iCT's 1/(t_{n+k} − t_n)."""
+        if self.weighting == "uniform":
+            return _torch.ones_like(sigma_n)
+        return 1.0 / (sigma_nk - sigma_n)
+
+    @_dispatch
+    def forward(self, tensordict: _TensorDictBase) -> _TensorDictBase:
+        """One Monte-Carlo estimate of L_CD (Eq. 12 of FRMD) on a batch of dataset windows."""
+        x0, obs, pixels, init_pos, init_vel = self._inputs(tensordict)  # x0: (B, H, D)
+        b, device = x0.shape[0], x0.device
+        cond = (obs, pixels, init_pos, init_vel)
+        n = _torch.randint(1, self.num_scales - self.skip + 1, (b,), device=device)  # (B,) n ~ U{1..N-k}
+        sigma_n = self.sigmas[n - 1].to(x0.dtype)  # (B,) t_n
+        sigma_nk = self.sigmas[n - 1 + self.skip].to(x0.dtype)  # (B,) t_{n+k}
+        x_nk = x0 + sigma_nk.view(b, 1, 1) * _torch.randn_like(x0)  # (B, H, D) τ^{n+k}
+        x_n = self.teacher_estimate(x_nk, n, cond)  # (B, H, D) τ̂ⁿ, no graph
+
+        # Dropout-mask sharing: the online call runs inside fork_rng, which restores the RNG state on exit,
+        # so the target call below replays the same random stream and draws the *same* dropout masks.
+        # Different masks would put mask noise into the consistency target (a gap that does not vanish at
+        # convergence); this is what openai/consistency_models does (consistency_distillation.md §4).
+        rng_devices = [device] if device.type == "cuda" else []
+        with _torch.random.fork_rng(devices=rng_devices, enabled=self.share_dropout_rng):
+            with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+                online, _ = self.actor_network(x_nk, sigma_nk.view(b, 1, 1), obs, init_pos, init_vel,
+                                               pixels=pixels)  # (B, H, D), keeps its graph
+        with _torch.no_grad(), self.target_actor_network_params.to_module(self.actor_network,
+                                                                          preserve_module_state=False):
+            target, _ = self.actor_network(x_n, sigma_n.view(b, 1, 1), obs, init_pos, init_vel,
+                                           pixels=pixels)  # (B, H, D), θ⁻, no graph
+
+        pad = tensordict.get(self.tensor_keys.action_is_pad, None) if self.mask_padding else None
+        if self.mask_padding and pad is None:
+            raise KeyError(f"mask_padding=True but the batch has no {self.tensor_keys.action_is_pad!r}")
+        dist = self.distance(online, target, pad)  # (B,)
+        weight = self.weight(sigma_n, sigma_nk)  # (B,)
+        loss = self._reduce_loss(weight * dist, tensordict, reduction=self.reduction)
+        with _torch.no_grad():
+            out = {
+                "loss_consistency": loss,
+                "sigma_n": sigma_n.mean(),
+                "sigma_nk": sigma_nk.mean(),
+                "cd_weight": weight.mean(),
+                "consistency_distance": dist.detach().mean(),
+                "target_norm": target.flatten(1).norm(dim=-1).mean(),
+                "teacher_step_norm": (x_n - x_nk).flatten(1).norm(dim=-1).mean(),
+                "student_x0_mse": (online.detach() - x0).pow(2).mean(),
+            }
+        return _TensorDict(out, batch_size=[])

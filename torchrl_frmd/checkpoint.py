@@ -1,0 +1,222 @@
+"""Checkpoint files: atomic writes, versioned payloads, clear errors on load.
+
+A training run ``RUN_DIR`` keeps its checkpoints in ``RUN_DIR/checkpoints/``::
+
+    step_0001000.pt   periodic (every ``ckpt_every`` steps)
+    last.pt           the newest periodic checkpoint (what ``--resume`` continues from)
+    best.pt           the checkpoint with the best rollout success so far (the one to export/evaluate)
+
+Every file is written by :func:`save_checkpoint` to a temporary file in the same directory, flushed and
+fsync'ed, then moved over the destination with ``os.replace`` (atomic on POSIX): a crash mid-write leaves
+the previous file intact. :func:`load_checkpoint` turns every way a file can be wrong (missing, truncated,
+not a checkpoint, wrong ``kind``, unsupported ``format_version``) into a :class:`CheckpointError` that names
+the file and the problem; it never returns a half-read payload.
+
+Payload written by the training engine (:mod:`torchrl_frmd.train`); policies' ``from_checkpoint`` read the
+inference part (``kind``, ``model_config``, ``ema``, ``normalizer``, ``metadata``, ``config``):
+
+================  ==================================================================================
+key               content
+================  ==================================================================================
+kind              ``"teacher"`` | ``"student"`` | ``"dp"`` (any string for custom engines)
+format_version    :data:`FORMAT_VERSION`
+step              optimizer steps taken
+config            the run's config dataclass as a plain dict (``dataclasses.asdict``)
+model_config      ``model.config`` (kwargs for ``Model.from_config``), when the model has one
+model             ``model.state_dict()``: the raw (online) weights
+ema               ``state_dict()`` of the EMA copy (same keys as ``model``): **use these for inference**
+ema_n_averaged    number of EMA updates (drives the EMA warm-up)
+normalizer        ``Normalizer.state_dict()`` (obs_loc, obs_scale, action_min, action_max)
+metadata          dataset metadata (task, dt, obs_dim, action_dim, frame_stack, control_mode, obs mode)
+optimizer         ``optimizer.state_dict()``
+scheduler         ``scheduler.state_dict()``
+loss              ``loss_module.state_dict()`` (includes TorchRL target params ``target_*_params``)
+target_updater    ``SoftUpdate.state_dict()`` or ``None``
+rng               list (one entry per DDP rank) of {torch, cuda, numpy, python, sampler} RNG states
+best              ``{"step": int, "success_rate": float}`` of the best evaluation so far (or ``None``)
+world_size        number of DDP processes that wrote it
+extra             builder-specific entries (``checkpoint_extra``), e.g. the teacher path of a student
+================  ==================================================================================
+
+Examples:
+    >>> import os, tempfile, torch
+    >>> d = tempfile.mkdtemp()
+    >>> p = save_checkpoint(os.path.join(d, "last.pt"), {"kind": "teacher", "step": 3, "w": torch.ones(2)})
+    >>> ckpt = load_checkpoint(p, expected_kind="teacher")
+    >>> ckpt["step"], ckpt["format_version"] == FORMAT_VERSION, ckpt["w"].tolist()
+    (3, True, [1.0, 1.0])
+    >>> _ = open(p, "r+b").truncate(40)  # a torn write
+    >>> try:
+    ...     load_checkpoint(p)
+    ... except CheckpointError as e:
+    ...     "truncated or corrupt" in str(e)
+    True
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import tempfile
+from typing import Any, Mapping
+
+import torch
+
+__all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "resolve_checkpoint",
+           "atomic_torch_save", "to_plain", "CHECKPOINT_DIR"]
+
+#: bumped whenever the payload layout changes incompatibly
+FORMAT_VERSION = 1
+#: sub-directory of a run directory holding the checkpoint files
+CHECKPOINT_DIR = "checkpoints"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file is missing, unreadable, truncated, or not what the caller expected."""
+
+
+def to_plain(obj: Any) -> Any:
+    """Recursively convert ``obj`` to types ``torch.load(weights_only=True)`` accepts.
+
+    numpy arrays become tensors, numpy scalars become python numbers, paths become strings, dataclasses
+    become dicts; tensors, dicts, lists, tuples, str/int/float/bool/None pass through.
+
+    Examples:
+        >>> import numpy as np, pathlib
+        >>> to_plain({"a": np.float32(1.5), "p": pathlib.Path("/x"), "v": np.arange(2)})
+        {'a': 1.5, 'p': '/x', 'v': tensor([0, 1])}
+    """
+    import dataclasses
+
+    import numpy as np
+
+    if isinstance(obj, torch.Tensor) or obj is None or isinstance(obj, (str, bool, int, float)):
+        return obj
+    if isinstance(obj, np.ndarray):
+        return torch.from_numpy(obj.copy())
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return to_plain(dataclasses.asdict(obj))
+    if isinstance(obj, Mapping):
+        return {to_plain(k): to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, tuple):
+        return tuple(to_plain(v) for v in obj)
+    if isinstance(obj, list):
+        return [to_plain(v) for v in obj]
+    if isinstance(obj, torch.dtype):
+        return str(obj)
+    raise TypeError(f"cannot store an object of type {type(obj).__name__} in a checkpoint: {obj!r:.80}")
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def atomic_torch_save(obj: Any, path: str | os.PathLike) -> pathlib.Path:
+    """``torch.save(obj, path)`` through a temp file in the same directory and ``os.replace``."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual permissions
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def save_checkpoint(path: str | os.PathLike, payload: Mapping[str, Any]) -> pathlib.Path:
+    """Write ``payload`` atomically to ``path`` (temp file + fsync + ``os.replace``).
+
+    Args:
+        path: destination file (parent directories are created).
+        payload: a mapping with at least ``"kind"`` (str); ``"format_version"`` is added. Values must be
+            tensors, state dicts or plain python data (see :func:`to_plain`).
+
+    Returns:
+        The path written.
+
+    Raises:
+        ValueError: ``payload`` has no string ``"kind"``.
+        TypeError: a value cannot be stored (e.g. an arbitrary object).
+    """
+    if not isinstance(payload.get("kind"), str):
+        raise ValueError("a checkpoint payload needs a string 'kind' (e.g. 'teacher', 'student', 'dp')")
+    data = to_plain(dict(payload))
+    data["format_version"] = FORMAT_VERSION
+    return atomic_torch_save(data, path)
+
+
+def resolve_checkpoint(path: str | os.PathLike, which: str = "best") -> pathlib.Path:
+    """Turn a run directory or a checkpoint file into a checkpoint file path.
+
+    Args:
+        path: a ``.pt`` file, a run directory (``RUN_DIR`` containing ``checkpoints/``), or a
+            ``checkpoints/`` directory itself.
+        which: for directories, ``"best"`` (falls back to ``"last"`` when no evaluation ran) or ``"last"``.
+
+    Raises:
+        CheckpointError: nothing to load at ``path``.
+    """
+    p = pathlib.Path(path)
+    if p.is_file():
+        return p
+    if not p.exists():
+        raise CheckpointError(f"checkpoint path {str(p)!r} does not exist")
+    ckdir = p / CHECKPOINT_DIR if (p / CHECKPOINT_DIR).is_dir() else p
+    order = {"best": ["best.pt", "last.pt"], "last": ["last.pt"]}.get(which)
+    if order is None:
+        raise ValueError(f"which must be 'best' or 'last', got {which!r}")
+    for name in order:
+        if (ckdir / name).is_file():
+            return ckdir / name
+    raise CheckpointError(f"no {' or '.join(order)} in {str(ckdir)!r}: is this a run directory?")
+
+
+def load_checkpoint(path: str | os.PathLike, expected_kind: str | None = None, *,
+                    map_location: str | torch.device = "cpu", which: str = "best") -> dict:
+    """Read a checkpoint written by :func:`save_checkpoint`, validating it.
+
+    Args:
+        path: a checkpoint file or a run directory (see :func:`resolve_checkpoint`).
+        expected_kind: when given, the payload's ``"kind"`` must equal it.
+        map_location: forwarded to ``torch.load``.
+        which: for directories: ``"best"`` or ``"last"``.
+
+    Returns:
+        The payload dict (with ``"path"`` set to the file read).
+
+    Raises:
+        CheckpointError: missing, truncated/corrupt, not a checkpoint, wrong kind or format version.
+    """
+    file = resolve_checkpoint(path, which)
+    if file.stat().st_size == 0:
+        raise CheckpointError(f"checkpoint {str(file)!r} is empty (0 bytes): truncated or corrupt write")
+    try:
+        data = torch.load(file, map_location=map_location, weights_only=True)
+    except Exception as e:  # torch raises RuntimeError / UnpicklingError / EOFError / zipfile errors
+        raise CheckpointError(
+            f"checkpoint {str(file)!r} could not be read: the file is truncated or corrupt "
+            f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from e
+    if not isinstance(data, dict) or "format_version" not in data or "kind" not in data:
+        raise CheckpointError(f"{str(file)!r} is not a torchrl_frmd checkpoint (no 'kind'/'format_version')")
+    if data["format_version"] != FORMAT_VERSION:
+        raise CheckpointError(f"checkpoint {str(file)!r} has format_version {data['format_version']}, this "
+                              f"version of torchrl_frmd reads {FORMAT_VERSION}")
+    if expected_kind is not None and data["kind"] != expected_kind:
+        raise CheckpointError(f"checkpoint {str(file)!r} holds a {data['kind']!r}, expected a {expected_kind!r}")
+    data["path"] = str(file)
+    return data

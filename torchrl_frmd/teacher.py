@@ -1,0 +1,284 @@
+"""The MPD teacher policy: a multi-step probability-flow-ODE sampler over :class:`~torchrl_frmd.networks.MPDDenoiser`.
+
+Inference (MPD's ``DiffusionAgent.predict``; FRMD Sec. III-D uses DPM-Solver with ~10 steps)::
+
+    raw env td --ChunkPolicy--> obs_n (B, m, S), [pixels], y0, dy0 (B, D)        (normalised)
+    x_0 ~ N(0, sigma_max^2 I) (B, H, D)      (zero under DETERMINISTIC, see below)
+    sigmas = schedule(num_steps, sigma_min, sigma_max) + [0]                     (exponential | karras)
+    x = edm.sample(D(., .| obs, y0, dy0), x_0, sigmas, sampler)                  (euler | heun | ddim | dpmpp_2m)
+    -> action_chunk = unnormalise(x) (B, H, D) env scale, ("mp","params") (B, D, N+1)
+
+Because the last sigma is 0, every sampler ends exactly on a denoiser output, i.e. on a ProDMP trajectory
+that meets the initial conditions; the written params are those of that last call.
+
+**What DETERMINISTIC means.** Following :func:`torchrl_frmd.policy.initial_noise`, the initial latent is
+*zero* under ``DETERMINISTIC``/``MODE``/``MEAN``/``MEDIAN`` (the prior's mode pushed through the
+deterministic ODE) and N(0, sigma_max^2 I) under ``RANDOM`` (from ``set_seed``'s generator if set). Zero noise
+rather than fixed-seed noise: it needs no seed bookkeeping, is the same for every batch element and every
+call, and is what TorchRL's own ``DiffusionActor`` does. On a multimodal task it returns one fixed
+chunk: on the bimodal toy of ``tests/test_teacher.py`` that chunk lay on one of the two modes for every seed
+tried (nothing guarantees it for an exactly symmetric posterior, where the ODE from 0 could end between
+modes). Use ``RANDOM`` with ``set_seed`` for reproducible *samples* of the whole distribution.
+
+Sampling always runs the denoiser in eval mode (no attention dropout) and without gradients.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from typing import Any
+
+import torch
+from tensordict.nn import InteractionType
+
+from torchrl_frmd import edm
+from torchrl_frmd.networks import MPDDenoiser
+from torchrl_frmd.normalize import Normalizer
+from torchrl_frmd.policy import ChunkPolicy
+
+__all__ = ["MPDTeacher", "SCHEDULES"]
+
+SCHEDULES = ("exponential", "karras")
+
+
+@contextlib.contextmanager
+def _eval_mode(module: torch.nn.Module):
+    """Temporarily put ``module`` in eval mode (restoring its previous mode afterwards)."""
+    was_training = module.training
+    module.eval()
+    try:
+        yield module
+    finally:
+        module.train(was_training)
+
+
+class MPDTeacher(ChunkPolicy):
+    """MPD teacher policy: raw env tensordict in, env-scale ``"action_chunk"`` (B, H, D) out.
+
+    Args:
+        denoiser: the trained :class:`~torchrl_frmd.networks.MPDDenoiser` (use the EMA weights).
+        normalizer: the dataset's :class:`~torchrl_frmd.normalize.Normalizer`.
+        dt: control period; must equal the denoiser's ProDMP ``dt``.
+
+    Keyword Args:
+        num_steps: sampler steps (sigmas before the final 0). Defaults to 10 (paper: "~10").
+        sampler: ``"dpmpp_2m"`` (default, FRMD's DPM-Solver), ``"euler"`` (MPD's default), ``"heun"``,
+            ``"ddim"`` (equal to Euler for this parameterisation).
+        schedule: ``"exponential"`` (MPD's default) or ``"karras"`` (rho = ``rho``).
+        sigma_min, sigma_max: the noise range (MPD: 0.05, 10).
+        rho: Karras schedule exponent.
+        use_pixels, use_state: which observations to read; ``None`` follows the denoiser.
+        clip: clip the chunk to the demo action range.
+        default_interaction_type: what ``interaction_type() is None`` means for the initial noise.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> net = MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32)
+        >>> teacher = MPDTeacher(net, Normalizer.identity(5, 2), dt=0.1, num_steps=3)
+        >>> td = TensorDict({"observation": torch.randn(4, 3, 5),
+        ...                  ("mp", "prev_action"): torch.zeros(4, 2, 2), ("mp", "num_prev"): torch.zeros(4, 1)}, [4])
+        >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
+        ...     a = teacher(td.clone())["action_chunk"]
+        ...     b = teacher(td.clone())["action_chunk"]
+        >>> a.shape, bool((a == b).all())
+        (torch.Size([4, 12, 2]), True)
+        >>> teacher(td)["mp", "params"].shape
+        torch.Size([4, 2, 13])
+    """
+
+    def __init__(self, denoiser: MPDDenoiser, normalizer: Normalizer, dt: float, *, num_steps: int = 10,
+                 sampler: str = "dpmpp_2m", schedule: str = "exponential", sigma_min: float = 0.05,
+                 sigma_max: float = 10.0, rho: float = 7.0, use_pixels: bool | None = None,
+                 use_state: bool | None = None, clip: bool = True,
+                 default_interaction_type: InteractionType = InteractionType.RANDOM):
+        use_state = getattr(denoiser, "uses_state", True) if use_state is None else bool(use_state)
+        use_pixels = getattr(denoiser, "uses_pixels", False) if use_pixels is None else bool(use_pixels)
+        super().__init__(normalizer, dt, use_state=use_state, use_pixels=use_pixels, clip=clip,
+                         default_interaction_type=default_interaction_type)
+        if getattr(denoiser, "uses_pixels", use_pixels) != use_pixels:
+            raise ValueError(f"use_pixels={use_pixels} but the denoiser "
+                             f"{'reads' if denoiser.uses_pixels else 'has no'} image input")
+        if getattr(denoiser, "uses_state", use_state) != use_state:
+            raise ValueError(f"use_state={use_state} but the denoiser "
+                             f"{'reads' if denoiser.uses_state else 'has no'} state input")
+        if getattr(denoiser, "action_dim", normalizer.action_dim) != normalizer.action_dim:
+            raise ValueError(f"the denoiser has {denoiser.action_dim} action dims, the normalizer "
+                             f"{normalizer.action_dim}")
+        if use_state and getattr(denoiser, "obs_dim", normalizer.obs_dim) != normalizer.obs_dim:
+            raise ValueError(f"the denoiser reads {denoiser.obs_dim} observation features, the normalizer "
+                             f"{normalizer.obs_dim}")
+        if hasattr(denoiser, "dt") and abs(float(denoiser.dt) - float(dt)) > 1e-9:
+            raise ValueError(f"dt={dt} differs from the denoiser's ProDMP dt={denoiser.dt}")
+        self.denoiser = denoiser
+        self.configure(num_steps=num_steps, sampler=sampler, schedule=schedule, sigma_min=sigma_min,
+                       sigma_max=sigma_max, rho=rho)
+
+    def configure(self, **options) -> "MPDTeacher":
+        """Change sampler options in place (``num_steps``, ``sampler``, ``schedule``, ``sigma_min``,
+        ``sigma_max``, ``rho``); validates them. Returns ``self``."""
+        allowed = {"num_steps", "sampler", "schedule", "sigma_min", "sigma_max", "rho"}
+        unknown = set(options) - allowed
+        if unknown:
+            raise ValueError(f"unknown sampler options {sorted(unknown)}; expected {sorted(allowed)}")
+        for name, value in options.items():
+            setattr(self, name, value)
+        if self.sampler not in edm.SAMPLERS:
+            raise ValueError(f"sampler must be one of {edm.SAMPLERS}, got {self.sampler!r}")
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        if int(self.num_steps) < 1:
+            raise ValueError(f"num_steps must be >= 1, got {self.num_steps}")
+        self.num_steps, self.sigma_min, self.sigma_max = int(self.num_steps), float(self.sigma_min), float(self.sigma_max)
+        self.sigmas(device="cpu")  # validates the range
+        return self
+
+    def sigmas(self, device=None, dtype=torch.float32) -> torch.Tensor:
+        """The inference noise levels, ``num_steps + 1`` values ending in 0."""
+        kw = dict(rho=self.rho) if self.schedule == "karras" else {}
+        return edm.make_schedule(self.schedule, self.num_steps, self.sigma_min, self.sigma_max, device=device,
+                                 dtype=dtype, **kw)
+
+    @property
+    def nfe(self) -> int:
+        """Denoiser evaluations per chunk."""
+        return edm.nfe(self.sampler, self.num_steps)
+
+    # -- generation ---------------------------------------------------------------------------------
+    @torch.no_grad()
+    def sample(self, observation: torch.Tensor | None, pixels: torch.Tensor | None, init_pos: torch.Tensor,
+               init_vel: torch.Tensor, *, noise: torch.Tensor | None = None):
+        """Sample normalised chunks (B, H, D) and their ProDMP params (B, D, N+1) from normalised inputs.
+
+        Args:
+            observation: (B, m, S) normalised, or ``None``; pixels: (B, m, [C,] 3, h, w) uint8, or ``None``.
+            init_pos, init_vel: (B, D) normalised initial conditions.
+            noise: the initial latent x_T (B, H, D); default: :meth:`noise` (gated on the interaction type).
+        """
+        b, d = init_pos.shape  # (B, D)
+        x = self.noise((b, self.denoiser.horizon, d), self.sigma_max, like=init_pos) if noise is None else noise
+        last: dict[str, Any] = {}
+
+        net = self._fast if self._fast is not None else self.denoiser  # compiled fast path, see compile()
+
+        def denoise(x_t: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:  # sigma (B, 1, 1)
+            traj, params = net(x_t, sigma, observation, init_pos, init_vel, pixels)
+            last["params"] = params
+            return traj  # (B, H, D)
+
+        with _eval_mode(self.denoiser):
+            chunk = edm.sample(denoise, x, self.sigmas(x.device, x.dtype), self.sampler)  # (B, H, D)
+        return chunk, last["params"]
+
+    def _generate(self, observation, pixels, init_pos, init_vel):
+        return self.sample(observation, pixels, init_pos, init_vel)
+
+    # -- deployment fast path (mirrors FRMDActor.compile, so latency comparisons compile both sides) --
+    _fast: Any = None  # the compiled denoiser, or None (eager); kept out of the submodules and state_dict
+
+    def compile(self, backend: str = "inductor", **compile_kwargs) -> "MPDTeacher":
+        """Swap in a compiled denoiser for the sampler loop (in place; returns ``self``).
+
+        Same name and semantics as :meth:`torchrl_frmd.actor.FRMDActor.compile`, so that a latency comparison
+        compiles the teacher and the student alike (never only one side).
+
+        Args:
+            backend: a ``torch.compile`` backend (``"inductor"``, default; ``"aot_eager"``, ``"eager"``, ...), or
+                ``"jit"`` (``torch.jit.trace`` + ``torch.jit.freeze`` of the denoiser, traced at the first
+                call's shapes and re-traced when they change).
+            **compile_kwargs: forwarded to ``torch.compile`` (e.g. ``mode="reduce-overhead"``); ``dynamic``
+                defaults to False (one graph: every sampler step calls the denoiser with the same shapes).
+
+        Only the denoiser, which is nearly all of a chunk's time (``nfe`` calls), is compiled; the sampler's
+        update arithmetic, normalisation and init-condition wiring stay eager. The compiled network is built
+        from the current weights and, for ``"jit"``, freezes them: call :meth:`eager` (or ``compile`` again)
+        after changing the weights. The denoiser is put in eval mode (sampling always runs in eval mode).
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+            >>> net = MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32)
+            >>> teacher = MPDTeacher(net, Normalizer.identity(5, 2), dt=0.1, num_steps=3)
+            >>> td = TensorDict({"observation": torch.randn(4, 3, 5), ("mp", "prev_action"): torch.zeros(4, 2, 2),
+            ...                  ("mp", "num_prev"): torch.zeros(4, 1)}, [4])
+            >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
+            ...     ref = teacher(td.clone())["action_chunk"]
+            ...     fast = teacher.compile(backend="jit")(td.clone())["action_chunk"]
+            >>> bool(torch.allclose(fast, ref, atol=1e-5)), teacher.eager()._fast is None
+            (True, True)
+        """
+        model = self.denoiser.eval()
+        if backend == "jit":
+            from torchrl_frmd.actor import _TracedNetwork  # same tracer as the student's fast path
+
+            fast = _TracedNetwork(model)
+        else:
+            compile_kwargs.setdefault("dynamic", False)
+            fast = torch.compile(model, backend=backend, **compile_kwargs)
+        object.__setattr__(self, "_fast", fast)  # not nn.Module.__setattr__: no duplicate submodule/state_dict
+        return self
+
+    def eager(self) -> "MPDTeacher":
+        """Drop the compiled denoiser (back to eager); returns ``self``."""
+        object.__setattr__(self, "_fast", None)
+        return self
+
+    # -- persistence --------------------------------------------------------------------------------
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, *, use_ema: bool = True, **overrides) -> "MPDTeacher":
+        """Rebuild the teacher from a ``kind="teacher"`` checkpoint (a file, or a run directory -> best.pt).
+
+        ``overrides`` replace the constructor options (``num_steps``, ``sampler``, ``schedule``, ...); by
+        default the run's ``eval_sampler``/``eval_num_steps`` are used. ``use_ema`` picks the EMA weights
+        (the ones to deploy) when the checkpoint has them. Raises
+        :class:`~torchrl_frmd.checkpoint.CheckpointError` on a missing, corrupt or non-teacher file.
+        """
+        from torchrl_frmd.checkpoint import load_checkpoint
+
+        return cls.from_checkpoint_dict(load_checkpoint(path, expected_kind="teacher"), use_ema=use_ema,
+                                        **overrides)
+
+    @classmethod
+    def from_checkpoint_dict(cls, ckpt: dict, *, use_ema: bool = True, **overrides) -> "MPDTeacher":
+        """Like :meth:`from_checkpoint` on an already-loaded payload (``torchrl_frmd.checkpoint``)."""
+        return cls(*cls.parts_from_checkpoint(ckpt, use_ema=use_ema), **{**_sampler_options(ckpt), **overrides}).eval()
+
+    @staticmethod
+    def parts_from_checkpoint(ckpt: dict, *, use_ema: bool = True) -> tuple[MPDDenoiser, Normalizer, float]:
+        """``(denoiser, normalizer, dt)`` of a teacher checkpoint payload (e.g. for distillation)."""
+        config = ckpt.get("config") or {}
+        model_cfg = ckpt.get("model_config") or config.get("model")
+        if not isinstance(model_cfg, dict):
+            raise ValueError("the checkpoint has no 'model_config' (MPDDenoiser.config): cannot rebuild the teacher")
+        denoiser = MPDDenoiser.from_config(model_cfg)
+        state = ckpt.get("ema") if use_ema and ckpt.get("ema") is not None else ckpt.get("model")
+        if state is None:
+            raise ValueError("the checkpoint has neither 'ema' nor 'model' weights")
+        try:
+            denoiser.load_state_dict(state)
+        except RuntimeError as e:
+            raise ValueError(f"the checkpoint's weights do not fit its model_config: {e}") from e
+        norm_state = ckpt.get("normalizer")
+        if norm_state is None:
+            raise ValueError("the checkpoint has no 'normalizer' state")
+        normalizer = Normalizer(norm_state["obs_loc"], norm_state["obs_scale"], norm_state["action_min"],
+                                norm_state["action_max"])
+        meta = ckpt.get("metadata") or {}
+        dt = meta.get("dt", config.get("dt", model_cfg.get("dt")))
+        if dt is None:
+            raise ValueError("the checkpoint records no control period 'dt' (metadata, config or model_config)")
+        return denoiser.eval(), normalizer, float(dt)
+
+
+def _sampler_options(ckpt: dict) -> dict[str, Any]:
+    """The run's evaluation sampler (``TeacherConfig.eval_sampler``/``eval_num_steps``), if recorded."""
+    config = ckpt.get("config") or {}
+    opts = {}
+    if config.get("eval_sampler") is not None:
+        opts["sampler"] = config["eval_sampler"]
+    if config.get("eval_num_steps") is not None:
+        opts["num_steps"] = int(config["eval_num_steps"])
+    return opts
