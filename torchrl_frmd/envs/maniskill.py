@@ -21,11 +21,9 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs import EnvBase
 
-from torchrl_frmd.envs.metaworld import SETUP_HINT, done_spec
+from torchrl_frmd.envs.common import SeededTaskEnv
+from torchrl_frmd.envs.metaworld import SETUP_HINT
 from torchrl_frmd.tasks import MISSING_EXTRA, TaskSpec
 
 __all__ = ["ManiSkillEnv", "run_motion_planner"]
@@ -49,7 +47,7 @@ def _make_gym(spec: TaskSpec, *, pixels: bool, image_size: int, max_steps: int, 
         raise
 
 
-class ManiSkillEnv(EnvBase):
+class ManiSkillEnv(SeededTaskEnv):
     """One ManiSkill task on the CPU backend; batch size ``[]`` (module docstring for keys).
 
     Args:
@@ -65,37 +63,17 @@ class ManiSkillEnv(EnvBase):
     def __init__(self, spec: TaskSpec, *, seed: int = 0, seed_stride: int = 1, max_steps: int | None = None,
                  state: bool = True, pixels: bool = False, image_size: int = 84, camera: str | None = None,
                  terminate_on_success: bool = True, device="cpu"):
-        super().__init__(device=device, batch_size=torch.Size([]))
-        self.task = spec
-        self.max_steps = int(max_steps or spec.max_steps)
-        self.state, self.pixels = state, pixels
+        super().__init__(spec, seed=seed, seed_stride=seed_stride, max_steps=max_steps, state=state, pixels=pixels,
+                         image_size=image_size, terminate_on_success=terminate_on_success, device=device)
         self.camera = camera or "base_camera"
-        self.image_size = image_size
-        self.terminate_on_success = terminate_on_success
-        self.seed_stride = int(seed_stride)
-        self._next_seed = int(seed)
-        self._episode_seed = int(seed)
-        self._t = 0
         self._gym = _make_gym(spec, pixels=pixels, image_size=image_size, max_steps=self.max_steps, camera=camera)
         self.last_step = None  # (obs, reward, terminated, truncated, info) of the last gym call
 
         obs, _ = self._gym.reset(seed=self._next_seed)
-        flat = self._flat_state(obs) if state else None
-        specs = {"success": Unbounded((1,), dtype=torch.bool, device=device),
-                 "ee_pos": Unbounded((3,), dtype=torch.float32, device=device),
-                 "episode_seed": Unbounded((1,), dtype=torch.int64, device=device)}
-        if state:
-            specs["observation"] = Unbounded(flat.shape, dtype=torch.float32, device=device)
-        if pixels:
-            h, w = self._pixels(obs).shape[-2:]
-            specs["pixels"] = Bounded(0, 255, (3, h, w), dtype=torch.uint8, device=device)
-        self.observation_spec = Composite(specs)
+        obs_shape = self._flat_state(obs).shape if state else None
+        pixel_shape = (3, *self._pixels(obs).shape[-2:]) if pixels else None
         act = self._gym.action_space
-        self.action_spec = Bounded(torch.as_tensor(act.low, dtype=torch.float32),
-                                   torch.as_tensor(act.high, dtype=torch.float32), tuple(act.shape),
-                                   dtype=torch.float32, device=device)
-        self.reward_spec = Unbounded((1,), dtype=torch.float32, device=device)
-        self.full_done_spec = done_spec(device)
+        self._set_specs(obs_shape, pixel_shape, act.low, act.high)
 
     # -- helpers -------------------------------------------------------------------------------------------
     @property
@@ -127,40 +105,17 @@ class ManiSkillEnv(EnvBase):
             out["pixels"] = self._pixels(obs).to(self.device)
         return out
 
-    # -- EnvBase -------------------------------------------------------------------------------------------
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        self._episode_seed = self._next_seed
-        self._next_seed += self.seed_stride
-        obs, info = self._gym.reset(seed=self._episode_seed)
+    # -- SeededTaskEnv hooks -------------------------------------------------------------------------------
+    def _sim_reset(self, seed: int):
+        obs, info = self._gym.reset(seed=seed)
         self.last_step = (obs, None, None, None, info)
-        self._t = 0
-        out = self._obs_td(obs, bool(_scalar(info.get("success", False))))
-        false = torch.zeros(1, dtype=torch.bool, device=self.device)
-        out.update(done=false, terminated=false.clone(), truncated=false.clone())
-        return TensorDict(out, batch_size=[], device=self.device)
+        return obs, bool(_scalar(info.get("success", False)))  # a python bool at reset, a tensor after a step
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").detach().to("cpu", torch.float32).reshape(1, -1)  # (1, D)
-        obs, reward, term, trunc, info = self._gym.step(action)
+    def _sim_step(self, action: torch.Tensor):
+        # ManiSkill's own terminate-on-success and time limit are ignored: the base class decides both
+        obs, reward, term, trunc, info = self._gym.step(action.to("cpu", torch.float32).reshape(1, -1))  # (1, D)
         self.last_step = (obs, reward, term, trunc, info)
-        self._t += 1
-        success = bool(_scalar(info.get("success", False)))
-        terminated = success and self.terminate_on_success
-        truncated = self._t >= self.max_steps
-        out = self._obs_td(obs, success)
-        out.update(reward=torch.tensor([float(_scalar(reward))], dtype=torch.float32, device=self.device),
-                   done=torch.tensor([terminated or truncated], device=self.device),
-                   terminated=torch.tensor([terminated], device=self.device),
-                   truncated=torch.tensor([truncated], device=self.device))
-        return TensorDict(out, batch_size=[], device=self.device)
-
-    def _set_seed(self, seed: int | None):
-        if seed is not None:
-            self._next_seed = int(seed)
-
-    @property
-    def next_episode_seed(self) -> int:
-        return self._next_seed
+        return obs, _scalar(reward), bool(_scalar(info.get("success", False)))
 
     def close(self, *, raise_if_closed: bool = True):
         gym_env = self.__dict__.get("_gym")

@@ -17,25 +17,17 @@ import os
 
 import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
 
+from torchrl_frmd.envs.common import SeededTaskEnv
 from torchrl_frmd.tasks import MISSING_EXTRA, TaskSpec, mujoco_gl_defaults
 
 mujoco_gl_defaults()  # before metaworld/mujoco are imported (see tasks.mujoco_gl_defaults)
 
-__all__ = ["MetaWorldEnv", "SETUP_HINT", "done_spec"]
+__all__ = ["MetaWorldEnv", "SETUP_HINT"]
 
 SETUP_HINT = ("no rendering device: run `make setup` (scripts/setup_system.sh), which installs OSMesa for "
               "MetaWorld images (MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa) and Mesa lavapipe (Vulkan) for "
               "ManiSkill")
-
-
-def done_spec(device) -> Composite:
-    """``done``/``terminated``/``truncated`` (1,) bool."""
-    return Composite({k: Categorical(2, (1,), dtype=torch.bool, device=device)
-                      for k in ("done", "terminated", "truncated")}, device=device)
 
 
 def _goal_observable_cls(name: str):
@@ -49,7 +41,7 @@ def _goal_observable_cls(name: str):
     return ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[key]
 
 
-class MetaWorldEnv(EnvBase):
+class MetaWorldEnv(SeededTaskEnv):
     """One MetaWorld v3 task; batch size ``[]``.
 
     Keys: ``"observation"`` (39,) float32 (when ``state``), ``"pixels"`` (3, h, w) uint8 (when ``pixels``),
@@ -70,38 +62,17 @@ class MetaWorldEnv(EnvBase):
     def __init__(self, spec: TaskSpec, *, seed: int = 0, seed_stride: int = 1, max_steps: int | None = None,
                  state: bool = True, pixels: bool = False, image_size: int = 84, camera: str = "corner2",
                  terminate_on_success: bool = True, device="cpu"):
-        super().__init__(device=device, batch_size=torch.Size([]))
-        self.task = spec
-        self.max_steps = int(max_steps or spec.max_steps)
-        self.state, self.pixels = state, pixels
-        self.image_size, self.camera = image_size, camera
-        self.terminate_on_success = terminate_on_success
-        self.seed_stride = int(seed_stride)
-        self._next_seed = int(seed)
-        self._t = 0
-
+        super().__init__(spec, seed=seed, seed_stride=seed_stride, max_steps=max_steps, state=state, pixels=pixels,
+                         image_size=image_size, terminate_on_success=terminate_on_success, device=device)
+        self.camera = camera
         self._env = _goal_observable_cls(spec.name)()
         self._env._freeze_rand_vec = False
         self._env.seeded_rand_vec = True
         self._env.max_path_length = self.max_steps
         if pixels:
             self._setup_renderer()
-        obs_dim = int(self._env.observation_space.shape[0])
         act = self._env.action_space
-
-        obs = {"success": Unbounded((1,), dtype=torch.bool, device=device),
-               "ee_pos": Unbounded((3,), dtype=torch.float32, device=device),
-               "episode_seed": Unbounded((1,), dtype=torch.int64, device=device)}
-        if state:
-            obs["observation"] = Unbounded((obs_dim,), dtype=torch.float32, device=device)
-        if pixels:
-            obs["pixels"] = Bounded(0, 255, (3, image_size, image_size), dtype=torch.uint8, device=device)
-        self.observation_spec = Composite(obs)
-        self.action_spec = Bounded(torch.as_tensor(act.low, dtype=torch.float32),
-                                   torch.as_tensor(act.high, dtype=torch.float32), (act.shape[0],),
-                                   dtype=torch.float32, device=device)
-        self.reward_spec = Unbounded((1,), dtype=torch.float32, device=device)
-        self.full_done_spec = done_spec(device)
+        self._set_specs(self._env.observation_space.shape, (3, image_size, image_size), act.low, act.high)
 
     # -- rendering -------------------------------------------------------------------------------------------
     def _setup_renderer(self):
@@ -136,39 +107,14 @@ class MetaWorldEnv(EnvBase):
             out["pixels"] = self._render().to(self.device)
         return out
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        self._episode_seed = self._next_seed
-        self._next_seed += self.seed_stride
-        self._env.seed(self._episode_seed)
+    def _sim_reset(self, seed: int):
+        self._env.seed(seed)
         obs, _ = self._env.reset()
-        self._t = 0
-        out = self._obs_td(obs, False)
-        false = torch.zeros(1, dtype=torch.bool, device=self.device)
-        out.update(done=false, terminated=false.clone(), truncated=false.clone())
-        return TensorDict(out, batch_size=[], device=self.device)
+        return obs, False
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").detach().cpu().numpy().astype(np.float32)
-        obs, reward, _, truncated, info = self._env.step(action)
-        self._t += 1
-        success = bool(info.get("success", 0.0))
-        terminated = success and self.terminate_on_success
-        truncated = bool(truncated) or self._t >= self.max_steps
-        out = self._obs_td(obs, success)
-        out.update(reward=torch.tensor([float(reward)], dtype=torch.float32, device=self.device),
-                   done=torch.tensor([terminated or truncated], device=self.device),
-                   terminated=torch.tensor([terminated], device=self.device),
-                   truncated=torch.tensor([truncated], device=self.device))
-        return TensorDict(out, batch_size=[], device=self.device)
-
-    def _set_seed(self, seed: int | None):
-        if seed is not None:
-            self._next_seed = int(seed)
-
-    @property
-    def next_episode_seed(self) -> int:
-        """Seed the next ``reset()`` will use."""
-        return self._next_seed
+    def _sim_step(self, action: torch.Tensor):
+        obs, reward, _, _, info = self._env.step(action.cpu().numpy().astype(np.float32))
+        return obs, reward, bool(info.get("success", 0.0))  # MetaWorld reports success as a python float
 
     @property
     def raw_env(self):
