@@ -43,11 +43,13 @@ fi
 # --- Vulkan for SAPIEN -------------------------------------------------------------------------------
 codename="$(. /etc/os-release && echo "${VERSION_CODENAME:-}")"
 lvp_version() { dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null || true; }
-other_icd=$(ls /usr/share/vulkan/icd.d/ /etc/vulkan/icd.d/ 2>/dev/null | grep -vi lvp | grep -i json || true)
-if [[ -n "$other_icd" ]]; then
-  log "a non-lavapipe Vulkan driver is present ($other_icd): leaving Vulkan alone"
-elif [[ "$(lvp_version)" == 25.* || "$(lvp_version)" == 24.* || "$(lvp_version)" == 26.* ]]; then
+# A GPU vendor's own ICD (e.g. NVIDIA's) renders already; Mesa's ICD files all come from mesa-vulkan-drivers.
+vendor_icd=$(ls /usr/share/vulkan/icd.d/ /etc/vulkan/icd.d/ 2>/dev/null | grep -i -E 'nvidia|amdvlk' || true)
+case "$(lvp_version)" in 24.*|25.*|26.*|27.*) lvp_ok=1 ;; *) lvp_ok=0 ;; esac
+if [[ $lvp_ok == 1 ]]; then
   log "mesa-vulkan-drivers $(lvp_version) present"
+elif [[ -n "$vendor_icd" ]]; then
+  log "a GPU vendor Vulkan driver is present ($vendor_icd): leaving Vulkan alone"
 elif [[ "$codename" == "bookworm" ]]; then
   src=/etc/apt/sources.list.d/backports.sources
   if [[ ! -f $src ]]; then
