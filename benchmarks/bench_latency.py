@@ -1,0 +1,231 @@
+"""Latency of FRMD's one-step student vs the MPD teacher at 3/10/35 steps, with the bare network as the floor.
+
+Protocol (``torchrl_frmd.bench``, ``reference/evaluation_protocol.md`` §6): batch 1, fp32,
+``torch.inference_mode()``, DETERMINISTIC exploration, inputs built before the clock, >= 30 warm-up calls and
+>= 300 timed calls per policy, p50/p90/p99 per call and per env step (n_exec = 12 actions per call).
+
+All policies of one thread setting are timed in **one process**, interleaved in rounds (FRMD, teacher-3,
+teacher-10, ..., then again), so a burst of load from other jobs on this shared 2-core machine hits every
+policy alike instead of biasing one ratio. Each thread count (1, 2) runs in its own fresh process
+(``OMP_NUM_THREADS`` set before torch is imported).
+
+Ratios: ``teacher_k / FRMD`` against the ceiling ``NFE_k / NFE_FRMD`` (= k for the DDIM/Euler teacher):
+the policies share all per-call overhead except the network evaluations, so the ratio can only approach
+the ceiling. Also ``FRMD / bare forward``: the cost of everything around the one network evaluation
+(normalisation, init conditions, scalings, un-normalisation, TensorDict wiring).
+
+p10 is printed beside the protocol's quantiles: on a shared, overloaded machine it is the least
+contaminated estimate of the uncontended call time (report it as such, not as the protocol's number).
+
+Modes: ``eager`` and a compiled fast path applied to **every** policy alike (never only one side):
+``jit`` (``torch.jit.trace`` + ``freeze`` of the network) and, with ``--inductor``, ``torch.compile``.
+
+Usage::
+
+    python benchmarks/bench_latency.py                      # random weights, cpu-small architecture
+    python benchmarks/bench_latency.py --teacher /work/runs/teacher_drawer-open --student RUN_DIR
+    python benchmarks/bench_latency.py --threads 1 2 --modes eager jit --inductor --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+
+def build_policies(teacher: str | None, student: str | None, arch: dict, steps: list[int], sampler: str):
+    """``{name: (policy, nfe)}`` plus the example input; the bare network is a TensorDict module too."""
+    import copy
+
+    import torch
+    from tensordict.nn import TensorDictModuleBase
+
+    from torchrl_frmd.actor import ConsistencyModel, FRMDActor
+    from torchrl_frmd.bench import example_input
+    from torchrl_frmd.networks import MPDDenoiser
+    from torchrl_frmd.normalize import Normalizer
+    from torchrl_frmd.teacher import MPDTeacher
+
+    if teacher is not None:
+        from torchrl_frmd.checkpoint import load_checkpoint
+
+        den, norm, dt = MPDTeacher.parts_from_checkpoint(load_checkpoint(teacher, expected_kind="teacher"))
+    else:
+        torch.manual_seed(0)
+        den = MPDDenoiser(arch["obs_dim"], arch["action_dim"], dt=arch["dt"], n_layers=arch["n_layers"],
+                          d_model=arch["d_model"], n_heads=arch["n_heads"], dropout_attn=0.1)
+        norm, dt = Normalizer.identity(arch["obs_dim"], arch["action_dim"]), arch["dt"]
+    if student is not None:
+        frmd = FRMDActor.from_checkpoint(student)
+    else:  # same architecture as the teacher: what distillation produces
+        frmd = FRMDActor(ConsistencyModel(copy.deepcopy(den)), norm, dt)
+    policies = {"frmd_1": (frmd.eval(), 1)}
+    for k in steps:
+        policies[f"teacher_{k}"] = (MPDTeacher(copy.deepcopy(den), norm, dt, num_steps=k, sampler=sampler).eval(),
+                                    k if sampler != "heun" else 2 * k - 1)
+
+    class Bare(TensorDictModuleBase):
+        """The network alone on pre-normalised tensors: the floor of any one-NFE policy call."""
+
+        in_keys, out_keys = [], []
+
+        def __init__(self, net, td):
+            super().__init__()
+            self.net = net
+            obs_n, _, y0, dy0, _ = frmd.normalized_inputs(td)
+            self.args = (torch.zeros(1, den.horizon, den.action_dim), torch.full((1, 1, 1), 10.0), obs_n, y0, dy0)
+
+        def forward(self, td):
+            self.net(*self.args)
+            return td
+
+    td = example_input(frmd)
+    policies["bare_forward"] = (Bare(copy.deepcopy(den).eval(), td), 1)
+    return policies, td
+
+
+def apply_fast_path(policies: dict, mode: str) -> None:
+    """Compile the network inside every policy the same way (``jit`` or ``inductor``)."""
+    import torch
+    from torch import nn
+
+    from torchrl_frmd.actor import FRMDActor, _TracedNetwork
+
+    class Swap(nn.Module):
+        def __init__(self, orig, fast):
+            super().__init__()
+            self.orig, self.fast, self.horizon = orig, fast, orig.horizon
+
+        def forward(self, *args, **kwargs):
+            return self.fast(*args, **kwargs)
+
+    def fast(net):
+        if mode == "jit":
+            return _TracedNetwork(net.eval())
+        return torch.compile(net.eval(), dynamic=False)
+
+    for name, (policy, _) in policies.items():
+        if isinstance(policy, FRMDActor):
+            policy.compile(backend="jit" if mode == "jit" else "inductor")
+        elif name.startswith("teacher_"):
+            policy.denoiser = Swap(policy.denoiser, fast(policy.denoiser))
+        else:  # bare forward
+            f = fast(policy.net)
+            policy.net = f if isinstance(f, nn.Module) else Swap(policy.net, f)
+
+
+def worker(spec: dict) -> dict:
+    import torch
+
+    from torchrl_frmd.bench import hardware_string, set_threads, time_policy
+
+    set_threads(spec["threads"])
+    out = {"threads": spec["threads"], "hardware": hardware_string(), "modes": {}}
+    for mode in spec["modes"]:
+        policies, td = build_policies(spec["teacher"], spec["student"], spec["arch"], spec["steps"], spec["sampler"])
+        if mode != "eager":
+            t0 = time.perf_counter()
+            apply_fast_path(policies, mode)
+            for policy, _ in policies.values():  # compile / trace outside the clock (and check agreement)
+                with torch.inference_mode():
+                    policy(td.clone())
+            out.setdefault("compile_s", {})[mode] = time.perf_counter() - t0
+        times = {name: [] for name in policies}
+        rounds = spec["rounds"]
+        for r in range(rounds):
+            for name, (policy, nfe) in policies.items():
+                stats = time_policy(policy, td, warmup=spec["warmup"] if r == 0 else 5,
+                                    iters=-(-spec["iters"] // rounds), threads=None, n_exec=spec["n_exec"],
+                                    nfe=nfe, flops=False, name=name)
+                times[name] += stats.times_ms
+        res = {}
+        for name, (_, nfe) in policies.items():
+            t = torch.tensor(times[name], dtype=torch.float64)
+            q = {f"p{p}": float(torch.quantile(t, p / 100)) for p in (10, 50, 90, 99)}
+            res[name] = {"nfe": nfe, "calls": len(times[name]), **q,
+                         "per_step_p50": q["p50"] / spec["n_exec"]}
+        out["modes"][mode] = res
+    return out
+
+
+def table(results: list[dict], n_exec: int) -> str:
+    lines = []
+    for res in results:
+        lines.append(f"\n### {res['threads']} thread(s) — {res['hardware']}\n")
+        if res.get("compile_s"):
+            lines.append("compile/trace time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in res["compile_s"].items())
+                         + "\n")
+        lines.append("| mode | policy | NFE | p50 ms | p90 ms | p99 ms | per env step p50 ms (n_exec=%d) | "
+                     "teacher/FRMD p50 | ceiling | ratio/ceiling | vs bare forward | p10 ms | ratio/ceiling p10 |"
+                     % n_exec)
+        lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+        for mode, rows in res["modes"].items():
+            f = rows["frmd_1"]["p50"]
+            bare = rows["bare_forward"]["p50"]
+            f10, bare10 = rows["frmd_1"]["p10"], rows["bare_forward"]["p10"]
+            for name, r in rows.items():
+                ratio = ceil = rc = vs = rc10 = ""
+                if name.startswith("teacher_"):
+                    ratio, ceil = r["p50"] / f, r["nfe"] / rows["frmd_1"]["nfe"]
+                    rc, rc10 = f"{ratio / ceil:.3f}", f"{r['p10'] / f10 / ceil:.3f}"
+                    ratio, ceil = f"{ratio:.2f}x", f"{ceil:.0f}x"
+                if name == "frmd_1":
+                    vs = f"{f / bare:.3f}x (p10 {f10 / bare10:.3f}x)"
+                lines.append(f"| {mode} | {name} | {r['nfe']} | {r['p50']:.3f} | {r['p90']:.3f} | {r['p99']:.3f} | "
+                             f"{r['per_step_p50']:.4f} | {ratio} | {ceil} | {rc} | {vs} | {r['p10']:.3f} | {rc10} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--teacher", default=None, help="teacher run dir / checkpoint (default: random cpu-small net)")
+    p.add_argument("--student", default=None, help="student run dir / checkpoint (default: a copy of the teacher)")
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--modes", nargs="+", default=["eager", "jit"], choices=["eager", "jit", "inductor"])
+    p.add_argument("--inductor", action="store_true", help="add the torch.compile mode (minutes to compile here)")
+    p.add_argument("--steps", type=int, nargs="+", default=[3, 10, 35], help="teacher sampler steps")
+    p.add_argument("--sampler", default="ddim", help="teacher sampler (ddim/euler: 1 NFE per step)")
+    p.add_argument("--warmup", type=int, default=30)
+    p.add_argument("--iters", type=int, default=300)
+    p.add_argument("--rounds", type=int, default=10, help="interleaved rounds per policy (iters split over them)")
+    p.add_argument("--n-exec", type=int, default=12)
+    p.add_argument("--arch", default="obs_dim=39,action_dim=4,dt=0.0125,n_layers=4,d_model=128,n_heads=4",
+                   help="random-network architecture when no --teacher is given (cpu-small preset, MetaWorld)")
+    p.add_argument("--json", default=None, help="also write the raw results here")
+    p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
+    a = p.parse_args(argv)
+    if a.worker is not None:
+        print(json.dumps(worker(json.loads(a.worker))))
+        return 0
+    if a.warmup < 30 or a.iters < 300:
+        print("note: below the protocol's 30 warm-up / 300 timed calls", file=sys.stderr)
+    arch = {}
+    for item in a.arch.split(","):
+        k, v = item.split("=")
+        arch[k] = float(v) if k == "dt" else int(v)
+    modes = list(dict.fromkeys(a.modes + (["inductor"] if a.inductor else [])))
+    results = []
+    for threads in a.threads:
+        spec = dict(threads=threads, modes=modes, teacher=a.teacher, student=a.student, arch=arch, steps=a.steps,
+                    sampler=a.sampler, warmup=a.warmup, iters=a.iters, rounds=a.rounds, n_exec=a.n_exec)
+        env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
+        proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], capture_output=True,
+                              text=True, env=env)
+        if proc.returncode != 0:
+            print(proc.stderr[-3000:], file=sys.stderr)
+            return 1
+        results.append(json.loads([ln for ln in proc.stdout.splitlines() if ln.startswith("{")][-1]))
+        print(table(results[-1:], a.n_exec), flush=True)
+    if a.json:
+        with open(a.json + ".tmp", "w") as f:
+            json.dump(results, f, indent=1)
+        os.replace(a.json + ".tmp", a.json)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

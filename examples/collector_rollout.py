@@ -1,0 +1,95 @@
+"""``FRMDActor`` inside a TorchRL ``Collector``: one network call per 12-action chunk, replanned every 12 steps.
+
+    python examples/collector_rollout.py --student runs/distill_metaworld/student     # a distilled policy
+    python examples/collector_rollout.py                                               # random weights (wiring demo)
+
+The actor writes ``"action_chunk"`` (B, 12, D) in env scale; ``MultiStepActorWrapper`` executes it one action per
+env step and re-queries the actor every ``--replan`` steps or when an episode starts (``is_init`` from the env's
+``InitTracker``); the ``PreviousActions`` transform of ``torchrl_frmd.envs.make_env`` supplies the ProDMP initial
+conditions, so each new chunk starts where the previous one ended::
+
+    env step    0 ... 11 | 12 ... 23 | ...
+    actor call  x        | x         |      (x = one FRMD network evaluation)
+    "counter"   1 ... 12 | 1  ... 12 |
+
+The collector runs under DETERMINISTIC exploration here (zero initial latent: repeatable rollouts); under
+``RANDOM`` the latent is drawn from N(0, sigma_max^2 I).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+
+def make_policy(student: str | None, task: str):
+    from torchrl_frmd.actor import ConsistencyModel, FRMDActor
+
+    if student is not None:
+        return FRMDActor.from_checkpoint(student)
+    import torch
+
+    from torchrl_frmd.envs import make_env
+    from torchrl_frmd.networks import MPDDenoiser
+    from torchrl_frmd.normalize import Normalizer
+    from torchrl_frmd.tasks import get_task
+
+    env = make_env(task, max_steps=2)
+    obs_dim, act_dim = env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
+    env.close()
+    torch.manual_seed(0)
+    net = MPDDenoiser(obs_dim, act_dim, dt=get_task(task).dt, n_layers=1, d_model=32, dropout_attn=0.0)
+    return FRMDActor(ConsistencyModel(net), Normalizer.identity(obs_dim, act_dim), get_task(task).dt)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--student", default=None, help="student run dir / checkpoint (default: random weights)")
+    p.add_argument("--task", default=None, help="task (default: the checkpoint's, else metaworld/drawer-open-v3)")
+    p.add_argument("--num-envs", type=int, default=2, help="envs stepped side by side (SerialEnv)")
+    p.add_argument("--frames-per-batch", type=int, default=120, help="frames per collector batch (all envs)")
+    p.add_argument("--total-frames", type=int, default=240)
+    p.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's)")
+    p.add_argument("--replan", type=int, default=12, help="re-query the actor every this many steps")
+    a = p.parse_args(argv)
+
+    import torch
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import ExplorationType
+    from torchrl.modules import MultiStepActorWrapper
+
+    from torchrl_frmd.envs import make_batched_env
+
+    task = a.task
+    if task is None and a.student is not None:
+        from torchrl_frmd.checkpoint import load_checkpoint
+
+        task = (load_checkpoint(a.student, expected_kind="student").get("metadata") or {}).get("task")
+    task = task or "metaworld/drawer-open-v3"
+    actor = make_policy(a.student, task).eval()
+    calls = []
+    actor.register_forward_pre_hook(lambda module, args: calls.append(args[0]["step_count"].flatten().tolist()))
+    policy = MultiStepActorWrapper(actor, n_steps=actor.horizon, replan_interval=a.replan)
+    env = make_batched_env(task, a.num_envs, max_steps=a.max_steps)
+    collector = Collector(env, policy, frames_per_batch=a.frames_per_batch, total_frames=a.total_frames,
+                          exploration_type=ExplorationType.DETERMINISTIC)
+    calls.clear()  # the collector calls the policy once at construction to read its output specs
+    t0, frames = time.perf_counter(), 0
+    try:
+        with torch.no_grad():
+            for i, batch in enumerate(collector):
+                frames += batch.numel()
+                succ = batch["next", "success"].any(dim=1).flatten().tolist()
+                print(f"batch {i}: {tuple(batch.batch_size)} (envs x steps), action_chunk "
+                      f"{tuple(batch['action_chunk'].shape)}, counter of env 0: {batch['counter'][0, :14, 0].tolist()}"
+                      f"..., success per env {succ}")
+    finally:
+        collector.shutdown()
+    print(f"{frames} frames in {time.perf_counter() - t0:.1f} s; {len(calls)} actor calls "
+          f"(one per {a.replan} steps per episode, batched over the envs); env step counts at each call: {calls}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,72 @@
+"""Smoke runs of the examples with tiny budgets (subprocess, as a user would run them)."""
+
+import json
+import os
+import pathlib
+import re
+import subprocess
+import sys
+
+import pytest
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _run(script: str, *args: str, timeout: float = 240) -> str:
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", RL_WARNINGS="0")
+    proc = subprocess.run([sys.executable, str(ROOT / "examples" / script), *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, f"{script} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return proc.stdout
+
+
+def _check_report(out: str, work: pathlib.Path, episodes: int):
+    rows = [ln for ln in out.splitlines() if ln.startswith("| ") and "policy" not in ln]
+    names = [r.split("|")[1].strip() for r in rows]
+    assert names == ["FRMD (1 step)", "MPD teacher (10 steps)", "MPD teacher (1 step)"]
+    nfe = [int(r.split("|")[2]) for r in rows]
+    assert nfe == [1, 10, 1]
+    results = json.loads((work / "results.json").read_text())["results"]
+    assert set(results) == set(names)
+    for r in results.values():
+        assert 0.0 <= r["success_rate"] <= 1.0 and r["latency_p50_ms"] > 0
+    assert (work / "student" / "checkpoints" / "last.pt").is_file()
+    assert f"{episodes} held-out episodes" in out
+
+
+def test_distill_metaworld_micro(tmp_path):
+    work = tmp_path / "mw"
+    out = _run("distill_metaworld.py", "--preset", "micro", "--episodes", "2", "--num-demos", "3", "--workdir",
+               str(work), "--latency-iters", "5", "--max-steps", "30")
+    _check_report(out, work, episodes=2)
+    assert (work / "plots" / "success_latency.png").is_file() and (work / "plots" / "ee_paths.png").is_file()
+    # a second run reuses every stage instead of retraining
+    again = _run("distill_metaworld.py", "--preset", "micro", "--episodes", "1", "--workdir", str(work),
+                 "--latency-iters", "3", "--max-steps", "12", "--no-plots")
+    assert "reusing the teacher" in again and "reusing the student" in again and "teacher training" not in again
+
+
+def test_distill_maniskill_micro(tmp_path):
+    work = tmp_path / "ms"
+    out = _run("distill_maniskill.py", "--preset", "micro", "--episodes", "1", "--num-demos", "2", "--workdir",
+               str(work), "--latency-iters", "3", "--max-steps", "12", "--no-plots")
+    _check_report(out, work, episodes=1)
+    assert "maniskill/PushCube-v1" in out
+
+
+def test_collector_rollout_replans_every_12_steps():
+    out = _run("collector_rollout.py", "--total-frames", "60", "--frames-per-batch", "60", "--max-steps", "20")
+    # 60 frames = 2 envs x 30 steps; 20-step episodes: calls at steps 0 and 12, then at the reset (step 0)
+    calls = re.search(r"env step counts at each call: (.*)$", out, re.M).group(1)
+    assert calls == "[[0, 0], [12, 12], [0, 0]]"
+    assert "60 frames" in out and "3 actor calls" in out
+
+
+@pytest.mark.parametrize("iterations,optim_steps", [(3, 2)])
+def test_distill_with_torchrl_trainer(iterations, optim_steps):
+    out = _run("distill_with_torchrl_trainer.py", "--iterations", str(iterations), "--optim-steps", str(optim_steps))
+    m = re.search(r"(\d+) optimiser steps; .* max \|Δθ\| ([0-9.e+-]+), max \|Δθ⁻\| ([0-9.e+-]+)", out)
+    assert m, out
+    assert int(m.group(1)) == iterations * optim_steps  # the replay-buffer hook fed every optimiser step
+    d_online, d_target = float(m.group(2)), float(m.group(3))
+    assert 0 < d_target < d_online  # the post_optim SoftUpdate moved the target, trailing the student
