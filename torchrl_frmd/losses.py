@@ -7,11 +7,11 @@ TorchRL's functional parameters.
 
 from __future__ import annotations
 
-# ---------------------------------------------------------------------------------------------------
-# MPDLoss (teacher: denoising score matching)                     -- section owned by the teacher work
-# ---------------------------------------------------------------------------------------------------
+import contextlib
+import copy
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
@@ -23,6 +23,21 @@ from torchrl.objectives import LossModule
 from torchrl_frmd import edm, keys as K
 
 
+@dataclass
+class WindowKeys:
+    """The demo-window keys both losses read (``docs/design.md``); each loss's ``_AcceptedKeys`` extends it."""
+
+    observation: NestedKey = K.OBSERVATION
+    pixels: NestedKey = K.PIXELS
+    action_chunk: NestedKey = K.ACTION_CHUNK
+    action_is_pad: NestedKey = K.ACTION_IS_PAD
+    init_pos: NestedKey = K.INIT_POS
+    init_vel: NestedKey = K.INIT_VEL
+
+
+# ---------------------------------------------------------------------------------------------------
+# MPDLoss (teacher: denoising score matching)
+# ---------------------------------------------------------------------------------------------------
 class MPDLoss(LossModule):
     """MPD's denoising score-matching loss for the teacher (FRMD Eq. 7; ``prodmp_and_mpd.md`` §5).
 
@@ -86,15 +101,8 @@ class MPDLoss(LossModule):
     """
 
     @dataclass
-    class _AcceptedKeys:
+    class _AcceptedKeys(WindowKeys):
         """Default input keys (see the class docstring)."""
-
-        observation: NestedKey = K.OBSERVATION
-        pixels: NestedKey = K.PIXELS
-        action_chunk: NestedKey = K.ACTION_CHUNK
-        action_is_pad: NestedKey = K.ACTION_IS_PAD
-        init_pos: NestedKey = K.INIT_POS
-        init_vel: NestedKey = K.INIT_VEL
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -183,29 +191,11 @@ class MPDLoss(LossModule):
                            "pred_abs_max": pred.detach().abs().max()}, batch_size=[])
 
 
-
-
 # ---------------------------------------------------------------------------------------------------
-# ConsistencyDistillationLoss (student)                           -- section owned by the student work
+# ConsistencyDistillationLoss (student)
 # ---------------------------------------------------------------------------------------------------
-import contextlib as _contextlib
-import copy as _copy
-from dataclasses import dataclass as _dataclass
-from typing import Callable as _Callable
-
-import torch as _torch
-from tensordict import TensorDict as _TensorDict, TensorDictBase as _TensorDictBase, \
-    TensorDictParams as _TensorDictParams
-from tensordict.nn import dispatch as _dispatch
-from tensordict.utils import NestedKey as _NestedKey
-from torch import nn as _nn
-from torchrl.objectives import LossModule as _LossModule
-
-from torchrl_frmd import edm as _edm, keys as _K
-
-
 def consistency_grid(num_scales: int, sigma_min: float, sigma_max: float, *, schedule: str = "karras",
-                     rho: float = 7.0) -> _torch.Tensor:
+                     rho: float = 7.0) -> torch.Tensor:
     """The CD discretisation t_1 < … < t_N on [σ_min, σ_max], **ascending** (FRMD's Algorithm 1 indexing).
 
     Built from :func:`torchrl_frmd.edm.karras_schedule` / :func:`~torchrl_frmd.edm.exponential_schedule`
@@ -219,17 +209,17 @@ def consistency_grid(num_scales: int, sigma_min: float, sigma_max: float, *, sch
     if num_scales < 2:
         raise ValueError(f"num_scales must be >= 2, got {num_scales}")
     if schedule == "karras":
-        desc = _edm.karras_schedule(num_scales, sigma_min, sigma_max, rho=rho)
+        desc = edm.karras_schedule(num_scales, sigma_min, sigma_max, rho=rho)
     elif schedule == "exponential":
-        desc = _edm.exponential_schedule(num_scales, sigma_min, sigma_max)
+        desc = edm.exponential_schedule(num_scales, sigma_min, sigma_max)
     else:
         raise ValueError(f"schedule must be 'karras' or 'exponential', got {schedule!r}")
-    grid = _torch.as_tensor(desc, dtype=_torch.float64)[:num_scales].flip(0).float()  # (N,) ascending
+    grid = torch.as_tensor(desc, dtype=torch.float64)[:num_scales].flip(0).float()  # (N,) ascending
     grid[0], grid[-1] = sigma_min, sigma_max  # pin the end points (float round-off of the schedule)
     return grid
 
 
-def pseudo_huber_distance(diff: _torch.Tensor, c: float) -> _torch.Tensor:
+def pseudo_huber_distance(diff: torch.Tensor, c: float) -> torch.Tensor:
     """iCT's pseudo-Huber metric over the whole sample: √(‖x − y‖² + c²) − c, one value per batch row.
 
     Examples:
@@ -239,11 +229,11 @@ def pseudo_huber_distance(diff: _torch.Tensor, c: float) -> _torch.Tensor:
         [4.099, 0.0]
     """
     sq = diff.pow(2).flatten(1).sum(-1)  # (B,)
-    return _torch.sqrt(sq + c * c) - c
+    return torch.sqrt(sq + c * c) - c
 
 
-@_contextlib.contextmanager
-def _eval_mode(module: _nn.Module):
+@contextlib.contextmanager
+def _eval_mode(module: nn.Module):
     """Run ``module`` in eval mode (no dropout), restoring its previous mode on exit."""
     was_training = module.training
     module.eval()
@@ -253,7 +243,7 @@ def _eval_mode(module: _nn.Module):
         module.train(was_training)
 
 
-class ConsistencyDistillationLoss(_LossModule):
+class ConsistencyDistillationLoss(LossModule):
     """Consistency distillation of an MPD teacher into a one-step student (Algorithm 1 of FRMD).
 
     Per batch of normalised dataset windows (o, τ⁰):
@@ -325,31 +315,24 @@ class ConsistencyDistillationLoss(_LossModule):
         ['actor_network_params.denoiser.lin.weight', 'actor_network_params.denoiser.lin.bias']
     """
 
-    @_dataclass
-    class _AcceptedKeys:
+    @dataclass
+    class _AcceptedKeys(WindowKeys):
         """Tensordict keys read by the loss (see the class ``Attributes``)."""
-
-        observation: _NestedKey = _K.OBSERVATION
-        pixels: _NestedKey = _K.PIXELS
-        action_chunk: _NestedKey = _K.ACTION_CHUNK
-        action_is_pad: _NestedKey = _K.ACTION_IS_PAD
-        init_pos: _NestedKey = _K.INIT_POS
-        init_vel: _NestedKey = _K.INIT_VEL
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
-    actor_network: _nn.Module
-    actor_network_params: _TensorDictParams
-    target_actor_network_params: _TensorDictParams
-    teacher_network: _nn.Module
-    teacher_network_params: _TensorDictParams
-    target_teacher_network_params: _TensorDictParams
+    actor_network: nn.Module
+    actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    teacher_network: nn.Module
+    teacher_network_params: TensorDictParams
+    target_teacher_network_params: TensorDictParams
 
     out_keys = ["loss_consistency", "sigma_n", "sigma_nk", "cd_weight", "consistency_distance", "target_norm",
                 "teacher_step_norm", "student_x0_mse"]
 
-    def __init__(self, actor_network: _nn.Module, teacher_network: _nn.Module, *, num_scales: int = 40,
-                 schedule: str = "karras", rho: float = 7.0, skip: int = 2, solver: str | _Callable = "euler",
+    def __init__(self, actor_network: nn.Module, teacher_network: nn.Module, *, num_scales: int = 40,
+                 schedule: str = "karras", rho: float = 7.0, skip: int = 2, solver: str | Callable = "euler",
                  teacher_steps: str = "one", metric: str = "l2", weighting: str = "uniform",
                  share_dropout_rng: bool = True, mask_padding: bool = False, use_pixels: bool | None = None,
                  reduction: str = "mean"):
@@ -383,16 +366,16 @@ class ConsistencyDistillationLoss(_LossModule):
         # Teacher: frozen. Its params become buffers (torchrl_notes §1.3): they follow .to(device) and the
         # state_dict, but are not in parameters() (no optimiser, no gradient) and not EMA'd.
         self.convert_to_functional(teacher_network, "teacher_network", create_target_params=False)
-        self.teacher_network_params = _TensorDictParams(self.teacher_network_params.data, no_convert=True)
+        self.teacher_network_params = TensorDictParams(self.teacher_network_params.data, no_convert=True)
         self.teacher_network.eval()
 
     @classmethod
-    def from_teacher(cls, teacher_network: _nn.Module, *, sigma_min: float = 0.05, sigma_max: float = 10.0,
+    def from_teacher(cls, teacher_network: nn.Module, *, sigma_min: float = 0.05, sigma_max: float = 10.0,
                      beta: float = 10.0, gamma: float = 0.5, **kwargs) -> "ConsistencyDistillationLoss":
         """Student (and hence target) initialised from a deep copy of the teacher's weights (FRMD §III-D)."""
         from torchrl_frmd.actor import ConsistencyModel
 
-        student = ConsistencyModel(_copy.deepcopy(teacher_network), sigma_min=sigma_min, sigma_max=sigma_max,
+        student = ConsistencyModel(copy.deepcopy(teacher_network), sigma_min=sigma_min, sigma_max=sigma_max,
                                    beta=beta, gamma=gamma)
         student.train()
         return cls(student, teacher_network, **kwargs)
@@ -418,7 +401,7 @@ class ConsistencyDistillationLoss(_LossModule):
         return self
 
     # -- pieces of Algorithm 1 ----------------------------------------------------------------------
-    def _inputs(self, tensordict: _TensorDictBase):
+    def _inputs(self, tensordict: TensorDictBase):
         x0 = tensordict.get(self.tensor_keys.action_chunk)
         if x0.ndim != 3:
             raise ValueError(f"{self.tensor_keys.action_chunk!r} must be (B, H, D), got shape {tuple(x0.shape)}")
@@ -430,7 +413,7 @@ class ConsistencyDistillationLoss(_LossModule):
         init_vel = tensordict.get(self.tensor_keys.init_vel)
         return x0, obs, pixels, init_pos, init_vel
 
-    def teacher_estimate(self, x_nk: _torch.Tensor, n: _torch.Tensor, cond: tuple) -> _torch.Tensor:
+    def teacher_estimate(self, x_nk: torch.Tensor, n: torch.Tensor, cond: tuple) -> torch.Tensor:
         """τ̂ⁿ from τ^{n+k} (Eq. 10 of FRMD); ``n`` is the 1-based grid index (B,). No gradient."""
         obs, pixels, init_pos, init_vel = cond
 
@@ -442,10 +425,10 @@ class ConsistencyDistillationLoss(_LossModule):
             s_to = self.sigmas[i_to].view(-1, 1, 1).to(x.dtype)  # (B, 1, 1)
             if callable(self.solver):
                 return self.solver(denoiser, x, s_from, s_to)
-            return _edm.ode_step(denoiser, x, s_from, s_to, solver=self.solver)
+            return edm.ode_step(denoiser, x, s_from, s_to, solver=self.solver)
 
         i_n = n - 1  # 0-based index of t_n
-        with _torch.no_grad(), _eval_mode(self.teacher_network), \
+        with torch.no_grad(), _eval_mode(self.teacher_network), \
                 self.teacher_network_params.to_module(self.teacher_network, preserve_module_state=False):
             # preserve_module_state=False: writing buffers into a module that holds Parameters would otherwise
             # turn them into Parameter(requires_grad=True) (torchrl_notes §1.3).
@@ -456,7 +439,7 @@ class ConsistencyDistillationLoss(_LossModule):
                 x = step(x, i_n + j, i_n + j - 1)
             return x
 
-    def distance(self, online: _torch.Tensor, target: _torch.Tensor, pad: _torch.Tensor | None = None):
+    def distance(self, online: torch.Tensor, target: torch.Tensor, pad: torch.Tensor | None = None):
         """d(online, target) per sample (B,): mean squared error or whole-sample pseudo-Huber."""
         diff = online - target  # (B, H, D)
         if pad is not None:
@@ -470,22 +453,22 @@ class ConsistencyDistillationLoss(_LossModule):
         c = 0.00054 * (diff[0].numel() ** 0.5)
         return pseudo_huber_distance(diff, c)
 
-    def weight(self, sigma_n: _torch.Tensor, sigma_nk: _torch.Tensor) -> _torch.Tensor:
+    def weight(self, sigma_n: torch.Tensor, sigma_nk: torch.Tensor) -> torch.Tensor:
         """λ (B,): 1 (uniform) or iCT's 1/(t_{n+k} − t_n)."""
         if self.weighting == "uniform":
-            return _torch.ones_like(sigma_n)
+            return torch.ones_like(sigma_n)
         return 1.0 / (sigma_nk - sigma_n)
 
-    @_dispatch
-    def forward(self, tensordict: _TensorDictBase) -> _TensorDictBase:
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """One Monte-Carlo estimate of L_CD (Eq. 12 of FRMD) on a batch of dataset windows."""
         x0, obs, pixels, init_pos, init_vel = self._inputs(tensordict)  # x0: (B, H, D)
         b, device = x0.shape[0], x0.device
         cond = (obs, pixels, init_pos, init_vel)
-        n = _torch.randint(1, self.num_scales - self.skip + 1, (b,), device=device)  # (B,) n ~ U{1..N-k}
+        n = torch.randint(1, self.num_scales - self.skip + 1, (b,), device=device)  # (B,) n ~ U{1..N-k}
         sigma_n = self.sigmas[n - 1].to(x0.dtype)  # (B,) t_n
         sigma_nk = self.sigmas[n - 1 + self.skip].to(x0.dtype)  # (B,) t_{n+k}
-        x_nk = x0 + sigma_nk.view(b, 1, 1) * _torch.randn_like(x0)  # (B, H, D) τ^{n+k}
+        x_nk = x0 + sigma_nk.view(b, 1, 1) * torch.randn_like(x0)  # (B, H, D) τ^{n+k}
         x_n = self.teacher_estimate(x_nk, n, cond)  # (B, H, D) τ̂ⁿ, no graph
 
         # Dropout-mask sharing: the online call runs inside fork_rng, which restores the RNG state on exit,
@@ -493,11 +476,11 @@ class ConsistencyDistillationLoss(_LossModule):
         # Different masks would put mask noise into the consistency target (a gap that does not vanish at
         # convergence); this is what openai/consistency_models does (consistency_distillation.md §4).
         rng_devices = [device] if device.type == "cuda" else []
-        with _torch.random.fork_rng(devices=rng_devices, enabled=self.share_dropout_rng):
+        with torch.random.fork_rng(devices=rng_devices, enabled=self.share_dropout_rng):
             with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
                 online, _ = self.actor_network(x_nk, sigma_nk.view(b, 1, 1), obs, init_pos, init_vel,
                                                pixels=pixels)  # (B, H, D), keeps its graph
-        with _torch.no_grad(), self.target_actor_network_params.to_module(self.actor_network,
+        with torch.no_grad(), self.target_actor_network_params.to_module(self.actor_network,
                                                                           preserve_module_state=False):
             target, _ = self.actor_network(x_n, sigma_n.view(b, 1, 1), obs, init_pos, init_vel,
                                            pixels=pixels)  # (B, H, D), θ⁻, no graph
@@ -508,7 +491,7 @@ class ConsistencyDistillationLoss(_LossModule):
         dist = self.distance(online, target, pad)  # (B,)
         weight = self.weight(sigma_n, sigma_nk)  # (B,)
         loss = self._reduce_loss(weight * dist, tensordict, reduction=self.reduction)
-        with _torch.no_grad():
+        with torch.no_grad():
             out = {
                 "loss_consistency": loss,
                 "sigma_n": sigma_n.mean(),
@@ -519,4 +502,4 @@ class ConsistencyDistillationLoss(_LossModule):
                 "teacher_step_norm": (x_n - x_nk).flatten(1).norm(dim=-1).mean(),
                 "student_x0_mse": (online.detach() - x0).pow(2).mean(),
             }
-        return _TensorDict(out, batch_size=[])
+        return TensorDict(out, batch_size=[])
