@@ -166,6 +166,15 @@ def test_export_matches_eager():
     torch.testing.assert_close(f_exp, f_ref, atol=1e-6, rtol=1e-6)
 
 
+def test_compiled_network_stays_out_of_the_state_dict():
+    """torch.compile's wrapper must not register as a submodule (it would duplicate every weight)."""
+    actor = FRMDActor(ConsistencyModel(_net()), _normalizer(), DT).eval()
+    keys = set(actor.state_dict())
+    actor.compile(backend="eager")
+    assert set(actor.state_dict()) == keys and actor._fast is not None
+    assert set(actor.eager().state_dict()) == keys and actor._fast is None
+
+
 @pytest.mark.skipif(os.environ.get("FRMD_SLOW_TESTS") != "1",
                     reason="torch.compile (inductor) takes ~1-2 min on 2 CPU cores; set FRMD_SLOW_TESTS=1")
 def test_inductor_fast_path_matches_eager():

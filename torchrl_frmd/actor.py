@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import os
 import warnings
-from typing import Callable, Sequence
+from typing import Sequence
 
 import torch
 from torch import nn
@@ -225,7 +225,9 @@ class FRMDActor(ChunkPolicy):
         self.horizon = horizon if horizon is not None else _infer_horizon(consistency_model.denoiser)
         if self.horizon is None:
             raise ValueError("cannot infer the chunk length from the denoiser; pass horizon=")
-        self._fast: Callable | None = None  # compiled network (see compile())
+        # compiled network (see compile()); set with object.__setattr__ so that a compiled module never becomes
+        # a submodule (it would duplicate every weight in state_dict under "_fast._orig_mod.")
+        object.__setattr__(self, "_fast", None)
 
     @property
     def nfe(self) -> int:
@@ -276,15 +278,15 @@ class FRMDActor(ChunkPolicy):
         """
         model = self.consistency_model.eval().denoiser  # the scalings are python floats (see _scalings)
         if backend == "jit":
-            self._fast = _TracedNetwork(model)
+            object.__setattr__(self, "_fast", _TracedNetwork(model))
         else:
             compile_kwargs.setdefault("dynamic", False)
-            self._fast = torch.compile(model, backend=backend, **compile_kwargs)
+            object.__setattr__(self, "_fast", torch.compile(model, backend=backend, **compile_kwargs))
         return self
 
     def eager(self) -> "FRMDActor":
         """Drop the compiled network (back to eager)."""
-        self._fast = None
+        object.__setattr__(self, "_fast", None)
         return self
 
     def export(self, batch_size: int = 1, *, observation_shape: Sequence[int] | None = None,
