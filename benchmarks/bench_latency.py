@@ -18,7 +18,9 @@ p10 is printed beside the protocol's quantiles: on a shared, overloaded machine 
 contaminated estimate of the uncontended call time (report it as such, not as the protocol's number).
 
 Modes: ``eager`` and a compiled fast path applied to **every** policy alike (never only one side):
-``jit`` (``torch.jit.trace`` + ``freeze`` of the network) and, with ``--inductor``, ``torch.compile``.
+``jit`` (``torch.jit.trace`` + ``freeze``) and, with ``--inductor``, ``torch.compile``. In a compiled mode each
+policy compiles its whole call as one graph (``ChunkPolicy.compile``: normalisation, every network evaluation
+and sampler update, un-normalisation); the bare floor compiles the network alone.
 
 Usage::
 
@@ -89,33 +91,28 @@ def build_policies(teacher: str | None, student: str | None, arch: dict, steps: 
 
 
 def apply_fast_path(policies: dict, mode: str) -> None:
-    """Compile the network inside every policy the same way (``jit`` or ``inductor``)."""
+    """Compile every policy the same way (``jit`` or ``inductor``): each ChunkPolicy compiles its whole call
+    (normalisation, sampler loop, un-normalisation: ``ChunkPolicy.compile``); the bare floor compiles the network."""
     import torch
     from torch import nn
 
-    from torchrl_frmd.actor import FRMDActor, _TracedNetwork
+    from torchrl_frmd.bench import TracedNetwork
+    from torchrl_frmd.policy import ChunkPolicy
 
     class Swap(nn.Module):
         def __init__(self, orig, fast):
             super().__init__()
-            self.orig, self.fast, self.horizon = orig, fast, orig.horizon
+            self.orig, self.fast = orig, fast
 
         def forward(self, *args, **kwargs):
             return self.fast(*args, **kwargs)
 
-    def fast(net):
-        if mode == "jit":
-            return _TracedNetwork(net.eval())
-        return torch.compile(net.eval(), dynamic=False)
-
     for name, (policy, _) in policies.items():
-        if isinstance(policy, FRMDActor):
+        if isinstance(policy, ChunkPolicy):
             policy.compile(backend="jit" if mode == "jit" else "inductor")
-        elif name.startswith("teacher_"):
-            policy.denoiser = Swap(policy.denoiser, fast(policy.denoiser))
         else:  # bare forward
-            f = fast(policy.net)
-            policy.net = f if isinstance(f, nn.Module) else Swap(policy.net, f)
+            net = policy.net.eval()
+            policy.net = Swap(net, TracedNetwork(net) if mode == "jit" else torch.compile(net, dynamic=False))
 
 
 def worker(spec: dict) -> dict:

@@ -67,7 +67,7 @@ def test_boundary_condition_is_bit_exact(sigma_min, beta, gamma):
 
 def test_consistency_model_is_eq_11():
     net = _net()
-    cm = ConsistencyModel(net)
+    cm = ConsistencyModel(net, beta=10.0)
     x, s = torch.randn(4, H, D), torch.tensor([0.3, 1.0, 4.0, 10.0]).view(4, 1, 1)
     obs, y0, dy0 = torch.randn(4, 3, S_OBS), torch.randn(4, D), torch.randn(4, D)
     c_skip, c_out = edm.consistency_scalings(s, 0.05, 10.0, 0.5)
@@ -153,6 +153,28 @@ def test_jit_fast_path_matches_eager():
     torch.testing.assert_close(fast["action_chunk"], ref["action_chunk"], atol=1e-6, rtol=1e-6)
     torch.testing.assert_close(fast["mp", "params"], ref["mp", "params"], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(fast_b1["action_chunk"], ref_b1["action_chunk"], atol=1e-6, rtol=1e-6)
+
+
+def test_compiled_whole_call_keeps_random_latents_and_seeds():
+    """The compiled graph takes its latents as inputs: RANDOM mode with ``set_seed`` gives the eager chunk
+    (both multistep draws), DETERMINISTIC gives the zero-latent chunk, and no eager network call remains."""
+    actor = FRMDActor(ConsistencyModel(_net()), _normalizer(), DT, num_steps=2).eval()
+    calls = []
+    actor.consistency_model.denoiser.register_forward_hook(lambda *a: calls.append(1))
+    with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
+        ref = actor.set_seed(3)(_env_td())["action_chunk"]
+        actor.compile(backend="jit")
+        fast = actor.set_seed(3)(_env_td())["action_chunk"]
+        other = actor.set_seed(4)(_env_td())["action_chunk"]
+        calls.clear()
+        actor.set_seed(3)(_env_td())
+        assert calls == []  # the traced graph ran, not the eager denoiser
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        det_fast = actor(_env_td())["action_chunk"]
+        det_ref = actor.eager()(_env_td())["action_chunk"]
+    torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(fast, other, atol=1e-3)  # the seed reaches the graph
+    torch.testing.assert_close(det_fast, det_ref, atol=1e-6, rtol=1e-6)
 
 
 def test_export_matches_eager():

@@ -55,7 +55,7 @@ def exact_ode_map(m, s):
 class ExactConsistencyF(nn.Module):
     """F such that c_skip·x + c_out·F is the exact consistency map f*(x, σ) = flow(x, σ → σ_min)."""
 
-    def __init__(self, m, s, sigma_min=0.05, beta=10.0, gamma=0.5):
+    def __init__(self, m, s, sigma_min=0.05, beta=100.0, gamma=0.5):
         super().__init__()
         self.m, self.s, self.sigma_min, self.beta, self.gamma = m, s, sigma_min, beta, gamma
         self.dummy = nn.Parameter(torch.zeros(()))  # something for the optimiser / gradient checks

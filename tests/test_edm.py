@@ -191,3 +191,14 @@ def test_sample_rejects_bad_inputs():
         edm.sample(gaussian_denoiser, x, torch.tensor([1.0, 2.0, 0.0]), "euler")
     with pytest.raises(ValueError, match="unknown solver"):
         edm.ode_step(gaussian_denoiser, x, 1.0, 0.5, "rk45")
+
+
+def test_default_beta_confines_the_start_up_inconsistency_to_the_lowest_grid_interval():
+    """A student copied from an x0-predicting teacher D starts as f = c_skip x + c_out D ~ (c_skip + c_out) x0
+    near the boundary. On the default CD grid (Karras, N = 40, [0.05, 10]) the default beta keeps the gap
+    |c_skip + c_out - 1| above 0.05 at one grid level at most (LCM's beta = 10: seven levels, up to 0.25)."""
+    grid = edm.karras_schedule(40, 0.05, 10.0)[:-1]  # 40 levels, descending, without the trailing 0
+    gap = lambda **kw: (sum(edm.consistency_scalings(grid, **kw)) - 1).abs()  # noqa: E731
+    assert int((gap() > 0.05).sum()) <= 1 and float(gap().max()) < 0.1
+    assert int((gap(beta=10.0) > 0.05).sum()) >= 6 and float(gap(beta=10.0).max()) > 0.2
+    assert float(gap()[-1]) == 0.0  # sigma_min: c_skip = 1, c_out = 0 exactly

@@ -233,7 +233,8 @@ def test_pixel_teacher_reads_pixels():
         os.environ.get("FRMD_SLOW_TESTS") != "1",
         reason="the first inductor compile takes ~50 s on this 2-core CPU; set FRMD_SLOW_TESTS=1"))])
 def test_compiled_fast_path_matches_eager(backend):
-    """``MPDTeacher.compile`` (same API as ``FRMDActor.compile``) gives the eager chunk within 1e-5.
+    """``compile`` (``ChunkPolicy``: the whole sampler loop as one graph, same API as ``FRMDActor``) gives the
+    eager chunk within 1e-5, and a compiled call no longer runs the eager denoiser.
 
     The unit test runs ``"jit"`` and ``torch.compile(backend="aot_eager")`` (dynamo + AOT autograd tracing,
     ~3 s); inductor's code generation is left to ``benchmarks/bench_latency.py`` (or FRMD_SLOW_TESTS=1).
@@ -243,14 +244,18 @@ def test_compiled_fast_path_matches_eager(backend):
     teacher = MPDTeacher(net, Normalizer.identity(S, D), dt=0.1, num_steps=3, sampler="heun")  # nfe = 5
     keys = set(teacher.state_dict())
     td = _env_td(3)
+    calls = []
+    net.register_forward_hook(lambda *a: calls.append(1))  # counts eager denoiser evaluations
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         ref = teacher(td.clone())
+        assert len(calls) == teacher.nfe
         assert teacher.compile(backend=backend) is teacher and set(teacher.state_dict()) == keys
-        inner, calls = teacher._fast, []
-        object.__setattr__(teacher, "_fast", lambda *a: calls.append(1) or inner(*a))  # count fast-path calls
+        teacher(td.clone())  # builds the graph
+        calls.clear()
         fast = teacher(td.clone())
-        assert len(calls) == teacher.nfe  # the sampler loop ran on the compiled denoiser
+        if backend == "jit":  # a frozen TorchScript graph never calls back into the eager module
+            assert calls == []
         again = teacher.eager()(td.clone())
     torch.testing.assert_close(fast["action_chunk"], ref["action_chunk"], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(fast["mp", "params"], ref["mp", "params"], atol=1e-5, rtol=1e-5)
-    assert torch.equal(again["action_chunk"], ref["action_chunk"]) and len(calls) == teacher.nfe
+    assert torch.equal(again["action_chunk"], ref["action_chunk"]) and teacher._fast is None

@@ -26,7 +26,6 @@ Dimensions: B batch, H chunk length, D action DoF, N ProDMP basis functions (par
 from __future__ import annotations
 
 import os
-import warnings
 from typing import Sequence
 
 import torch
@@ -49,8 +48,8 @@ class ConsistencyModel(nn.Module):
             ``params`` may be ``None`` for denoisers that have no ProDMP head (toy problems).
         sigma_min: the boundary noise level where ``f(x, σ_min) = x`` exactly (MPD's 0.05).
         sigma_max: the noise level of one-step inference (MPD's 10).
-        beta: the scaling β of the boundary scalings; 10 keeps a teacher-initialised student near-consistent
-            (``reference/calibration.md`` trap 1).
+        beta: the scaling β of the boundary scalings; 100 confines a teacher-initialised student's start-up
+            inconsistency ``c_skip + c_out − 1`` to σ < 0.06 (see ``edm.consistency_scalings``).
         gamma: the balance value γ_d (0.5).
 
     Examples:
@@ -69,7 +68,7 @@ class ConsistencyModel(nn.Module):
         (torch.Size([4, 12, 2]), True)
     """
 
-    def __init__(self, denoiser: nn.Module, sigma_min: float = 0.05, sigma_max: float = 10.0, beta: float = 10.0,
+    def __init__(self, denoiser: nn.Module, sigma_min: float = 0.05, sigma_max: float = 10.0, beta: float = 100.0,
                  gamma: float = 0.5):
         super().__init__()
         if not 0 < sigma_min < sigma_max:
@@ -225,9 +224,6 @@ class FRMDActor(ChunkPolicy):
         self.horizon = horizon if horizon is not None else _infer_horizon(consistency_model.denoiser)
         if self.horizon is None:
             raise ValueError("cannot infer the chunk length from the denoiser; pass horizon=")
-        # compiled network (see compile()); set with object.__setattr__ so that a compiled module never becomes
-        # a submodule (it would duplicate every weight in state_dict under "_fast._orig_mod.")
-        object.__setattr__(self, "_fast", None)
 
     @property
     def nfe(self) -> int:
@@ -235,10 +231,6 @@ class FRMDActor(ChunkPolicy):
         return self.num_steps
 
     # -- generation ---------------------------------------------------------------------------------
-    def _network(self):
-        """The denoiser D_θ (compiled when :meth:`compile` was called)."""
-        return self._fast if self._fast is not None else self.consistency_model.denoiser
-
     def _scalings(self, sigma: float) -> tuple[float, float]:
         """``(c_skip, c_out)`` at a fixed python-float level: the same formula as ``edm.consistency_scalings``,
         evaluated in python so that a policy call spends no tensor ops on it (latency)."""
@@ -249,7 +241,7 @@ class FRMDActor(ChunkPolicy):
 
     def _generate(self, observation, pixels, init_pos, init_vel):
         b, d = init_pos.shape  # (B, D)
-        net = self._network()
+        net = self.consistency_model.denoiser
         x = self.noise((b, self.horizon, d), self.sigma_max, like=init_pos)  # (B, H, D), N(0, σ_max²) or 0
         params = None
         for i, sigma in enumerate(self.sigmas):
@@ -262,33 +254,7 @@ class FRMDActor(ChunkPolicy):
             x = x0 * c_out + x * c_skip  # f_θ = c_skip·x + c_out·D_θ (Eq. 11)
         return (x, params) if params is not None else x
 
-    # -- deployment fast path -----------------------------------------------------------------------
-    def compile(self, backend: str = "inductor", **compile_kwargs) -> "FRMDActor":
-        """Swap in a compiled network for deployment (in place; returns ``self``).
-
-        Args:
-            backend: ``"inductor"`` (``torch.compile``; any other ``torch.compile`` backend name also works),
-                or ``"jit"`` (``torch.jit.trace`` + ``torch.jit.freeze`` of the bare network, traced lazily
-                at the first call's shapes and re-traced when the batch shape changes).
-            **compile_kwargs: forwarded to ``torch.compile``.
-
-        The normalisation and init-condition wiring stays eager (a few elementwise ops); only the denoiser
-        network, most of the call (~90 % for the cpu-small model), is compiled. ``"jit"`` freezes the weights into the
-        graph: compile *after* loading them. ``actor.eager()`` undoes it.
-        """
-        model = self.consistency_model.eval().denoiser  # the scalings are python floats (see _scalings)
-        if backend == "jit":
-            object.__setattr__(self, "_fast", _TracedNetwork(model))
-        else:
-            compile_kwargs.setdefault("dynamic", False)
-            object.__setattr__(self, "_fast", torch.compile(model, backend=backend, **compile_kwargs))
-        return self
-
-    def eager(self) -> "FRMDActor":
-        """Drop the compiled network (back to eager)."""
-        object.__setattr__(self, "_fast", None)
-        return self
-
+    # -- deployment: compile() / eager() come from ChunkPolicy (the whole call as one graph) -------------
     def export(self, batch_size: int = 1, *, observation_shape: Sequence[int] | None = None,
                pixels_shape: Sequence[int] | None = None):
         """``torch.export`` the bare consistency network at a fixed batch size (for AOT deployment).
@@ -344,45 +310,6 @@ class FRMDActor(ChunkPolicy):
 def _uses_pixels(meta: dict) -> bool:
     mode = str(meta.get("obs_mode", meta.get("observation_mode", "state")))
     return bool(meta.get("use_pixels", "pixel" in mode or "rgb" in mode))
-
-
-class _TracedNetwork:
-    """``torch.jit.trace`` + ``freeze`` of a consistency network, re-traced per input-shape signature."""
-
-    def __init__(self, model: nn.Module):
-        self.model = model
-        self._cache: dict = {}
-
-    def __call__(self, x, sigma, observation, init_pos, init_vel, pixels=None):
-        args = tuple(a for a in (x, sigma, observation, init_pos, init_vel, pixels) if a is not None)
-        layout = (observation is not None, pixels is not None)
-        key = (layout, tuple(a.shape for a in args), tuple(a.dtype for a in args))
-        fn = self._cache.get(key)
-        if fn is None:
-            with torch.no_grad(), warnings.catch_warnings():
-                warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks become constants: fine,
-                # the cache key re-traces whenever a shape changes
-                traced = torch.jit.trace(_FlatCall(self.model, layout).eval(), args, check_trace=False)
-                fn = self._cache[key] = torch.jit.freeze(traced)
-        out = fn(*args)
-        return (out[0], out[1]) if len(out) == 2 else (out[0], None)
-
-
-class _FlatCall(nn.Module):
-    """Positional-only view of a consistency network (what ``torch.jit.trace`` can record)."""
-
-    def __init__(self, model: nn.Module, layout: tuple[bool, bool]):
-        super().__init__()
-        self.model, self.layout = model, layout
-
-    def forward(self, *flat):
-        it = iter(flat)
-        x, sigma = next(it), next(it)
-        observation = next(it) if self.layout[0] else None
-        init_pos, init_vel = next(it), next(it)
-        pixels = next(it) if self.layout[1] else None
-        f, params = self.model(x, sigma, observation, init_pos, init_vel, pixels)
-        return (f, params) if params is not None else (f,)
 
 
 def _normalizer_from_state(state) -> Normalizer:

@@ -38,12 +38,13 @@ import platform
 import subprocess
 import sys
 import time
+import warnings
 from typing import Any
 
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["LatencyStats", "time_policy", "time_interleaved", "count_flops", "set_threads", "example_input",
+__all__ = ["TracedNetwork", "LatencyStats", "time_policy", "time_interleaved", "count_flops", "set_threads", "example_input",
            "time_isolated", "hardware_string", "policy_from_checkpoint", "policies_from_checkpoints"]
 
 
@@ -403,6 +404,47 @@ def main(argv: list[str] | None = None) -> int:
                           threads=a.threads, warmup=a.warmup, iters=a.iters, n_exec=a.n_exec)
     print(stats)
     return 0
+
+
+class TracedNetwork:
+    """``torch.jit.trace`` + ``freeze`` of a bare denoiser ``(x, sigma, observation, init_pos, init_vel[, pixels])
+    -> (traj, params)``, re-traced per input-shape signature: the compiled floor of a one-NFE policy call
+    (``benchmarks/bench_latency.py``). Policies compile their whole call instead (``ChunkPolicy.compile``)."""
+
+    def __init__(self, model: torch.nn.Module):
+        self.model = model
+        self._cache: dict = {}
+
+    def __call__(self, x, sigma, observation, init_pos, init_vel, pixels=None):
+        args = tuple(a for a in (x, sigma, observation, init_pos, init_vel, pixels) if a is not None)
+        layout = (observation is not None, pixels is not None)
+        key = (layout, tuple(a.shape for a in args), tuple(a.dtype for a in args))
+        fn = self._cache.get(key)
+        if fn is None:
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks become constants: fine,
+                # the cache key re-traces whenever a shape changes
+                traced = torch.jit.trace(_FlatCall(self.model, layout).eval(), args, check_trace=False)
+                fn = self._cache[key] = torch.jit.freeze(traced)
+        out = fn(*args)
+        return (out[0], out[1]) if len(out) == 2 else (out[0], None)
+
+
+class _FlatCall(torch.nn.Module):
+    """Positional-only view of a consistency network (what ``torch.jit.trace`` can record)."""
+
+    def __init__(self, model: torch.nn.Module, layout: tuple[bool, bool]):
+        super().__init__()
+        self.model, self.layout = model, layout
+
+    def forward(self, *flat):
+        it = iter(flat)
+        x, sigma = next(it), next(it)
+        observation = next(it) if self.layout[0] else None
+        init_pos, init_vel = next(it), next(it)
+        pixels = next(it) if self.layout[1] else None
+        f, params = self.model(x, sigma, observation, init_pos, init_vel, pixels)
+        return (f, params) if params is not None else (f,)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -137,13 +137,18 @@ def karras_scalings(sigma: torch.Tensor, sigma_data: float = 0.5):
     return sigma_data ** 2 / denom, sigma * sigma_data * denom.rsqrt(), denom.rsqrt(), sigma.log() / 4
 
 
-def consistency_scalings(sigma: torch.Tensor, sigma_min: float = 0.05, beta: float = 10.0, gamma: float = 0.5):
+def consistency_scalings(sigma: torch.Tensor, sigma_min: float = 0.05, beta: float = 100.0, gamma: float = 0.5):
     """FRMD's boundary scalings (Eq. 11): ``c_skip = g^2/(b^2 t^2 + g^2)``, ``c_out = b t/sqrt(b^2 t^2 + g^2)``.
 
     The time is shifted, ``t = max(sigma - sigma_min, 0)``, so ``c_skip(sigma_min) = 1`` and
     ``c_out(sigma_min) = 0`` hold *exactly* (the consistency boundary condition ``f(x, sigma_min) = x``;
-    Song et al. 2023, Eq. 3). ``beta`` = 10 keeps ``c_out`` ~ 1 over the whole range, so a student
-    initialised from a ``c_skip = 0`` teacher starts near-consistent (``reference/calibration.md`` trap 1).
+    Song et al. 2023, Eq. 3). A student initialised from a ``c_skip = 0`` (x0-predicting) teacher ``D`` starts
+    as ``f = c_skip x + c_out D ~ (c_skip + c_out) x0`` near the boundary, i.e. off by ``c_skip + c_out - 1``
+    (up to 0.25, near ``beta t = 0.7 gamma``). ``beta`` sets how much of the sigma range that bump covers: with the
+    default ``beta`` = 100 only the first interval of the default CD grid (Karras, N = 40, [0.05, 10]) has a gap
+    above 0.05; with LCM's ``beta`` = 10 seven grid levels (sigma < 0.2) do, and distillation from such a
+    start degraded a drawer-open student from 100 % to 50 % success in 500 steps while ``beta`` = 100 kept 100 %
+    (``docs/frmd.md``). ``beta`` = 1 collapses it (``reference/calibration.md`` trap 1).
 
     Examples:
         >>> import torch

@@ -371,7 +371,7 @@ class ConsistencyDistillationLoss(LossModule):
 
     @classmethod
     def from_teacher(cls, teacher_network: nn.Module, *, sigma_min: float = 0.05, sigma_max: float = 10.0,
-                     beta: float = 10.0, gamma: float = 0.5, **kwargs) -> "ConsistencyDistillationLoss":
+                     beta: float = 100.0, gamma: float = 0.5, **kwargs) -> "ConsistencyDistillationLoss":
         """Student (and hence target) initialised from a deep copy of the teacher's weights (FRMD §III-D)."""
         from torchrl_frmd.actor import ConsistencyModel
 

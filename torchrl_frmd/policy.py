@@ -15,13 +15,24 @@ Initial noise and the exploration type: under ``DETERMINISTIC``/``MODE``/``MEAN`
 repeatable without a seed; under ``RANDOM`` it is drawn from N(0, sigma_max^2 I), from ``generator`` when
 one is set. Outside any context (``interaction_type() is None``) the policy uses
 ``default_interaction_type`` (``RANDOM`` by default: a policy called bare samples, like a diffusion model).
+
+Deployment fast path (:meth:`ChunkPolicy.compile`): the *whole* tensor path from the raw inputs to the
+clipped env-scale chunk -- normalisation, init conditions, every network evaluation and sampler update,
+un-normalisation -- is traced (``"jit"``) or compiled (``torch.compile`` backends) as one graph, for every
+policy alike (FRMD, the MPD teacher and Diffusion Policy), so a latency comparison never compiles only one
+side. Random draws stay outside the graph: the graph takes unit-variance latents as inputs (zeros under
+``DETERMINISTIC``), drawn eagerly by :func:`initial_noise`, so exploration types and :meth:`set_seed`
+behave exactly as in eager mode. What stays eager is the TensorDict wiring (a few ``get``/``set``).
 """
 
 from __future__ import annotations
 
 from typing import Sequence
 
+import warnings
+
 import torch
+from torch import nn
 from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase
 from tensordict.nn.probabilistic import interaction_type
@@ -100,12 +111,17 @@ class ChunkPolicy(TensorDictModuleBase):
         return self
 
     def noise(self, shape, sigma_max: float, like: torch.Tensor) -> torch.Tensor:
+        """Every random draw of a call goes through here: ``sigma_max`` times a unit latent of ``shape``."""
+        feed = self._latent_feed
+        if feed is not None:  # inside the whole-call graph (see compile()): the latents are graph inputs
+            return feed.take(shape) * sigma_max
         return initial_noise(shape, sigma_max, device=like.device, dtype=like.dtype, generator=self.generator,
                              default=self.default_interaction_type)
 
     # -- wiring --------------------------------------------------------------------------------------
-    def normalized_inputs(self, tensordict: TensorDictBase):
-        """Normalised ``(observation, pixels, init_pos, init_vel)`` with batch dims flattened to one."""
+    def raw_inputs(self, tensordict: TensorDictBase):
+        """Raw ``(observation (B, m, S), pixels, prev_action (B, 2, D), num_prev (B, 1), batch)``, batch dims
+        flattened to one; validates the keys and the observation width (cheap: no arithmetic)."""
         batch = tensordict.batch_size
         flat = tensordict.reshape(-1) if len(batch) != 1 else tensordict
         obs = pix = None
@@ -116,10 +132,8 @@ class ChunkPolicy(TensorDictModuleBase):
                                  f"{self.normalizer.obs_dim}")
             if obs.ndim == 2:  # (B, S) -> a single frame
                 obs = obs.unsqueeze(1)
-            obs = self.normalizer.normalize_obs(obs.float())
         if self.use_pixels:
             pix = flat.get(K.PIXELS)
-        ref = obs if obs is not None else pix.float()
         prev = flat.get(K.PREV_ACTION, None)
         if prev is None:
             raise KeyError(f"missing {K.PREV_ACTION!r}: build the env with torchrl_frmd.envs.make_env (its "
@@ -127,17 +141,170 @@ class ChunkPolicy(TensorDictModuleBase):
         num_prev = flat.get(K.NUM_PREV)
         if K.IS_INIT in flat.keys():  # a fresh episode has no previous action, whatever the cache says
             num_prev = num_prev * (~flat.get(K.IS_INIT).reshape(num_prev.shape)).to(num_prev.dtype)
-        init_pos, init_vel = init_conditions(self.normalizer.normalize_action(prev.to(ref.dtype)), num_prev, self.dt)
-        return obs, pix, init_pos, init_vel, batch
+        return obs, pix, prev, num_prev, batch
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs, pix, init_pos, init_vel, batch = self.normalized_inputs(tensordict)
-        out = self._generate(obs, pix, init_pos, init_vel)
+    def _normalize(self, obs, pix, prev, num_prev):
+        """Raw tensors -> normalised ``(observation, pixels, init_pos, init_vel)`` (pure tensor code)."""
+        if obs is not None:
+            obs = self.normalizer.normalize_obs(obs.float())
+        ref = obs if obs is not None else pix.float()
+        init_pos, init_vel = init_conditions(self.normalizer.normalize_action(prev.to(ref.dtype)), num_prev, self.dt)
+        return obs, pix, init_pos, init_vel
+
+    def normalized_inputs(self, tensordict: TensorDictBase):
+        """Normalised ``(observation, pixels, init_pos, init_vel, batch)`` with batch dims flattened to one."""
+        obs, pix, prev, num_prev, batch = self.raw_inputs(tensordict)
+        return (*self._normalize(obs, pix, prev, num_prev), batch)
+
+    def chunk_from_raw(self, obs, pix, prev, num_prev):
+        """The whole tensor path: raw inputs -> (env-scale, clipped chunk (B, H, D), ProDMP params or None).
+
+        This is what :meth:`compile` turns into one graph; random draws come from :meth:`noise`.
+        """
+        out = self._generate(*self._normalize(obs, pix, prev, num_prev))
         chunk_n, params = out if isinstance(out, tuple) else (out, None)
         chunk = self.normalizer.unnormalize_action(chunk_n)
         if self.clip:
             chunk = torch.maximum(torch.minimum(chunk, self.normalizer.action_max), self.normalizer.action_min)
+        return chunk, params
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs, pix, prev, num_prev, batch = self.raw_inputs(tensordict)
+        fast = self._fast
+        if fast is not None:
+            chunk, params = fast(self, obs, pix, prev, num_prev)
+        else:
+            chunk, params = self.chunk_from_raw(obs, pix, prev, num_prev)
         tensordict.set(K.ACTION_CHUNK, chunk.reshape(*batch, *chunk.shape[1:]))
         if params is not None and K.MP_PARAMS in self.out_keys:
             tensordict.set(K.MP_PARAMS, params.reshape(*batch, *params.shape[1:]))
         return tensordict
+
+    # -- deployment fast path ------------------------------------------------------------------------
+    _fast = None  # the compiled whole call (_CompiledCall), or None (eager); never a submodule/state_dict entry
+    _latent_feed = None  # set only while the compiled graph runs or is traced
+
+    def compile(self, backend: str = "inductor", **compile_kwargs) -> "ChunkPolicy":
+        """Compile the whole tensor path of a call (in place; returns ``self``); see the module docstring.
+
+        Args:
+            backend: any ``torch.compile`` backend (``"inductor"``, the default; ``"aot_eager"``, ...) or
+                ``"jit"`` (``torch.jit.trace`` + ``torch.jit.freeze``: seconds to build instead of minutes, and
+                the fastest on the 2-core CPU of ``docs/benchmarks.md``). The graph is built lazily at the first
+                call's input shapes (and exploration type) and rebuilt when they change.
+            **compile_kwargs: forwarded to ``torch.compile`` (``dynamic`` defaults to False).
+
+        The graph bakes in the current weights, sampler settings and eval mode: call :meth:`eager` (or
+        ``compile`` again) after changing any of them. The compiled graph is kept out of the submodules,
+        so ``state_dict()`` is unchanged.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+            >>> from torchrl_frmd.networks import MPDDenoiser
+            >>> from torchrl_frmd.teacher import MPDTeacher
+            >>> net = MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32)
+            >>> teacher = MPDTeacher(net, Normalizer.identity(5, 2), dt=0.1, num_steps=3).eval()
+            >>> td = TensorDict({"observation": torch.randn(4, 3, 5), ("mp", "prev_action"): torch.zeros(4, 2, 2),
+            ...                  ("mp", "num_prev"): torch.zeros(4, 1)}, [4])
+            >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
+            ...     ref = teacher(td.clone())["action_chunk"]
+            ...     fast = teacher.compile(backend="jit")(td.clone())["action_chunk"]
+            >>> bool(torch.allclose(fast, ref, atol=1e-5)), teacher.eager()._fast is None
+            (True, True)
+        """
+        self.eval()
+        object.__setattr__(self, "_fast", _CompiledCall(backend, compile_kwargs))
+        return self
+
+    def eager(self) -> "ChunkPolicy":
+        """Drop the compiled graph (back to eager); returns ``self``."""
+        object.__setattr__(self, "_fast", None)
+        return self
+
+
+class _LatentFeed:
+    """Hands out the graph's latent inputs in order (or, when recording, zeros of the requested shapes)."""
+
+    def __init__(self, latents=None):
+        self.latents, self.shapes, self.i = latents, [], 0
+
+    def take(self, shape) -> torch.Tensor:
+        shape = tuple(int(n) for n in shape)
+        if self.latents is None:  # recording pass: remember the shape, return a placeholder
+            self.shapes.append(shape)
+            return torch.zeros(shape)
+        z = self.latents[self.i]
+        if tuple(z.shape) != shape:
+            raise RuntimeError(f"latent {self.i} has shape {tuple(z.shape)}, the graph asks for {shape}")
+        self.i += 1
+        return z
+
+
+class _WholeCall(nn.Module):
+    """``chunk_from_raw`` with positional tensor inputs and the latents as explicit inputs (traceable)."""
+
+    def __init__(self, policy: ChunkPolicy, layout: tuple[bool, bool], n_latents: int):
+        super().__init__()
+        self.policy = policy  # a submodule here (the tracer needs the weights as parameters); this wrapper
+        # itself lives outside the policy's module tree (ChunkPolicy._fast), so state_dict() is unchanged
+        self.layout, self.n_latents = layout, n_latents
+
+    def forward(self, *flat):
+        it = iter(flat)
+        obs = next(it) if self.layout[0] else None
+        pix = next(it) if self.layout[1] else None
+        prev, num_prev = next(it), next(it)
+        latents = list(it)
+        policy = self.policy
+        object.__setattr__(policy, "_latent_feed", _LatentFeed(latents))
+        try:
+            chunk, params = policy.chunk_from_raw(obs, pix, prev, num_prev)
+        finally:
+            object.__setattr__(policy, "_latent_feed", None)
+        return (chunk, params) if params is not None else (chunk,)
+
+
+class _CompiledCall:
+    """One compiled graph of :class:`_WholeCall` per input-shape signature, plus its latent shapes."""
+
+    def __init__(self, backend: str, compile_kwargs: dict):
+        self.backend, self.compile_kwargs = backend, dict(compile_kwargs)
+        self._cache: dict = {}
+
+    def _build(self, policy: ChunkPolicy, args: tuple, layout: tuple[bool, bool], obs, pix, prev, num_prev):
+        feed = _LatentFeed()  # recording pass: which random draws does one call make?
+        object.__setattr__(policy, "_latent_feed", feed)
+        try:
+            with torch.no_grad():
+                policy.chunk_from_raw(obs, pix, prev, num_prev)
+        finally:
+            object.__setattr__(policy, "_latent_feed", None)
+        shapes = feed.shapes
+        module = _WholeCall(policy, layout, len(shapes)).eval()
+        example = args + tuple(torch.zeros(s, device=prev.device) for s in shapes)
+        if self.backend == "jit":
+            with torch.no_grad(), warnings.catch_warnings():
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)  # python-float sampler constants
+                fn = torch.jit.freeze(torch.jit.trace(module, example, check_trace=False))
+        else:
+            kw = {"dynamic": False, **self.compile_kwargs}
+            fn = torch.compile(module, backend=self.backend, **kw)
+        return fn, shapes
+
+    def __call__(self, policy: ChunkPolicy, obs, pix, prev, num_prev):
+        layout = (obs is not None, pix is not None)
+        args = tuple(a for a in (obs, pix, prev, num_prev) if a is not None)
+        mode = interaction_type()
+        zero = (policy.default_interaction_type if mode is None else mode) in _ZERO_NOISE_TYPES
+        # the number of draws may depend on the exploration type (e.g. DDPM injects noise only when random)
+        key = (layout, tuple(a.shape for a in args), tuple(a.dtype for a in args), str(prev.device), zero)
+        entry = self._cache.get(key)
+        if entry is None:
+            entry = self._cache[key] = self._build(policy, args, layout, obs, pix, prev, num_prev)
+        fn, shapes = entry
+        latents = tuple(initial_noise(s, 1.0, device=prev.device, generator=policy.generator,
+                                      default=policy.default_interaction_type) for s in shapes)
+        out = fn(*args, *latents)
+        return (out[0], out[1]) if len(out) == 2 else (out[0], None)

@@ -100,7 +100,11 @@ SUITE_PRESETS = {
                          latency_iters=5, latency_rounds=1, latency_isolated=False,
                          stage_overrides={"teacher": dict(_MICRO_STAGE), "distill": dict(_MICRO_STAGE),
                                           "dp": dict(_MICRO_STAGE)}),
-    "cpu-small": SuitePreset("cpu-small", num_demos=100, episodes=20, seeds=(0,)),
+    # sized for a 2-core CPU: teacher 3000 steps (~17 min), Diffusion Policy 1500 (~9 min), CD 1000 (~7 min) plus
+    # training-time and final evaluations: ~40-60 min per task at 1 thread (docs/results.md)
+    "cpu-small": SuitePreset("cpu-small", num_demos=100, episodes=20, seeds=(0,),
+                             stage_overrides={"distill": {"steps": 1000, "warmup_steps": 100, "eval_every": 500},
+                                              "dp": {"steps": 1500, "warmup_steps": 150, "eval_every": 500}}),
     "paper": SuitePreset("paper", num_demos=100, episodes=20, seeds=(0, 1, 2), threads=0),
 }
 

@@ -161,7 +161,7 @@ class MPDTeacher(ChunkPolicy):
         x = self.noise((b, self.denoiser.horizon, d), self.sigma_max, like=init_pos) if noise is None else noise
         last: dict[str, Any] = {}
 
-        net = self._fast if self._fast is not None else self.denoiser  # compiled fast path, see compile()
+        net = self.denoiser
 
         def denoise(x_t: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:  # sigma (B, 1, 1)
             traj, params = net(x_t, sigma, observation, init_pos, init_vel, pixels)
@@ -175,56 +175,7 @@ class MPDTeacher(ChunkPolicy):
     def _generate(self, observation, pixels, init_pos, init_vel):
         return self.sample(observation, pixels, init_pos, init_vel)
 
-    # -- deployment fast path (mirrors FRMDActor.compile, so latency comparisons compile both sides) --
-    _fast: Any = None  # the compiled denoiser, or None (eager); kept out of the submodules and state_dict
-
-    def compile(self, backend: str = "inductor", **compile_kwargs) -> "MPDTeacher":
-        """Swap in a compiled denoiser for the sampler loop (in place; returns ``self``).
-
-        Same name and semantics as :meth:`torchrl_frmd.actor.FRMDActor.compile`, so that a latency comparison
-        compiles the teacher and the student alike (never only one side).
-
-        Args:
-            backend: a ``torch.compile`` backend (``"inductor"``, default; ``"aot_eager"``, ``"eager"``, ...), or
-                ``"jit"`` (``torch.jit.trace`` + ``torch.jit.freeze`` of the denoiser, traced at the first
-                call's shapes and re-traced when they change).
-            **compile_kwargs: forwarded to ``torch.compile`` (e.g. ``mode="reduce-overhead"``); ``dynamic``
-                defaults to False (one graph: every sampler step calls the denoiser with the same shapes).
-
-        Only the denoiser, which is nearly all of a chunk's time (``nfe`` calls), is compiled; the sampler's
-        update arithmetic, normalisation and init-condition wiring stay eager. The compiled network is built
-        from the current weights and, for ``"jit"``, freezes them: call :meth:`eager` (or ``compile`` again)
-        after changing the weights. The denoiser is put in eval mode (sampling always runs in eval mode).
-
-        Examples:
-            >>> import torch
-            >>> from tensordict import TensorDict
-            >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
-            >>> net = MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32)
-            >>> teacher = MPDTeacher(net, Normalizer.identity(5, 2), dt=0.1, num_steps=3)
-            >>> td = TensorDict({"observation": torch.randn(4, 3, 5), ("mp", "prev_action"): torch.zeros(4, 2, 2),
-            ...                  ("mp", "num_prev"): torch.zeros(4, 1)}, [4])
-            >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
-            ...     ref = teacher(td.clone())["action_chunk"]
-            ...     fast = teacher.compile(backend="jit")(td.clone())["action_chunk"]
-            >>> bool(torch.allclose(fast, ref, atol=1e-5)), teacher.eager()._fast is None
-            (True, True)
-        """
-        model = self.denoiser.eval()
-        if backend == "jit":
-            from torchrl_frmd.actor import _TracedNetwork  # same tracer as the student's fast path
-
-            fast = _TracedNetwork(model)
-        else:
-            compile_kwargs.setdefault("dynamic", False)
-            fast = torch.compile(model, backend=backend, **compile_kwargs)
-        object.__setattr__(self, "_fast", fast)  # not nn.Module.__setattr__: no duplicate submodule/state_dict
-        return self
-
-    def eager(self) -> "MPDTeacher":
-        """Drop the compiled denoiser (back to eager); returns ``self``."""
-        object.__setattr__(self, "_fast", None)
-        return self
+    # -- deployment: compile() / eager() come from ChunkPolicy (the whole sampler loop as one graph) --------
 
     # -- persistence --------------------------------------------------------------------------------
     @classmethod
