@@ -175,6 +175,15 @@ def test_compiled_whole_call_keeps_random_latents_and_seeds():
     torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-5)
     assert not torch.allclose(fast, other, atol=1e-3)  # the seed reaches the graph
     torch.testing.assert_close(det_fast, det_ref, atol=1e-6, rtol=1e-6)
+    # "is_init" (an episode start) enters the graph too: it zeroes the init conditions of that row only
+    td = _env_td()
+    td["is_init"] = torch.tensor([[True], [False], [False]])
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        eager = actor(td.clone())["action_chunk"]
+        compiled = actor.compile(backend="jit")(td.clone())["action_chunk"]
+        fresh = actor(_env_td().update({("mp", "num_prev"): torch.tensor([[0], [2], [2]])}))["action_chunk"]
+    torch.testing.assert_close(compiled, eager, atol=1e-6, rtol=1e-6)
+    torch.testing.assert_close(compiled, fresh, atol=1e-6, rtol=1e-6)
 
 
 def test_export_matches_eager():

@@ -120,8 +120,8 @@ class ChunkPolicy(TensorDictModuleBase):
 
     # -- wiring --------------------------------------------------------------------------------------
     def raw_inputs(self, tensordict: TensorDictBase):
-        """Raw ``(observation (B, m, S), pixels, prev_action (B, 2, D), num_prev (B, 1), batch)``, batch dims
-        flattened to one; validates the keys and the observation width (cheap: no arithmetic)."""
+        """Raw ``(observation (B, m, S), pixels, prev_action (B, 2, D), num_prev (B, 1), is_init (B, 1) or None,
+        batch)``, batch dims flattened to one; validates the keys and the observation width (no arithmetic)."""
         batch = tensordict.batch_size
         flat = tensordict.reshape(-1) if len(batch) != 1 else tensordict
         obs = pix = None
@@ -138,13 +138,12 @@ class ChunkPolicy(TensorDictModuleBase):
         if prev is None:
             raise KeyError(f"missing {K.PREV_ACTION!r}: build the env with torchrl_frmd.envs.make_env (its "
                            "PreviousActions transform records the commanded actions)")
-        num_prev = flat.get(K.NUM_PREV)
-        if K.IS_INIT in flat.keys():  # a fresh episode has no previous action, whatever the cache says
-            num_prev = num_prev * (~flat.get(K.IS_INIT).reshape(num_prev.shape)).to(num_prev.dtype)
-        return obs, pix, prev, num_prev, batch
+        return obs, pix, prev, flat.get(K.NUM_PREV), flat.get(K.IS_INIT, None), batch
 
-    def _normalize(self, obs, pix, prev, num_prev):
+    def _normalize(self, obs, pix, prev, num_prev, is_init=None):
         """Raw tensors -> normalised ``(observation, pixels, init_pos, init_vel)`` (pure tensor code)."""
+        if is_init is not None:  # a fresh episode has no previous action, whatever the cache says
+            num_prev = num_prev * (~is_init.reshape(num_prev.shape)).to(num_prev.dtype)
         if obs is not None:
             obs = self.normalizer.normalize_obs(obs.float())
         ref = obs if obs is not None else pix.float()
@@ -153,15 +152,15 @@ class ChunkPolicy(TensorDictModuleBase):
 
     def normalized_inputs(self, tensordict: TensorDictBase):
         """Normalised ``(observation, pixels, init_pos, init_vel, batch)`` with batch dims flattened to one."""
-        obs, pix, prev, num_prev, batch = self.raw_inputs(tensordict)
-        return (*self._normalize(obs, pix, prev, num_prev), batch)
+        obs, pix, prev, num_prev, is_init, batch = self.raw_inputs(tensordict)
+        return (*self._normalize(obs, pix, prev, num_prev, is_init), batch)
 
-    def chunk_from_raw(self, obs, pix, prev, num_prev):
+    def chunk_from_raw(self, obs, pix, prev, num_prev, is_init=None):
         """The whole tensor path: raw inputs -> (env-scale, clipped chunk (B, H, D), ProDMP params or None).
 
         This is what :meth:`compile` turns into one graph; random draws come from :meth:`noise`.
         """
-        out = self._generate(*self._normalize(obs, pix, prev, num_prev))
+        out = self._generate(*self._normalize(obs, pix, prev, num_prev, is_init))
         chunk_n, params = out if isinstance(out, tuple) else (out, None)
         chunk = self.normalizer.unnormalize_action(chunk_n)
         if self.clip:
@@ -169,15 +168,18 @@ class ChunkPolicy(TensorDictModuleBase):
         return chunk, params
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs, pix, prev, num_prev, batch = self.raw_inputs(tensordict)
+        obs, pix, prev, num_prev, is_init, batch = self.raw_inputs(tensordict)
         fast = self._fast
         if fast is not None:
-            chunk, params = fast(self, obs, pix, prev, num_prev)
+            chunk, params = fast(self, obs, pix, prev, num_prev, is_init)
         else:
-            chunk, params = self.chunk_from_raw(obs, pix, prev, num_prev)
-        tensordict.set(K.ACTION_CHUNK, chunk.reshape(*batch, *chunk.shape[1:]))
+            chunk, params = self.chunk_from_raw(obs, pix, prev, num_prev, is_init)
+        if len(batch) != 1:  # the batch dims were flattened to one
+            chunk = chunk.reshape(*batch, *chunk.shape[1:])
+            params = None if params is None else params.reshape(*batch, *params.shape[1:])
+        tensordict.set(K.ACTION_CHUNK, chunk)
         if params is not None and K.MP_PARAMS in self.out_keys:
-            tensordict.set(K.MP_PARAMS, params.reshape(*batch, *params.shape[1:]))
+            tensordict.set(K.MP_PARAMS, params)
         return tensordict
 
     # -- deployment fast path ------------------------------------------------------------------------
@@ -245,7 +247,7 @@ class _LatentFeed:
 class _WholeCall(nn.Module):
     """``chunk_from_raw`` with positional tensor inputs and the latents as explicit inputs (traceable)."""
 
-    def __init__(self, policy: ChunkPolicy, layout: tuple[bool, bool], n_latents: int):
+    def __init__(self, policy: ChunkPolicy, layout: tuple[bool, bool, bool], n_latents: int):
         super().__init__()
         self.policy = policy  # a submodule here (the tracer needs the weights as parameters); this wrapper
         # itself lives outside the policy's module tree (ChunkPolicy._fast), so state_dict() is unchanged
@@ -256,11 +258,12 @@ class _WholeCall(nn.Module):
         obs = next(it) if self.layout[0] else None
         pix = next(it) if self.layout[1] else None
         prev, num_prev = next(it), next(it)
+        is_init = next(it) if self.layout[2] else None
         latents = list(it)
         policy = self.policy
         object.__setattr__(policy, "_latent_feed", _LatentFeed(latents))
         try:
-            chunk, params = policy.chunk_from_raw(obs, pix, prev, num_prev)
+            chunk, params = policy.chunk_from_raw(obs, pix, prev, num_prev, is_init)
         finally:
             object.__setattr__(policy, "_latent_feed", None)
         return (chunk, params) if params is not None else (chunk,)
@@ -273,12 +276,13 @@ class _CompiledCall:
         self.backend, self.compile_kwargs = backend, dict(compile_kwargs)
         self._cache: dict = {}
 
-    def _build(self, policy: ChunkPolicy, args: tuple, layout: tuple[bool, bool], obs, pix, prev, num_prev):
+    def _build(self, policy: ChunkPolicy, args: tuple, layout: tuple[bool, bool, bool], obs, pix, prev, num_prev,
+               is_init):
         feed = _LatentFeed()  # recording pass: which random draws does one call make?
         object.__setattr__(policy, "_latent_feed", feed)
         try:
             with torch.no_grad():
-                policy.chunk_from_raw(obs, pix, prev, num_prev)
+                policy.chunk_from_raw(obs, pix, prev, num_prev, is_init)
         finally:
             object.__setattr__(policy, "_latent_feed", None)
         shapes = feed.shapes
@@ -293,18 +297,28 @@ class _CompiledCall:
             fn = torch.compile(module, backend=self.backend, **kw)
         return fn, shapes
 
-    def __call__(self, policy: ChunkPolicy, obs, pix, prev, num_prev):
-        layout = (obs is not None, pix is not None)
-        args = tuple(a for a in (obs, pix, prev, num_prev) if a is not None)
+    def __call__(self, policy: ChunkPolicy, obs, pix, prev, num_prev, is_init=None):
         mode = interaction_type()
         zero = (policy.default_interaction_type if mode is None else mode) in _ZERO_NOISE_TYPES
-        # the number of draws may depend on the exploration type (e.g. DDPM injects noise only when random)
-        key = (layout, tuple(a.shape for a in args), tuple(a.dtype for a in args), str(prev.device), zero)
+        # the number of draws may depend on the exploration type (e.g. DDPM injects noise only when random);
+        # the key is built from shapes/dtypes directly: this runs on every call, so it stays a few microseconds
+        key = (None if obs is None else (obs.shape, obs.dtype), None if pix is None else (pix.shape, pix.dtype),
+               prev.shape, prev.dtype, prev.device, num_prev.shape, num_prev.dtype,
+               None if is_init is None else is_init.shape, zero)
         entry = self._cache.get(key)
         if entry is None:
-            entry = self._cache[key] = self._build(policy, args, layout, obs, pix, prev, num_prev)
-        fn, shapes = entry
-        latents = tuple(initial_noise(s, 1.0, device=prev.device, generator=policy.generator,
-                                      default=policy.default_interaction_type) for s in shapes)
-        out = fn(*args, *latents)
+            layout = (obs is not None, pix is not None, is_init is not None)
+            args = tuple(a for a in (obs, pix, prev, num_prev, is_init) if a is not None)
+            fn, shapes = self._build(policy, args, layout, obs, pix, prev, num_prev, is_init)
+            zeros = tuple(torch.zeros(s, device=prev.device) for s in shapes) if zero else None  # reused: the
+            entry = self._cache[key] = (fn, shapes, zeros)  # graph never writes into its inputs
+        fn, shapes, latents = entry
+        if latents is None:
+            latents = tuple(initial_noise(s, 1.0, device=prev.device, generator=policy.generator,
+                                          default=policy.default_interaction_type) for s in shapes)
+        if is_init is None:
+            out = fn(obs, prev, num_prev, *latents) if pix is None else (
+                fn(pix, prev, num_prev, *latents) if obs is None else fn(obs, pix, prev, num_prev, *latents))
+        else:
+            out = fn(*(a for a in (obs, pix, prev, num_prev, is_init) if a is not None), *latents)
         return (out[0], out[1]) if len(out) == 2 else (out[0], None)
