@@ -20,7 +20,8 @@ contaminated estimate of the uncontended call time (report it as such, not as th
 Modes: ``eager`` and a compiled fast path applied to **every** policy alike (never only one side):
 ``jit`` (``torch.jit.trace`` + ``freeze``) and, with ``--inductor``, ``torch.compile``. In a compiled mode each
 policy compiles its whole call as one graph (``ChunkPolicy.compile``: normalisation, every network evaluation
-and sampler update, un-normalisation); the bare floor compiles the network alone.
+and sampler update, un-normalisation); the bare floor compiles the network alone. ``jit-net`` traces only the
+network inside every policy, for comparison (the sampler loop and the wiring stay eager).
 
 Usage::
 
@@ -103,12 +104,22 @@ def apply_fast_path(policies: dict, mode: str) -> None:
         def __init__(self, orig, fast):
             super().__init__()
             self.orig, self.fast = orig, fast
+            self.horizon = getattr(orig, "horizon", None)
 
         def forward(self, *args, **kwargs):
             return self.fast(*args, **kwargs)
 
     for name, (policy, _) in policies.items():
-        if isinstance(policy, ChunkPolicy):
+        if mode == "jit-net":  # the network alone, traced inside every policy; wiring and sampler loop eager
+            if name == "bare_forward":
+                owner, attr = policy, "net"
+            elif name.startswith("teacher_"):
+                owner, attr = policy, "denoiser"
+            else:
+                owner, attr = policy.consistency_model, "denoiser"
+            net = getattr(owner, attr).eval()
+            setattr(owner, attr, Swap(net, TracedNetwork(net)))
+        elif isinstance(policy, ChunkPolicy):
             policy.compile(backend="jit" if mode == "jit" else "inductor")
         else:  # bare forward
             net = policy.net.eval()
@@ -182,7 +193,9 @@ def main(argv=None) -> int:
     p.add_argument("--teacher", default=None, help="teacher run dir / checkpoint (default: random cpu-small net)")
     p.add_argument("--student", default=None, help="student run dir / checkpoint (default: a copy of the teacher)")
     p.add_argument("--threads", type=int, nargs="+", default=[1, 2])
-    p.add_argument("--modes", nargs="+", default=["eager", "jit"], choices=["eager", "jit", "inductor"])
+    p.add_argument("--modes", nargs="+", default=["eager", "jit"], choices=["eager", "jit", "jit-net", "inductor"],
+                   help="jit: each policy's whole call traced (ChunkPolicy.compile); jit-net: only the network "
+                        "traced inside each policy (the wiring and the sampler loop stay eager)")
     p.add_argument("--inductor", action="store_true", help="add the torch.compile mode (minutes to compile here)")
     p.add_argument("--steps", type=int, nargs="+", default=[3, 10, 35], help="teacher sampler steps")
     p.add_argument("--sampler", default="ddim", help="teacher sampler (ddim/euler: 1 NFE per step)")
