@@ -218,10 +218,14 @@ class DPConfig(_ModelFields, TrainConfig):
 
     num_train_timesteps: int = _f(100, "DDPM training timesteps")
     eval_num_steps: int = _f(10, "DDIM inference steps during evaluation", resume_ok=True)
+    down_dims: tuple[int, ...] = _f((), "U-Net channel widths, one per level (Chi et al.: 256 512 1024); empty: "
+                                        "from d_model (>= 256: 256 512 1024, >= 128: 64 128 256, else 16 32 64)")
 
     def __post_init__(self):
         TrainConfig.__post_init__(self)
         self._check_model()
+        self.down_dims = tuple(int(c) for c in self.down_dims)
+        _check(all(c > 0 for c in self.down_dims), "down_dims", f"must be positive widths, got {self.down_dims}")
         _check(self.num_train_timesteps >= 2, "num_train_timesteps", "must be >= 2")
         _check(self.eval_num_steps >= 1, "eval_num_steps", f"must be >= 1, got {self.eval_num_steps}")
 
@@ -294,7 +298,10 @@ def resume_mismatches(saved: dict, current: TrainConfig) -> dict[str, tuple[Any,
 def _arg_type(tp):
     origin = typing.get_origin(tp)
     if origin is tuple:
-        return typing.get_args(tp)[0], len(typing.get_args(tp))
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:  # tuple[int, ...]: one or more values
+            return args[0], "+"
+        return args[0], len(args)
     return tp, None
 
 
