@@ -229,14 +229,14 @@ class ChunkPolicy(TensorDictModuleBase):
 class _LatentFeed:
     """Hands out the graph's latent inputs in order (or, when recording, zeros of the requested shapes)."""
 
-    def __init__(self, latents=None):
-        self.latents, self.shapes, self.i = latents, [], 0
+    def __init__(self, latents=None, device=None):
+        self.latents, self.device, self.shapes, self.i = latents, device, [], 0
 
     def take(self, shape) -> torch.Tensor:
         shape = tuple(int(n) for n in shape)
         if self.latents is None:  # recording pass: remember the shape, return a placeholder
             self.shapes.append(shape)
-            return torch.zeros(shape)
+            return torch.zeros(shape, device=self.device)
         z = self.latents[self.i]
         if tuple(z.shape) != shape:
             raise RuntimeError(f"latent {self.i} has shape {tuple(z.shape)}, the graph asks for {shape}")
@@ -247,11 +247,11 @@ class _LatentFeed:
 class _WholeCall(nn.Module):
     """``chunk_from_raw`` with positional tensor inputs and the latents as explicit inputs (traceable)."""
 
-    def __init__(self, policy: ChunkPolicy, layout: tuple[bool, bool, bool], n_latents: int):
+    def __init__(self, policy: ChunkPolicy, layout: tuple[bool, bool, bool]):
         super().__init__()
         self.policy = policy  # a submodule here (the tracer needs the weights as parameters); this wrapper
         # itself lives outside the policy's module tree (ChunkPolicy._fast), so state_dict() is unchanged
-        self.layout, self.n_latents = layout, n_latents
+        self.layout = layout
 
     def forward(self, *flat):
         it = iter(flat)
@@ -276,9 +276,8 @@ class _CompiledCall:
         self.backend, self.compile_kwargs = backend, dict(compile_kwargs)
         self._cache: dict = {}
 
-    def _build(self, policy: ChunkPolicy, args: tuple, layout: tuple[bool, bool, bool], obs, pix, prev, num_prev,
-               is_init):
-        feed = _LatentFeed()  # recording pass: which random draws does one call make?
+    def _build(self, policy: ChunkPolicy, obs, pix, prev, num_prev, is_init):
+        feed = _LatentFeed(device=prev.device)  # recording pass: which random draws does one call make?
         object.__setattr__(policy, "_latent_feed", feed)
         try:
             with torch.no_grad():
@@ -286,8 +285,9 @@ class _CompiledCall:
         finally:
             object.__setattr__(policy, "_latent_feed", None)
         shapes = feed.shapes
-        module = _WholeCall(policy, layout, len(shapes)).eval()
-        example = args + tuple(torch.zeros(s, device=prev.device) for s in shapes)
+        module = _WholeCall(policy, (obs is not None, pix is not None, is_init is not None)).eval()
+        example = _present(obs, pix, prev, num_prev, is_init) + tuple(torch.zeros(s, device=prev.device)
+                                                                      for s in shapes)
         if self.backend == "jit":
             with torch.no_grad(), warnings.catch_warnings():
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)  # python-float sampler constants
@@ -307,18 +307,17 @@ class _CompiledCall:
                None if is_init is None else is_init.shape, zero)
         entry = self._cache.get(key)
         if entry is None:
-            layout = (obs is not None, pix is not None, is_init is not None)
-            args = tuple(a for a in (obs, pix, prev, num_prev, is_init) if a is not None)
-            fn, shapes = self._build(policy, args, layout, obs, pix, prev, num_prev, is_init)
+            fn, shapes = self._build(policy, obs, pix, prev, num_prev, is_init)
             zeros = tuple(torch.zeros(s, device=prev.device) for s in shapes) if zero else None  # reused: the
             entry = self._cache[key] = (fn, shapes, zeros)  # graph never writes into its inputs
         fn, shapes, latents = entry
         if latents is None:
             latents = tuple(initial_noise(s, 1.0, device=prev.device, generator=policy.generator,
                                           default=policy.default_interaction_type) for s in shapes)
-        if is_init is None:
-            out = fn(obs, prev, num_prev, *latents) if pix is None else (
-                fn(pix, prev, num_prev, *latents) if obs is None else fn(obs, pix, prev, num_prev, *latents))
-        else:
-            out = fn(*(a for a in (obs, pix, prev, num_prev, is_init) if a is not None), *latents)
+        out = fn(*_present(obs, pix, prev, num_prev, is_init), *latents)
         return (out[0], out[1]) if len(out) == 2 else (out[0], None)
+
+
+def _present(*tensors) -> tuple:
+    """The given inputs in order, without the absent (``None``) ones: the positional layout of the graph."""
+    return tuple(t for t in tensors if t is not None)
