@@ -142,11 +142,13 @@ def test_actor_rejects_bad_inputs():
         FRMDActor(_net(), _normalizer(), DT)
 
 
-def test_jit_fast_path_matches_eager():
+@pytest.mark.parametrize("backend", ["jit", "eager"])
+def test_fast_path_matches_eager(backend):
+    """``jit`` and ``torch.compile`` (dynamo with ``fullgraph=True``: a graph break would raise) agree with eager."""
     actor = FRMDActor(ConsistencyModel(_net()), _normalizer(), DT, num_steps=2).eval()
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         ref = actor(_env_td())
-        actor.compile(backend="jit")
+        actor.compile(backend=backend, **({} if backend == "jit" else {"fullgraph": True}))
         fast = actor(_env_td())
         fast_b1 = actor(_env_td(b=1))  # a new shape re-traces
         ref_b1 = actor.eager()(_env_td(b=1))

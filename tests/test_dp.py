@@ -74,10 +74,12 @@ def test_network_and_policy_shapes_ranges_and_nfe():
         pol(env_td(1, obs_dim=7))
 
 
+@pytest.mark.parametrize("backend", ["jit", "eager"])
 @pytest.mark.parametrize("sampler", ["ddim", "ddpm"])
-def test_compiled_whole_call_matches_eager(sampler):
-    """``compile("jit")`` traces DDIM/DDPM sampling as one graph; DDPM's per-step noise enters as graph inputs,
-    so a seeded RANDOM call reproduces the eager chunk and a DETERMINISTIC call the noise-free one."""
+def test_compiled_whole_call_matches_eager(sampler, backend):
+    """``compile("jit")`` traces DDIM/DDPM sampling as one graph (and dynamo captures it as one graph:
+    ``fullgraph=True`` raises on a break); DDPM's per-step noise enters as graph inputs, so a seeded RANDOM call
+    reproduces the eager chunk and a DETERMINISTIC call the noise-free one."""
     torch.manual_seed(0)
     net = DiffusionUnet(5, 2, down_dims=(16, 32, 64))
     pol = DiffusionPolicy(net, Normalizer.identity(5, 2), dt=0.1, sampler=sampler, num_steps=4,
@@ -87,7 +89,8 @@ def test_compiled_whole_call_matches_eager(sampler):
         for mode in (ExplorationType.RANDOM, ExplorationType.DETERMINISTIC):
             with set_exploration_type(mode):
                 ref = pol.eager().set_seed(1)(td.clone())["action_chunk"]
-                fast = pol.compile("jit").set_seed(1)(td.clone())["action_chunk"]
+                kw = {} if backend == "jit" else {"fullgraph": True}
+                fast = pol.compile(backend, **kw).set_seed(1)(td.clone())["action_chunk"]
             torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-5)
 
 

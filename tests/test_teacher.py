@@ -249,7 +249,8 @@ def test_compiled_fast_path_matches_eager(backend):
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         ref = teacher(td.clone())
         assert len(calls) == teacher.nfe
-        assert teacher.compile(backend=backend) is teacher and set(teacher.state_dict()) == keys
+        kwargs = {} if backend == "jit" else {"fullgraph": True}  # one dynamo graph: a break would raise
+        assert teacher.compile(backend=backend, **kwargs) is teacher and set(teacher.state_dict()) == keys
         teacher(td.clone())  # builds the graph
         calls.clear()
         fast = teacher(td.clone())

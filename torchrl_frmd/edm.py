@@ -12,7 +12,7 @@ DPM-Solver++), Scheikl et al. 2024 (MPD), FRMD (Eq. 11).
 from __future__ import annotations
 
 import math
-from typing import Callable
+from typing import Callable, Sequence
 
 import torch
 
@@ -222,8 +222,9 @@ def nfe(method: str, num_steps: int) -> int:
     raise ValueError(f"unknown sampler {method!r}; expected one of {SAMPLERS}")
 
 
-def sample(denoiser: Denoiser, x: torch.Tensor, sigmas: torch.Tensor, method: str = "euler") -> torch.Tensor:
-    """Integrate the probability-flow ODE along ``sigmas`` (decreasing, ending in 0) from ``x``.
+def sample(denoiser: Denoiser, x: torch.Tensor, sigmas: torch.Tensor | Sequence[float],
+           method: str = "euler") -> torch.Tensor:
+    """Integrate the probability-flow ODE along ``sigmas`` (decreasing, ending in 0; a tensor or floats) from ``x``.
 
     Methods: ``"euler"``/``"ddim"`` (1st order, 1 NFE per step), ``"heun"`` (Karras et al. 2022, Alg. 2;
     2n-1 NFE), ``"dpmpp_2m"`` (DPM-Solver++(2M), Lu et al. 2022b, Alg. 2, in the sigma parameterisation:

@@ -141,6 +141,21 @@ class MPDTeacher(ChunkPolicy):
         return edm.make_schedule(self.schedule, self.num_steps, self.sigma_min, self.sigma_max, device=device,
                                  dtype=dtype, **kw)
 
+    def sigma_values(self) -> tuple[float, ...]:
+        """:meth:`sigmas` as Python floats (float32-rounded), cached per sampler setting.
+
+        The sampler loop reads these, so a ``torch.compile`` trace of the whole call sees constants instead of
+        breaking its graph on ``float(tensor)``.
+        """
+        key = (self.schedule, self.num_steps, self.sigma_min, self.sigma_max, self.rho)
+        cached = self._sigma_cache
+        if cached is None or cached[0] != key:
+            cached = (key, tuple(float(v) for v in self.sigmas(device="cpu")))
+            object.__setattr__(self, "_sigma_cache", cached)
+        return cached[1]
+
+    _sigma_cache = None
+
     @property
     def nfe(self) -> int:
         """Denoiser evaluations per chunk."""
@@ -169,7 +184,7 @@ class MPDTeacher(ChunkPolicy):
             return traj  # (B, H, D)
 
         with _eval_mode(self.denoiser):
-            chunk = edm.sample(denoise, x, self.sigmas(x.device, x.dtype), self.sampler)  # (B, H, D)
+            chunk = edm.sample(denoise, x, self.sigma_values(), self.sampler)  # (B, H, D)
         return chunk, last["params"]
 
     def _generate(self, observation, pixels, init_pos, init_vel):

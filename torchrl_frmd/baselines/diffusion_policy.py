@@ -139,9 +139,9 @@ class DDPMSchedule(nn.Module):
 
         ``x_prev = sqrt(abar_prev) x0_hat + sqrt(1 - abar_prev) eps``, with abar_prev = 1 after the last step.
         """
-        ts = self.ddim_timesteps(num_steps)
+        self.ddim_timesteps(num_steps)  # validates num_steps
         stride = self.num_train_timesteps // num_steps
-        for t in ts.tolist():
+        for t in range((num_steps - 1) * stride, -1, -stride):  # the same values as Python ints (no graph break)
             tt = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
             eps = eps_fn(x, tt)  # (B, H, D)
             a_t = self.abar[t].to(x.dtype)
