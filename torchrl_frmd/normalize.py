@@ -41,6 +41,22 @@ class Normalizer(nn.Module):
         self.register_buffer("obs_scale", obs_scale.detach().float().clone())
         self.register_buffer("action_min", action_min.detach().float().clone())
         self.register_buffer("action_max", action_max.detach().float().clone())
+        # the same maps as one fused multiply-add each (derived, not saved; refreshed on load_state_dict)
+        for name in ("_obs_gain", "_obs_shift", "_act_gain", "_act_shift", "_unact_gain", "_unact_shift"):
+            self.register_buffer(name, torch.empty(0), persistent=False)
+        self._refresh_affine()
+        self.register_load_state_dict_post_hook(lambda module, _keys: module._refresh_affine())
+
+    @torch.no_grad()
+    def _refresh_affine(self) -> None:
+        """Recompute the gain/shift pairs from the saved statistics: ``y = x * gain + shift``."""
+        half = (self.action_max - self.action_min) / 2
+        self._obs_gain = 1 / self.obs_scale
+        self._obs_shift = -self.obs_loc / self.obs_scale
+        self._act_gain = 1 / half
+        self._act_shift = -self.action_min / half - 1
+        self._unact_gain = half
+        self._unact_shift = self.action_min + half
 
     @classmethod
     def from_data(cls, observations: torch.Tensor, actions: torch.Tensor, *, std_floor: float = 1e-2,
@@ -73,13 +89,16 @@ class Normalizer(nn.Module):
         return self.action_min.shape[-1]
 
     def normalize_obs(self, obs: torch.Tensor) -> torch.Tensor:
-        return (obs - self.obs_loc) / self.obs_scale
+        """``(obs - obs_loc) / obs_scale``, as one fused multiply-add."""
+        return torch.addcmul(self._obs_shift, obs, self._obs_gain)
 
     def normalize_action(self, action: torch.Tensor) -> torch.Tensor:
-        return 2 * (action - self.action_min) / (self.action_max - self.action_min) - 1
+        """``2 (a - a_min) / (a_max - a_min) - 1``, as one fused multiply-add."""
+        return torch.addcmul(self._act_shift, action, self._act_gain)
 
     def unnormalize_action(self, action: torch.Tensor) -> torch.Tensor:
-        return (action + 1) / 2 * (self.action_max - self.action_min) + self.action_min
+        """``(a + 1) / 2 (a_max - a_min) + a_min``, as one fused multiply-add."""
+        return torch.addcmul(self._unact_shift, action, self._unact_gain)
 
     def extra_repr(self) -> str:
         return f"obs_dim={self.obs_dim}, action_dim={self.action_dim}"
@@ -107,7 +126,8 @@ def init_conditions(prev_action_norm: torch.Tensor, num_prev: torch.Tensor, dt: 
         >>> bool((p == 0).all() and (v == 0).all())
         True
     """
-    n = num_prev.reshape(*prev_action_norm.shape[:-2], 1).to(prev_action_norm.dtype)
+    shape = (*prev_action_norm.shape[:-2], 1)
+    n = num_prev if num_prev.shape == shape else num_prev.reshape(shape)  # integer or float counts alike
     last, before = prev_action_norm[..., -1, :], prev_action_norm[..., -2, :]
     init_pos = last * (n >= 1)
     init_vel = (last - before) / dt * (n >= 2)

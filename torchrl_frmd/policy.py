@@ -92,6 +92,7 @@ class ChunkPolicy(TensorDictModuleBase):
                  writes_params: bool = True):
         super().__init__()
         self.normalizer = normalizer
+        self._obs_dim = normalizer.obs_dim  # read on every call (buffer shapes never change)
         self.dt = float(dt)
         self.use_state, self.use_pixels, self.clip = use_state, use_pixels, clip
         self.default_interaction_type = default_interaction_type
@@ -127,7 +128,7 @@ class ChunkPolicy(TensorDictModuleBase):
         obs = pix = None
         if self.use_state:
             obs = flat.get(K.OBSERVATION)
-            if obs.shape[-1] != self.normalizer.obs_dim:
+            if obs.shape[-1] != self._obs_dim:
                 raise ValueError(f"observation has {obs.shape[-1]} features, the policy was trained on "
                                  f"{self.normalizer.obs_dim}")
             if obs.ndim == 2:  # (B, S) -> a single frame
@@ -142,12 +143,14 @@ class ChunkPolicy(TensorDictModuleBase):
 
     def _normalize(self, obs, pix, prev, num_prev, is_init=None):
         """Raw tensors -> normalised ``(observation, pixels, init_pos, init_vel)`` (pure tensor code)."""
+        # (every op here runs once per call, also inside the compiled graph: no-op casts and reshapes are skipped)
         if is_init is not None:  # a fresh episode has no previous action, whatever the cache says
-            num_prev = num_prev * (~is_init.reshape(num_prev.shape)).to(num_prev.dtype)
+            num_prev = torch.where(_like(is_init, num_prev), 0, num_prev)
         if obs is not None:
-            obs = self.normalizer.normalize_obs(obs.float())
-        ref = obs if obs is not None else pix.float()
-        init_pos, init_vel = init_conditions(self.normalizer.normalize_action(prev.to(ref.dtype)), num_prev, self.dt)
+            obs = self.normalizer.normalize_obs(obs if obs.dtype == torch.float32 else obs.float())
+        dtype = obs.dtype if obs is not None else torch.float32
+        prev = prev if prev.dtype == dtype else prev.to(dtype)
+        init_pos, init_vel = init_conditions(self.normalizer.normalize_action(prev), num_prev, self.dt)
         return obs, pix, init_pos, init_vel
 
     def normalized_inputs(self, tensordict: TensorDictBase):
@@ -164,7 +167,7 @@ class ChunkPolicy(TensorDictModuleBase):
         chunk_n, params = out if isinstance(out, tuple) else (out, None)
         chunk = self.normalizer.unnormalize_action(chunk_n)
         if self.clip:
-            chunk = torch.maximum(torch.minimum(chunk, self.normalizer.action_max), self.normalizer.action_min)
+            chunk = torch.clamp(chunk, self.normalizer.action_min, self.normalizer.action_max)
         return chunk, params
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -316,6 +319,11 @@ class _CompiledCall:
                                           default=policy.default_interaction_type) for s in shapes)
         out = fn(*_present(obs, pix, prev, num_prev, is_init), *latents)
         return (out[0], out[1]) if len(out) == 2 else (out[0], None)
+
+
+def _like(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+    """``t`` reshaped to ``ref``'s shape, without a reshape op when it already has it."""
+    return t if t.shape == ref.shape else t.reshape(ref.shape)
 
 
 def _present(*tensors) -> tuple:
