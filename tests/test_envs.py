@@ -13,8 +13,8 @@ from torchrl.envs.utils import check_env_specs, step_mdp  # noqa: E402
 
 from torchrl_frmd import keys as K  # noqa: E402
 from torchrl_frmd.envs import PreviousActions, make_batched_env, make_env  # noqa: E402
-from torchrl_frmd.tasks import (DEMO_SEED_BASE, EVAL_SEED_BASE, SUITE, demo_seeds, eval_seeds,  # noqa: E402
-                                get_task, metaworld_task_names)
+from torchrl_frmd.tasks import (DEMO_SEED_BASE, EVAL_SEED_BASE, SUITE, VALIDATION_SEED_BASE,  # noqa: E402
+                                demo_seeds, eval_seeds, get_task, metaworld_task_names, validation_seeds)
 
 torch.set_num_threads(1)
 _has_maniskill = True
@@ -60,10 +60,30 @@ def test_unknown_maniskill_task():
 
 
 def test_seed_sets_disjoint():
-    demo, ev = set(demo_seeds(1000)), set(eval_seeds(50))
+    demo, ev, val = set(demo_seeds(1000)), set(eval_seeds(50)), set(validation_seeds(50))
     assert not demo & ev and min(ev) == EVAL_SEED_BASE and min(demo) == DEMO_SEED_BASE
+    assert not val & ev and not val & demo and min(val) == VALIDATION_SEED_BASE
     with pytest.raises(ValueError, match="overlap"):
         demo_seeds(10, base=EVAL_SEED_BASE - 5)
+    with pytest.raises(ValueError, match="n must be"):
+        eval_seeds(VALIDATION_SEED_BASE - EVAL_SEED_BASE + 1)  # would run into the validation seeds
+
+
+def test_in_training_rollouts_use_validation_seeds(monkeypatch):
+    """The rollouts that pick best.pt must not see the final evaluation's episodes (selection bias)."""
+    import torchrl_frmd.eval as ev_mod
+    from torchrl_frmd.train import rollout_evaluator
+
+    seen = {}
+
+    def fake_rollout(policy, task, episodes, *, seeds, **kw):
+        seen["seeds"] = list(seeds)
+        return type("R", (), {"success_rate": 0.5, "lengths": [10]})()
+
+    monkeypatch.setattr(ev_mod, "evaluate", fake_rollout)
+    out = rollout_evaluator(lambda m: m, "metaworld/reach-v3", episodes=3)(None, 0)
+    assert seen["seeds"] == validation_seeds(3) and not set(seen["seeds"]) & set(eval_seeds(1000))
+    assert out["success_rate"] == 0.5
 
 
 def test_missing_extra_message(monkeypatch):

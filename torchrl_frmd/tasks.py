@@ -6,7 +6,9 @@ Task ids are namespaced strings, ``"metaworld/<name>-v3"`` or ``"maniskill/<EnvI
 task or ManiSkill env id still resolves through :func:`get_task`, with the simulator's defaults.
 
 Seeds (protocol §2-§3): demos use episode seeds ``DEMO_SEED_BASE + k`` (k < ``EVAL_SEED_BASE``), evaluation
-uses :func:`eval_seeds`, so the two sets are disjoint by construction.
+uses :func:`eval_seeds`, so the two sets are disjoint by construction. The rollouts *during* training that pick
+``best.pt`` use :func:`validation_seeds`, a third disjoint set, so a final evaluation of ``best.pt`` on the
+evaluation seeds is not biased by the selection.
 
 Examples:
     >>> spec = get_task("metaworld/drawer-open-v3")
@@ -16,8 +18,8 @@ Examples:
     (3, 12)
     >>> get_task("maniskill/PlugCharger-v1").max_steps
     300
-    >>> eval_seeds(3)
-    [100000, 100001, 100002]
+    >>> eval_seeds(3), validation_seeds(2)
+    ([100000, 100001, 100002], [200000, 200001])
 """
 
 from __future__ import annotations
@@ -26,13 +28,16 @@ import dataclasses
 import difflib
 from typing import Optional
 
-__all__ = ["TaskSpec", "SUITE", "get_task", "eval_seeds", "demo_seeds", "DEMO_SEED_BASE", "EVAL_SEED_BASE",
+__all__ = ["TaskSpec", "SUITE", "get_task", "eval_seeds", "validation_seeds", "demo_seeds", "DEMO_SEED_BASE",
+           "EVAL_SEED_BASE", "VALIDATION_SEED_BASE",
            "metaworld_task_names", "maniskill_task_names", "MISSING_EXTRA", "mujoco_gl_defaults"]
 
 #: first episode seed of expert demonstrations (demo k uses ``DEMO_SEED_BASE + k`` or a later seed on failure)
 DEMO_SEED_BASE = 0
 #: first evaluation seed; demo seeds are always below it
 EVAL_SEED_BASE = 100_000
+#: first validation seed (in-training rollouts for checkpoint selection); evaluation seeds stay below it
+VALIDATION_SEED_BASE = 200_000
 
 METAWORLD_DT = 0.0125  # frame_skip 5 x 2.5 ms (80 Hz)
 MANISKILL_DT = 0.05  # 20 Hz control
@@ -115,9 +120,17 @@ _MANISKILL_EXTRA_LIMITS = {"LiftPegUpright-v1": 250, "PullCubeTool-v1": 350, "St
 
 def eval_seeds(n: int) -> list[int]:
     """The first ``n`` evaluation episode seeds (protocol §2: 100000, 100001, ...)."""
+    if not 0 <= n <= VALIDATION_SEED_BASE - EVAL_SEED_BASE:
+        raise ValueError(f"n must be in [0, {VALIDATION_SEED_BASE - EVAL_SEED_BASE}], got {n}")
+    return list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + n))
+
+
+def validation_seeds(n: int) -> list[int]:
+    """The first ``n`` validation episode seeds (200000, 200001, ...): the in-training rollouts that select
+    ``best.pt``; disjoint from the demo and the evaluation seeds."""
     if n < 0:
         raise ValueError(f"n must be >= 0, got {n}")
-    return list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + n))
+    return list(range(VALIDATION_SEED_BASE, VALIDATION_SEED_BASE + n))
 
 
 def demo_seeds(n: int, base: int = DEMO_SEED_BASE) -> list[int]:

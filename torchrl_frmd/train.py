@@ -804,8 +804,9 @@ def rollout_evaluator(policy_factory: Callable[[nn.Module], nn.Module], task: st
     """An ``evaluate(model, step)`` callback: build the policy around ``model`` and roll it out.
 
     ``torchrl_frmd.eval.evaluate`` is imported lazily (at the first evaluation). Episodes use the task's
-    held-out evaluation seeds (``torchrl_frmd.tasks.eval_seeds``) unless ``seeds`` is given, so every
-    evaluation of a run sees the same episodes. The env is built with the dataset's ``frame_stack`` and
+    validation seeds (``torchrl_frmd.tasks.validation_seeds``, disjoint from the demo and the final evaluation
+    seeds, since these rollouts pick ``best.pt``) unless ``seeds`` is given, so every evaluation of a run sees
+    the same episodes. The env is built with the dataset's ``frame_stack`` and
     ``image_size`` so that it produces the windows the model was trained on.
     """
 
@@ -815,7 +816,7 @@ def rollout_evaluator(policy_factory: Callable[[nn.Module], nn.Module], task: st
 
         from torchrl_frmd.envs import make_env
         from torchrl_frmd.eval import evaluate as rollout
-        from torchrl_frmd.tasks import eval_seeds
+        from torchrl_frmd.tasks import validation_seeds
 
         policy = policy_factory(model)
         env_kw = {"obs": obs_mode, "frame_stack": frame_stack, "max_steps": max_steps, "terminate_on_success": True}
@@ -825,7 +826,7 @@ def rollout_evaluator(policy_factory: Callable[[nn.Module], nn.Module], task: st
               "env_factory": functools.partial(make_env, task, **env_kw), **eval_kwargs}
         accepted = inspect.signature(rollout).parameters
         kw = {k: v for k, v in kw.items() if k in accepted}
-        ep_seeds = list(seeds) if seeds is not None else list(eval_seeds(episodes))
+        ep_seeds = list(seeds) if seeds is not None else list(validation_seeds(episodes))
         res = rollout(policy, task, len(ep_seeds), seeds=ep_seeds, **kw)
         out = {"success_rate": float(res.success_rate)}
         lengths = getattr(res, "lengths", None)
