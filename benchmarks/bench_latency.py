@@ -12,7 +12,10 @@ policy alike instead of biasing one ratio. Each thread count (1, 2) runs in its 
 Ratios: ``teacher_k / FRMD`` against the ceiling ``NFE_k / NFE_FRMD`` (= k for the DDIM/Euler teacher):
 the policies share all per-call overhead except the network evaluations, so the ratio can only approach
 the ceiling. Also ``FRMD / bare forward``: the cost of everything around the one network evaluation
-(normalisation, init conditions, scalings, un-normalisation, TensorDict wiring).
+(normalisation, init conditions, scalings, un-normalisation, TensorDict wiring). The last column,
+``teacher_k / (k * bare forward)``, is the fraction of the ceiling that a one-NFE policy with *no* overhead at all
+(the bare network call) would reach: when it is below 1, the teacher's back-to-back network evaluations inside
+one call are cheaper than a stand-alone one (warm caches, one graph entry), which no one-step policy can recover.
 
 p10 is printed beside the protocol's quantiles: on a shared, overloaded machine it is the least
 contaminated estimate of the uncontended call time (report it as such, not as the protocol's number).
@@ -168,23 +171,24 @@ def table(results: list[dict], n_exec: int) -> str:
             lines.append("compile/trace time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in res["compile_s"].items())
                          + "\n")
         lines.append("| mode | policy | NFE | p50 ms | p90 ms | p99 ms | per env step p50 ms (n_exec=%d) | "
-                     "teacher/FRMD p50 | ceiling | ratio/ceiling | vs bare forward | p10 ms | ratio/ceiling p10 |"
-                     % n_exec)
-        lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+                     "teacher/FRMD p50 | ceiling | ratio/ceiling | vs bare forward | p10 ms | ratio/ceiling p10 | "
+                     "teacher/bare p50 / ceiling |" % n_exec)
+        lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for mode, rows in res["modes"].items():
             f = rows["frmd_1"]["p50"]
             bare = rows["bare_forward"]["p50"]
             f10, bare10 = rows["frmd_1"]["p10"], rows["bare_forward"]["p10"]
             for name, r in rows.items():
-                ratio = ceil = rc = vs = rc10 = ""
+                ratio = ceil = rc = vs = rc10 = rb = ""
                 if name.startswith("teacher_"):
                     ratio, ceil = r["p50"] / f, r["nfe"] / rows["frmd_1"]["nfe"]
                     rc, rc10 = f"{ratio / ceil:.3f}", f"{r['p10'] / f10 / ceil:.3f}"
+                    rb = f"{r['p50'] / bare / r['nfe']:.3f}"  # what a one-NFE call with no overhead would reach
                     ratio, ceil = f"{ratio:.2f}x", f"{ceil:.0f}x"
                 if name == "frmd_1":
                     vs = f"{f / bare:.3f}x (p10 {f10 / bare10:.3f}x)"
                 lines.append(f"| {mode} | {name} | {r['nfe']} | {r['p50']:.3f} | {r['p90']:.3f} | {r['p99']:.3f} | "
-                             f"{r['per_step_p50']:.4f} | {ratio} | {ceil} | {rc} | {vs} | {r['p10']:.3f} | {rc10} |")
+                             f"{r['per_step_p50']:.4f} | {ratio} | {ceil} | {rc} | {vs} | {r['p10']:.3f} | {rc10} | {rb} |")
     return "\n".join(lines)
 
 
