@@ -16,6 +16,8 @@ the ceiling. Also ``FRMD / bare forward``: the cost of everything around the one
 ``teacher_k / (k * bare forward)``, is the fraction of the ceiling that a one-NFE policy with *no* overhead at all
 (the bare network call) would reach: when it is below 1, the teacher's back-to-back network evaluations inside
 one call are cheaper than a stand-alone one (warm caches, one graph entry), which no one-step policy can recover.
+The *paired* ratio is computed within each round (the policies' medians in that round, timed back to back) and
+summarised by its median and range over the rounds: the spread of one run, which the pooled p50 hides.
 
 p10 is printed beside the protocol's quantiles: on a shared, overloaded machine it is the least
 contaminated estimate of the uncontended call time (report it as such, not as the protocol's number).
@@ -146,6 +148,7 @@ def worker(spec: dict) -> dict:
                     policy(td.clone())
             out.setdefault("compile_s", {})[mode] = time.perf_counter() - t0
         times = {name: [] for name in policies}
+        round_p50 = {name: [] for name in policies}  # per-round medians, for the paired ratios
         rounds = spec["rounds"]
         for r in range(rounds):
             for name, (policy, nfe) in policies.items():
@@ -153,14 +156,30 @@ def worker(spec: dict) -> dict:
                                     iters=-(-spec["iters"] // rounds), threads=None, n_exec=spec["n_exec"],
                                     nfe=nfe, flops=False, name=name)
                 times[name] += stats.times_ms
+                round_p50[name].append(stats.p50_ms)
         res = {}
         for name, (_, nfe) in policies.items():
             t = torch.tensor(times[name], dtype=torch.float64)
             q = {f"p{p}": float(torch.quantile(t, p / 100)) for p in (10, 50, 90, 99)}
             res[name] = {"nfe": nfe, "calls": len(times[name]), **q,
-                         "per_step_p50": q["p50"] / spec["n_exec"]}
+                         "per_step_p50": q["p50"] / spec["n_exec"], "round_p50": round_p50[name]}
         out["modes"][mode] = res
     return out
+
+
+def _paired(teacher: dict, frmd: dict, ceiling: float):
+    """(min, median, max) over rounds of ``teacher_p50 / FRMD_p50 / ceiling`` within each round, or None.
+
+    Each round times every policy back to back, so a slow minute of the shared machine hits both sides of a
+    round's ratio alike; the spread over rounds shows how far one run can be trusted.
+    """
+    a, b = teacher.get("round_p50"), frmd.get("round_p50")
+    if not a or not b or len(a) != len(b):
+        return None
+    ratios = sorted(x / y / ceiling for x, y in zip(a, b))
+    n = len(ratios)
+    median = ratios[n // 2] if n % 2 else (ratios[n // 2 - 1] + ratios[n // 2]) / 2
+    return ratios[0], median, ratios[-1]
 
 
 def table(results: list[dict], n_exec: int) -> str:
@@ -172,23 +191,26 @@ def table(results: list[dict], n_exec: int) -> str:
                          + "\n")
         lines.append("| mode | policy | NFE | p50 ms | p90 ms | p99 ms | per env step p50 ms (n_exec=%d) | "
                      "teacher/FRMD p50 | ceiling | ratio/ceiling | vs bare forward | p10 ms | ratio/ceiling p10 | "
-                     "teacher/bare p50 / ceiling |" % n_exec)
-        lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+                     "teacher/bare p50 / ceiling | paired ratio/ceiling, median (range) over rounds |" % n_exec)
+        lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for mode, rows in res["modes"].items():
             f = rows["frmd_1"]["p50"]
             bare = rows["bare_forward"]["p50"]
             f10, bare10 = rows["frmd_1"]["p10"], rows["bare_forward"]["p10"]
             for name, r in rows.items():
-                ratio = ceil = rc = vs = rc10 = rb = ""
+                ratio = ceil = rc = vs = rc10 = rb = rp = ""
                 if name.startswith("teacher_"):
                     ratio, ceil = r["p50"] / f, r["nfe"] / rows["frmd_1"]["nfe"]
                     rc, rc10 = f"{ratio / ceil:.3f}", f"{r['p10'] / f10 / ceil:.3f}"
                     rb = f"{r['p50'] / bare / r['nfe']:.3f}"  # what a one-NFE call with no overhead would reach
+                    paired = _paired(r, rows["frmd_1"], ceil)
+                    rp = "" if paired is None else f"{paired[1]:.3f} ({paired[0]:.3f}-{paired[2]:.3f})"
                     ratio, ceil = f"{ratio:.2f}x", f"{ceil:.0f}x"
                 if name == "frmd_1":
                     vs = f"{f / bare:.3f}x (p10 {f10 / bare10:.3f}x)"
                 lines.append(f"| {mode} | {name} | {r['nfe']} | {r['p50']:.3f} | {r['p90']:.3f} | {r['p99']:.3f} | "
-                             f"{r['per_step_p50']:.4f} | {ratio} | {ceil} | {rc} | {vs} | {r['p10']:.3f} | {rc10} | {rb} |")
+                             f"{r['per_step_p50']:.4f} | {ratio} | {ceil} | {rc} | {vs} | {r['p10']:.3f} | {rc10} | {rb} | "
+                             f"{rp} |")
     return "\n".join(lines)
 
 
