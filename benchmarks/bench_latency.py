@@ -45,8 +45,9 @@ import sys
 import time
 
 
-def build_policies(teacher: str | None, student: str | None, arch: dict, steps: list[int], sampler: str):
-    """``{name: (policy, nfe)}`` plus the example input; the bare network is a TensorDict module too."""
+def build_policies(teacher: str | None, student: str | None, arch: dict, steps: list[int], sampler: str,
+                   device: str = "cpu"):
+    """``{name: (policy, nfe)}`` plus the example input on ``device``; the bare network is a TensorDict module too."""
     import copy
 
     import torch
@@ -85,14 +86,17 @@ def build_policies(teacher: str | None, student: str | None, arch: dict, steps: 
             super().__init__()
             self.net = net
             obs_n, _, y0, dy0, _ = frmd.normalized_inputs(td)
-            self.args = (torch.zeros(1, den.horizon, den.action_dim), torch.full((1, 1, 1), 10.0), obs_n, y0, dy0)
+            self.args = (torch.zeros(1, den.horizon, den.action_dim, device=y0.device),
+                         torch.full((1, 1, 1), 10.0, device=y0.device), obs_n, y0, dy0)
 
         def forward(self, td):
             self.net(*self.args)
             return td
 
-    td = example_input(frmd)
-    policies["bare_forward"] = (Bare(copy.deepcopy(den).eval(), td), 1)
+    td = example_input(frmd).to(device)  # built on the CPU (seeded generator), then moved
+    for policy, _ in policies.values():
+        policy.to(device)
+    policies["bare_forward"] = (Bare(copy.deepcopy(den).eval().to(device), td), 1)
     return policies, td
 
 
@@ -139,7 +143,8 @@ def worker(spec: dict) -> dict:
     set_threads(spec["threads"])
     out = {"threads": spec["threads"], "hardware": hardware_string(), "modes": {}}
     for mode in spec["modes"]:
-        policies, td = build_policies(spec["teacher"], spec["student"], spec["arch"], spec["steps"], spec["sampler"])
+        policies, td = build_policies(spec["teacher"], spec["student"], spec["arch"], spec["steps"], spec["sampler"],
+                                      spec.get("device", "cpu"))
         if mode != "eager":
             t0 = time.perf_counter()
             apply_fast_path(policies, mode)
@@ -229,6 +234,7 @@ def main(argv=None) -> int:
     p.add_argument("--iters", type=int, default=300)
     p.add_argument("--rounds", type=int, default=10, help="interleaved rounds per policy (iters split over them)")
     p.add_argument("--n-exec", type=int, default=12)
+    p.add_argument("--device", default="cpu", help="cpu or cuda (GPU timings synchronise before each clock read)")
     p.add_argument("--arch", default="obs_dim=39,action_dim=4,dt=0.0125,n_layers=4,d_model=128,n_heads=4",
                    help="random-network architecture when no --teacher is given (cpu-small preset, MetaWorld)")
     p.add_argument("--json", default=None, help="also write the raw results here")
@@ -247,7 +253,8 @@ def main(argv=None) -> int:
     results = []
     for threads in a.threads:
         spec = dict(threads=threads, modes=modes, teacher=a.teacher, student=a.student, arch=arch, steps=a.steps,
-                    sampler=a.sampler, warmup=a.warmup, iters=a.iters, rounds=a.rounds, n_exec=a.n_exec)
+                    sampler=a.sampler, warmup=a.warmup, iters=a.iters, rounds=a.rounds, n_exec=a.n_exec,
+                    device=a.device)
         env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
         proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], capture_output=True,
                               text=True, env=env)
