@@ -1,5 +1,7 @@
 """Normalizer: the fused multiply-add maps equal the closed forms, and loading statistics refreshes them."""
 
+import pickle
+
 import torch
 
 from torchrl_frmd.normalize import Normalizer, init_conditions
@@ -41,3 +43,18 @@ def test_init_conditions_accept_integer_and_float_counts():
         pos, vel = init_conditions(prev, counts, dt=0.1)
         torch.testing.assert_close(pos, torch.tensor([[0.1, -0.2], [0.5, 0.1], [0.0, 0.0]]))
         torch.testing.assert_close(vel, torch.tensor([[1.0, -2.0], [0.0, 0.0], [0.0, 0.0]]))
+
+
+def test_normalizer_and_policies_pickle():
+    """Multi-process collectors and spawn workers pickle the policy: no lambdas in the module's hooks."""
+    from torchrl_frmd.actor import ConsistencyModel, FRMDActor
+    from torchrl_frmd.networks import MPDDenoiser
+
+    norm = _norm(0)
+    clone = pickle.loads(pickle.dumps(norm))
+    x = torch.randn(4, 3)
+    torch.testing.assert_close(clone.normalize_action(x), norm.normalize_action(x), atol=0, rtol=0)
+    clone.load_state_dict(_norm(5).state_dict())  # the hook survives the round trip
+    torch.testing.assert_close(clone.normalize_action(x), _norm(5).normalize_action(x), atol=0, rtol=0)
+    actor = FRMDActor(ConsistencyModel(MPDDenoiser(7, 3, dt=0.1, n_layers=1, d_model=16, n_heads=2)), norm, 0.1)
+    pickle.loads(pickle.dumps(actor))

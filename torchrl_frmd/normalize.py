@@ -45,7 +45,7 @@ class Normalizer(nn.Module):
         for name in ("_obs_gain", "_obs_shift", "_act_gain", "_act_shift", "_unact_gain", "_unact_shift"):
             self.register_buffer(name, torch.empty(0), persistent=False)
         self._refresh_affine()
-        self.register_load_state_dict_post_hook(lambda module, _keys: module._refresh_affine())
+        self.register_load_state_dict_post_hook(_refresh_after_load)  # a module-level function: picklable
 
     @torch.no_grad()
     def _refresh_affine(self) -> None:
@@ -102,6 +102,10 @@ class Normalizer(nn.Module):
 
     def extra_repr(self) -> str:
         return f"obs_dim={self.obs_dim}, action_dim={self.action_dim}"
+
+
+def _refresh_after_load(module: Normalizer, incompatible_keys) -> None:
+    module._refresh_affine()
 
 
 def init_conditions(prev_action_norm: torch.Tensor, num_prev: torch.Tensor, dt: float):
