@@ -69,6 +69,19 @@ def test_seed_sets_disjoint():
         eval_seeds(VALIDATION_SEED_BASE - EVAL_SEED_BASE + 1)  # would run into the validation seeds
 
 
+def test_batched_env_seed_stride_for_several_workers():
+    env = make_batched_env("metaworld/reach-v3", 2, seed=10, seed_stride=4, max_steps=5)
+    try:
+        first = env.reset()["episode_seed"].flatten().tolist()
+        env.rollout(20, break_when_any_done=False)  # 5-step episodes: every env resets
+        later = env.reset()["episode_seed"].flatten().tolist()
+    finally:
+        env.close()
+    assert first == [10, 11] and all(s >= 14 and (s - 10) % 4 in (0, 1) for s in later)  # worker 1 would use 12, 13
+    with pytest.raises(ValueError, match="seed_stride"):
+        make_batched_env("metaworld/reach-v3", 2, seed_stride=1)
+
+
 def test_in_training_rollouts_use_validation_seeds(monkeypatch):
     """The rollouts that pick best.pt must not see the final evaluation's episodes (selection bias)."""
     import torchrl_frmd.eval as ev_mod

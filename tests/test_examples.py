@@ -62,6 +62,17 @@ def test_collector_rollout_replans_every_12_steps():
     assert "60 frames" in out and "3 actor calls" in out
 
 
+def test_collector_rollout_in_worker_processes_with_disjoint_seeds():
+    """``Collector(..., num_collectors=2)`` (MultiSyncCollector): the actor runs in two worker processes, still
+    replans every 12 steps, and the workers play different episodes (4 distinct seeds for 4 episodes)."""
+    out = _run("collector_rollout.py", "--num-collectors", "2", "--num-envs", "1", "--total-frames", "80",
+               "--frames-per-batch", "80", "--max-steps", "20")
+    assert "batch 0: (2, 1, 40) (workers x envs x steps)" in out and "from 2 worker processes" in out
+    assert "counter of env 0: [1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 1, 2]" in out
+    seeds = json.loads(re.search(r"episode seeds (\[[^\]]*\])", out).group(1))
+    assert seeds == [0, 1, 2, 3]  # 2 workers x 2 episodes of 20 steps; one shared seed would give [0, 1]
+
+
 @pytest.mark.parametrize("iterations,optim_steps", [(3, 2)])
 def test_distill_with_torchrl_trainer(iterations, optim_steps):
     out = _run("distill_with_torchrl_trainer.py", "--iterations", str(iterations), "--optim-steps", str(optim_steps))

@@ -120,11 +120,14 @@ def make_env(task: str | TaskSpec, *, obs: str = "state", seed: int = 0, frame_s
 
 
 def make_batched_env(task: str | TaskSpec, num_envs: int, *, parallel: bool = False, seed: int = 0,
-                     **kwargs) -> SerialEnv | ParallelEnv:
+                     seed_stride: int | None = None, **kwargs) -> SerialEnv | ParallelEnv:
     """``num_envs`` copies of :func:`make_env` in a ``SerialEnv`` (default) or ``ParallelEnv``.
 
-    Worker i starts at episode seed ``seed + i`` with stride ``num_envs``, so episode seeds never repeat
-    across workers. Other keyword arguments go to :func:`make_env`.
+    Worker i starts at episode seed ``seed + i`` with stride ``seed_stride`` (default ``num_envs``), so episode
+    seeds never repeat across workers. Several such envs (one per process of a multi-process TorchRL
+    collector, ``E`` envs each) stay disjoint with ``seed=seed0 + w * E, seed_stride=W * E`` for worker
+    ``w`` of ``W`` (see ``examples/collector_rollout.py --num-collectors``). Other keyword arguments go to
+    :func:`make_env`.
 
     Examples:
         >>> env = make_batched_env("metaworld/reach-v3", 2, seed=10, max_steps=5)
@@ -135,8 +138,9 @@ def make_batched_env(task: str | TaskSpec, num_envs: int, *, parallel: bool = Fa
     """
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-    if "seed_stride" in kwargs:
-        raise TypeError("make_batched_env sets seed_stride itself (= num_envs)")
-    fns = [functools.partial(make_env, task, seed=seed + i, seed_stride=num_envs, **kwargs) for i in range(num_envs)]
+    stride = num_envs if seed_stride is None else int(seed_stride)
+    if stride < num_envs:
+        raise ValueError(f"seed_stride={stride} < num_envs={num_envs} would replay episode seeds across workers")
+    fns = [functools.partial(make_env, task, seed=seed + i, seed_stride=stride, **kwargs) for i in range(num_envs)]
     cls = ParallelEnv if parallel else SerialEnv
     return cls(num_envs, fns)
