@@ -200,9 +200,11 @@ def test_export_matches_eager():
 
 
 def test_compiled_network_stays_out_of_the_state_dict():
-    """torch.compile's wrapper must not register as a submodule (it would duplicate every weight)."""
+    """torch.compile's wrapper must not register as a submodule (it would duplicate every weight); the default
+    backend of a CPU policy is TorchScript (seconds to build, faster than inductor on the CPU)."""
     actor = FRMDActor(ConsistencyModel(_net()), _normalizer(), DT).eval()
     keys = set(actor.state_dict())
+    assert actor.compile()._fast.backend == "jit"
     actor.compile(backend="eager")
     assert set(actor.state_dict()) == keys and actor._fast is not None
     assert set(actor.eager().state_dict()) == keys and actor._fast is None
@@ -214,7 +216,7 @@ def test_inductor_fast_path_matches_eager():
     actor = FRMDActor(ConsistencyModel(_net()), _normalizer(), DT).eval()
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         ref = actor(_env_td())["action_chunk"]
-        fast = actor.compile()(_env_td())["action_chunk"]
+        fast = actor.compile(backend="inductor")(_env_td())["action_chunk"]
     torch.testing.assert_close(fast, ref, atol=1e-5, rtol=1e-5)
 
 

@@ -189,14 +189,15 @@ class ChunkPolicy(TensorDictModuleBase):
     _fast = None  # the compiled whole call (_CompiledCall), or None (eager); never a submodule/state_dict entry
     _latent_feed = None  # set only while the compiled graph runs or is traced
 
-    def compile(self, backend: str = "inductor", **compile_kwargs) -> "ChunkPolicy":
+    def compile(self, backend: str | None = None, **compile_kwargs) -> "ChunkPolicy":
         """Compile the whole tensor path of a call (in place; returns ``self``); see the module docstring.
 
         Args:
-            backend: any ``torch.compile`` backend (``"inductor"``, the default; ``"aot_eager"``, ...) or
-                ``"jit"`` (``torch.jit.trace`` + ``torch.jit.freeze``: seconds to build instead of minutes, and
-                the fastest on the 2-core CPU of ``docs/benchmarks.md``). The graph is built lazily at the first
-                call's input shapes (and exploration type) and rebuilt when they change.
+            backend: ``"jit"`` (``torch.jit.trace`` + ``torch.jit.freeze``) or any ``torch.compile`` backend
+                (``"inductor"``, ``"aot_eager"``, ...). ``None`` (default) picks ``"jit"`` for a policy on the CPU
+                -- seconds to build, and faster than inductor there (``docs/benchmarks.md``: FRMD 1.58 vs 2.08 ms,
+                inductor compiling for minutes) -- and ``"inductor"`` on an accelerator. The graph is built lazily
+                at the first call's input shapes (and exploration type) and rebuilt when they change.
             **compile_kwargs: forwarded to ``torch.compile`` (``dynamic`` defaults to False).
 
         The graph bakes in the current weights, sampler settings and eval mode: call :meth:`eager` (or
@@ -220,6 +221,9 @@ class ChunkPolicy(TensorDictModuleBase):
             (True, True)
         """
         self.eval()
+        if backend is None:
+            param = next(iter(self.parameters()), None)
+            backend = "jit" if param is None or param.device.type == "cpu" else "inductor"
         object.__setattr__(self, "_fast", _CompiledCall(backend, compile_kwargs))
         return self
 
