@@ -38,7 +38,6 @@ import platform
 import subprocess
 import sys
 import time
-import warnings
 from typing import Any
 
 import torch
@@ -416,16 +415,14 @@ class TracedNetwork:
         self._cache: dict = {}
 
     def __call__(self, x, sigma, observation, init_pos, init_vel, pixels=None):
-        args = tuple(a for a in (x, sigma, observation, init_pos, init_vel, pixels) if a is not None)
+        from torchrl_frmd.policy import _present, _trace_frozen
+
+        args = _present(x, sigma, observation, init_pos, init_vel, pixels)
         layout = (observation is not None, pixels is not None)
         key = (layout, tuple(a.shape for a in args), tuple(a.dtype for a in args))
         fn = self._cache.get(key)
-        if fn is None:
-            with torch.no_grad(), warnings.catch_warnings():
-                warnings.simplefilter("ignore", torch.jit.TracerWarning)  # shape checks become constants: fine,
-                # the cache key re-traces whenever a shape changes
-                traced = torch.jit.trace(_FlatCall(self.model, layout).eval(), args, check_trace=False)
-                fn = self._cache[key] = torch.jit.freeze(traced)
+        if fn is None:  # shape checks become constants in the trace: the key re-traces whenever a shape changes
+            fn = self._cache[key] = _trace_frozen(_FlatCall(self.model, layout).eval(), args)
         out = fn(*args)
         return (out[0], out[1]) if len(out) == 2 else (out[0], None)
 

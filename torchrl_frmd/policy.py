@@ -92,7 +92,6 @@ class ChunkPolicy(TensorDictModuleBase):
                  writes_params: bool = True):
         super().__init__()
         self.normalizer = normalizer
-        self._obs_dim = normalizer.obs_dim  # read on every call (buffer shapes never change)
         self.dt = float(dt)
         self.use_state, self.use_pixels, self.clip = use_state, use_pixels, clip
         self.default_interaction_type = default_interaction_type
@@ -128,7 +127,7 @@ class ChunkPolicy(TensorDictModuleBase):
         obs = pix = None
         if self.use_state:
             obs = flat.get(K.OBSERVATION)
-            if obs.shape[-1] != self._obs_dim:
+            if obs.shape[-1] != self.normalizer.obs_dim:
                 raise ValueError(f"observation has {obs.shape[-1]} features, the policy was trained on "
                                  f"{self.normalizer.obs_dim}")
             if obs.ndim == 2:  # (B, S) -> a single frame
@@ -148,8 +147,7 @@ class ChunkPolicy(TensorDictModuleBase):
             num_prev = torch.where(_like(is_init, num_prev), 0, num_prev)
         if obs is not None:
             obs = self.normalizer.normalize_obs(obs if obs.dtype == torch.float32 else obs.float())
-        dtype = obs.dtype if obs is not None else torch.float32
-        prev = prev if prev.dtype == dtype else prev.to(dtype)
+        prev = prev if prev.dtype == torch.float32 else prev.float()  # the network runs in float32
         init_pos, init_vel = init_conditions(self.normalizer.normalize_action(prev), num_prev, self.dt)
         return obs, pix, init_pos, init_vel
 
@@ -296,9 +294,7 @@ class _CompiledCall:
         example = _present(obs, pix, prev, num_prev, is_init) + tuple(torch.zeros(s, device=prev.device)
                                                                       for s in shapes)
         if self.backend == "jit":
-            with torch.no_grad(), warnings.catch_warnings():
-                warnings.simplefilter("ignore", torch.jit.TracerWarning)  # python-float sampler constants
-                fn = torch.jit.freeze(torch.jit.trace(module, example, check_trace=False))
+            fn = _trace_frozen(module, example)
         else:
             kw = {"dynamic": False, **self.compile_kwargs}
             fn = torch.compile(module, backend=self.backend, **kw)
@@ -323,6 +319,14 @@ class _CompiledCall:
                                           default=policy.default_interaction_type) for s in shapes)
         out = fn(*_present(obs, pix, prev, num_prev, is_init), *latents)
         return (out[0], out[1]) if len(out) == 2 else (out[0], None)
+
+
+def _trace_frozen(module: nn.Module, example: tuple):
+    """``torch.jit.freeze(torch.jit.trace(module, example))`` without autograd. The tracer's warnings are
+    silenced: python-float constants and shape checks are baked in, and callers re-trace per input signature."""
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        return torch.jit.freeze(torch.jit.trace(module, example, check_trace=False))
 
 
 def _like(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:

@@ -130,18 +130,23 @@ class DDPMSchedule(nn.Module):
 
     def ddim_timesteps(self, num_steps: int) -> torch.Tensor:
         """Descending DDIM timesteps ``(T // S) * [S-1, ..., 0]`` ("leading" spacing, as diffusers)."""
+        return torch.tensor(self._ddim_steps(num_steps))
+
+    def _ddim_steps(self, num_steps: int) -> list[int]:
+        """:meth:`ddim_timesteps` as Python ints: the sampler loop reads these (no graph break under dynamo)."""
         if not 1 <= num_steps <= self.num_train_timesteps:
             raise ValueError(f"DDIM num_steps must be in [1, {self.num_train_timesteps}], got {num_steps}")
-        return torch.arange(num_steps - 1, -1, -1) * (self.num_train_timesteps // num_steps)
+        stride = self.num_train_timesteps // num_steps
+        return list(range((num_steps - 1) * stride, -1, -stride))
 
     def ddim_sample(self, eps_fn, x: torch.Tensor, num_steps: int = 10) -> torch.Tensor:
         """Deterministic DDIM (Song et al. 2021, Eq. 12 with eta = 0); ``eps_fn(x, t (B,)) -> eps``.
 
         ``x_prev = sqrt(abar_prev) x0_hat + sqrt(1 - abar_prev) eps``, with abar_prev = 1 after the last step.
         """
-        self.ddim_timesteps(num_steps)  # validates num_steps
+        steps = self._ddim_steps(num_steps)  # validates num_steps
         stride = self.num_train_timesteps // num_steps
-        for t in range((num_steps - 1) * stride, -1, -stride):  # the same values as Python ints (no graph break)
+        for t in steps:
             tt = torch.full((x.shape[0],), t, dtype=torch.long, device=x.device)
             eps = eps_fn(x, tt)  # (B, H, D)
             a_t = self.abar[t].to(x.dtype)
