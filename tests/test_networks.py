@@ -24,7 +24,7 @@ def _inputs(b=5, seed=0):
     return x, obs, y0, dy0
 
 
-@pytest.mark.parametrize("backbone", ["transformer", "transformer_light", "mlp"])
+@pytest.mark.parametrize("backbone", ["transformer", "transformer_light", "mlp", "encoder", "encoder_pool"])
 def test_shapes_and_output_is_a_prodmp_trajectory(backbone):
     net = _net(backbone).eval()
     x, obs, y0, dy0 = _inputs()
@@ -45,6 +45,29 @@ def test_light_preset_and_alias():
     assert (cfg["n_layers"], cfg["d_model"]) == (BACKBONE_PRESETS["transformer_light"]["n_layers"], 128)
     with pytest.raises(ValueError, match="backbone"):
         MPDDenoiser(S, D, dt=0.1, backbone="unet")
+
+
+def test_encoder_backbone_attends_everywhere_and_reads_out_the_sigma_token():
+    net = _net("encoder").eval()
+    enc = net.backbone
+    assert isinstance(enc.layers, nn.TransformerEncoder) and enc.readout == "sigma"
+    with torch.no_grad():  # away from the N(0, 0.02) init, under which attention is nearly uniform and tiny
+        for p in enc.parameters():
+            p.normal_(0.0, 0.3)
+    memory, actions = torch.randn(5, 2 + M, 32), torch.randn(5, H, 32)
+    out = enc(actions, memory)
+    # full attention: the sigma token's output moves with the first action token and with the last one
+    for i in (0, H - 1):
+        a2 = actions.clone()
+        a2[:, i] += 1
+        assert not torch.allclose(enc(a2, memory), out)
+    # the read-out is token 0 of the full sequence (the sigma token), not the last token or the mean
+    full = enc.layers(torch.cat([enc.memory_mlp(memory), actions], dim=1))
+    torch.testing.assert_close(out, full[:, 0])
+    pool = _net("encoder_pool").eval()
+    pool.load_state_dict(net.state_dict())
+    torch.testing.assert_close(pool.backbone(actions, memory), full.mean(dim=1))
+    assert net.config["backbone"] == "encoder" and MPDDenoiser.from_config(net.config).backbone.readout == "sigma"
 
 
 def test_paper_size_parameter_count():
@@ -96,7 +119,7 @@ def test_network_sees_noise_level_observation_and_init_conditions():
     assert not torch.allclose(net(x2, 1.0, obs, y0, dy0)[1], p)
 
 
-@pytest.mark.parametrize("backbone", ["transformer", "mlp"])
+@pytest.mark.parametrize("backbone", ["transformer", "mlp", "encoder", "encoder_pool"])
 def test_gradients_reach_every_parameter_and_no_buffer(backbone):
     net = _net(backbone, encoder_kwargs=dict(state_mlp=True, state_hidden=8))
     x, obs, y0, dy0 = _inputs()

@@ -367,6 +367,10 @@ def test_presets_cover_every_stage_and_have_help():
     assert get_preset("distill", "paper").target_ema == 0.95 and paper.ema_decay == 0.999
     small = get_preset("teacher", "cpu-small")
     assert (small.n_layers, small.d_model, small.n_heads, small.batch_size) == (4, 128, 4, 128)
+    # docs/teacher.md: the cpu-small teacher is the full-attention encoder without dropout; the paper keeps MPD's
+    assert (small.backbone, small.dropout_attn) == ("encoder", 0.0)
+    assert (paper.backbone, get_preset("teacher", "micro").backbone) == ("transformer", "transformer")
+    assert get_preset("dp", "cpu-small").d_model == 128
     with pytest.raises(ValueError, match="unknown preset"):
         get_preset("teacher", "huge")
 

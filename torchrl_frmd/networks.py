@@ -20,9 +20,15 @@ observation instead: with a relative goal the network outputs ``g = target - y0`
 (calibration trap 5). ``dy0`` is a finite difference that reaches ~160 in normalised units per second at
 ``dt = 0.0125``; it enters as ``dy0 * dt`` (the last per-step change), which is O(0.01-1).
 
-Backbones (FRMD Table II): ``"transformer"`` (6 layers, 4 heads, 256 wide, attention dropout 0.3 -- the
-paper's), ``"transformer_light"`` (Transformer*: 4 layers, 128 wide) and ``"mlp"`` (all tokens flattened ->
-MLP). They share the tokens, the head and the decoder; only the mixing of tokens differs.
+Backbones. ``"transformer"`` is MPD's (6 layers, 4 heads, 256 wide, attention dropout 0.3 -- FRMD Table II):
+the causal decoder above, read out at the last action token. ``"transformer_light"`` (Transformer*: 4 layers,
+128 wide) is the same at Table II's small size, and ``"mlp"`` flattens all tokens into an MLP. ``"encoder"``
+mixes the same tokens differently: one stack of full self-attention over ``[memory, actions]`` (every token
+sees every other; no cross-attention, no causal mask), read out at the sigma token, which has then attended to
+the whole noisy chunk and every condition. ``"encoder_pool"`` reads out the mean of all tokens instead. At the
+cpu-small budget the encoder learns several times faster than MPD's decoder (``docs/teacher.md``), so it is
+that preset's default; MPD's decoder stays the ``paper`` preset's. All backbones share the tokens, the head
+and the decoder; only the mixing of tokens differs.
 
 Dimensions: B batch, H horizon (12), D action DoF, N basis functions, m observation frames, d width.
 """
@@ -47,6 +53,8 @@ BACKBONE_PRESETS = {
     "transformer": dict(n_layers=6, d_model=256, n_heads=4),
     "transformer_light": dict(n_layers=4, d_model=128, n_heads=4),
     "mlp": dict(n_layers=3, d_model=256, n_heads=4),  # n_layers = hidden layers of the MLP
+    "encoder": dict(n_layers=4, d_model=128, n_heads=4),
+    "encoder_pool": dict(n_layers=4, d_model=128, n_heads=4),
 }
 _BACKBONE_ALIASES = {"light": "transformer_light"}
 
@@ -116,6 +124,26 @@ class _CausalTransformer(nn.Module):
         return out[:, -1]  # (B, d): only the last token has seen the whole noisy chunk
 
 
+class _FullAttentionEncoder(nn.Module):
+    """All tokens ``[memory, actions]`` attend to all; returns the sigma token (memory token 0) or the mean."""
+
+    def __init__(self, d_model: int, n_heads: int, n_layers: int, dropout: float, horizon: int, n_memory: int,
+                 readout: str = "sigma"):
+        super().__init__()
+        if readout not in ("sigma", "mean"):
+            raise ValueError(f"readout must be 'sigma' or 'mean', got {readout!r}")
+        self.readout = readout
+        self.memory_mlp = nn.Sequential(nn.Linear(d_model, 4 * d_model), nn.Mish(), nn.Linear(4 * d_model, d_model))
+        layer = nn.TransformerEncoderLayer(d_model, n_heads, dim_feedforward=4 * d_model, dropout=dropout,
+                                           activation="gelu", batch_first=True, norm_first=True)
+        self.layers = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
+
+    def forward(self, actions: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
+        tokens = torch.cat([self.memory_mlp(memory), actions], dim=1)  # (B, M + H, d)
+        out = self.layers(tokens)
+        return out[:, 0] if self.readout == "sigma" else out.mean(dim=1)  # (B, d)
+
+
 class _MLPMixer(nn.Module):
     """FRMD Table II's MLP backbone: all tokens flattened, then an MLP."""
 
@@ -142,7 +170,8 @@ class MPDDenoiser(nn.Module):
         horizon: H, chunk length. Defaults to 12.
         obs_frames: m, observation frames. Defaults to 3.
         dt: control period (ProDMP time axis and the ``dy0`` scale). Required.
-        backbone: ``"transformer"`` | ``"transformer_light"`` (alias ``"light"``) | ``"mlp"``.
+        backbone: ``"transformer"`` (MPD's causal decoder) | ``"transformer_light"`` (alias ``"light"``) |
+            ``"mlp"`` | ``"encoder"`` (full attention, sigma-token read-out) | ``"encoder_pool"`` (mean read-out).
         n_layers, d_model, n_heads: backbone size; ``None`` takes :data:`BACKBONE_PRESETS` of the backbone
             (transformer: 6, 256, 4 -- the paper's).
         dropout_attn: dropout inside the transformer layers (MPD/FRMD: 0.3); the MLP's dropout.
@@ -226,6 +255,9 @@ class MPDDenoiser(nn.Module):
         # -- backbone ------------------------------------------------------------------------------
         if backbone == "mlp":
             self.backbone = _MLPMixer(d, n_layers, dropout_attn, H, n_memory)
+        elif backbone.startswith("encoder"):
+            self.backbone = _FullAttentionEncoder(d, n_heads, n_layers, dropout_attn, H, n_memory,
+                                                  readout="mean" if backbone == "encoder_pool" else "sigma")
         else:
             self.backbone = _CausalTransformer(d, n_heads, n_layers, dropout_attn, H, n_memory)
         # -- head + decoder (shared by all backbones) ---------------------------------------------

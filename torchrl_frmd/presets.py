@@ -136,8 +136,10 @@ class TrainConfig:
 class _ModelFields:
     """ProDMP transformer denoiser fields shared by the teacher and the student (MPDDenoiser kwargs)."""
 
-    backbone: str = _f("transformer", "denoiser backbone (paper: transformer; light/mlp are the Table II ablation)",
-                       choices=("transformer", "light", "mlp"))
+    backbone: str = _f("transformer", "denoiser backbone: transformer (MPD's causal decoder, the paper's), encoder "
+                       "(full attention, sigma-token read-out; cpu-small), encoder_pool (mean read-out); "
+                       "light/mlp are FRMD Table II's ablation", choices=("transformer", "encoder", "encoder_pool",
+                                                                          "light", "mlp"))
     n_layers: int = _f(6, "transformer layers")
     n_heads: int = _f(4, "attention heads")
     d_model: int = _f(256, "transformer width")
@@ -237,7 +239,10 @@ _MICRO = dict(steps=30, batch_size=32, warmup_steps=5, eval_every=0, eval_episod
 _MICRO_NET = dict(n_layers=2, n_heads=2, d_model=32, dropout_attn=0.0)
 _CPU = dict(steps=3000, batch_size=128, lr=3e-4, eval_every=1000, eval_episodes=20, ckpt_every=500,
             log_every=50)
-_CPU_NET = dict(n_layers=4, n_heads=4, d_model=128, dropout_attn=0.1)
+_CPU_NET = dict(n_layers=4, n_heads=4, d_model=128, dropout_attn=0.1)  # Diffusion Policy's (d_model sizes its U-Net)
+# the teacher: full-attention encoder read out at the sigma token, no dropout (docs/teacher.md: MPD's causal
+# decoder with dropout 0.1 learned several times slower at this budget; it stays `--backbone transformer`)
+_CPU_TEACHER_NET = dict(_CPU_NET, backbone="encoder", dropout_attn=0.0)
 _PAPER = dict(steps=30_000, batch_size=128, lr=1e-4, weight_decay=1e-6, warmup_steps=500, grad_clip=1.0,
               eval_every=2000, eval_episodes=20, ckpt_every=2000)
 _PAPER_NET = dict(n_layers=6, n_heads=4, d_model=256, dropout_attn=0.3)
@@ -245,7 +250,7 @@ _PAPER_NET = dict(n_layers=6, n_heads=4, d_model=256, dropout_attn=0.3)
 #: stage -> preset name -> field overrides of the stage's dataclass defaults
 PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "teacher": {"micro": {**_MICRO, **_MICRO_NET, "eval_num_steps": 2},
-                "cpu-small": {**_CPU, **_CPU_NET},
+                "cpu-small": {**_CPU, **_CPU_TEACHER_NET},
                 "paper": {**_PAPER, **_PAPER_NET, "ema_decay": 0.999}},
     # CD: lower lr (the student starts from the teacher), evaluate the teacher-initialised student first.
     "distill": {"micro": {**_MICRO, "num_scales": 10},

@@ -5,17 +5,19 @@ For every task (default: the 12-task suite of :data:`torchrl_frmd.tasks.SUITE`) 
     TASK_DIR = OUT/<task slug>/
       data/                       expert demos (or an existing dataset under --data-root/<slug>)
       teacher_s<seed>/            MPD teacher run      (frmd train-teacher, same engine, Python API)
-      frmd_s<seed>/               FRMD student run     (frmd distill from teacher_s<seed>/checkpoints/last.pt)
+      frmd_s<seed>/               FRMD student run     (frmd distill from teacher_s<seed>/checkpoints/best.pt)
       dp_s<seed>/                 Diffusion Policy run (frmd train-dp)
-      eval/<method>_s<seed>.json  EvalResult of the final (last.pt) checkpoint on the held-out seeds
+      eval/<method>_s<seed>.json  EvalResult of the selected checkpoint (best.pt) on the held-out test seeds
       latency.json                §6 latency of every method (seed-0 checkpoints), one isolated process,
                                   methods interleaved in rounds
       task_result.json            written last: the task is done
 
 Methods: ``teacher`` (MPD at its evaluation sampler/steps), ``teacher-1`` (the same checkpoint at 1 step,
 so what distillation adds is visible), ``frmd`` (1-step student), ``dp`` (DDIM, ``eval_num_steps``).
-The final numbers use ``last.pt`` (not ``best.pt``, which the engine selects on the same evaluation seeds
-and would be optimistic).
+The final numbers use each run's ``best.pt``: the engine picks it by its training-time rollouts, which run on
+the *validation* seeds (:func:`torchrl_frmd.tasks.validation_seeds`, 200000+), disjoint from the test seeds
+(100000+) of the final evaluation, so the selection does not see the test episodes. A run that never
+evaluated falls back to ``last.pt``. The student is distilled from its teacher's ``best.pt``.
 
 Resumability: every stage is skipped when its output exists (training resumes from ``last.pt`` when
 interrupted), and a finished task is never recomputed; the report is regenerated after every task from
@@ -33,9 +35,10 @@ Presets (:data:`SUITE_PRESETS`; stage presets from :mod:`torchrl_frmd.presets`):
 =========  ======================================================================================
 micro      seconds per task: 3 demos, micro networks (30 steps), 2 episodes of <= 40 steps, in-process
            latency with 5 calls. Tests and smoke runs only; its numbers mean nothing.
-cpu-small  this 2-core CPU: 100 demos, cpu-small stage presets (teacher 3000 steps, distil 2000, DP 3000,
-           batch 128, 1 thread), 20 evaluation episodes, 1 training seed, isolated latency (30 + 300
-           calls, 1 thread). Budget: roughly 30-90 min per task on an idle 2-core CPU (training dominates).
+cpu-small  this 2-core CPU: 100 demos, cpu-small stage presets with teacher 3000 steps, Diffusion Policy
+           3000 (the same optimiser steps), distillation 1000 on top of the teacher; batch 128, 1 thread;
+           40 test episodes, 1 training seed, isolated latency (30 + 300 calls, 1 thread). Budget:
+           roughly 45-75 min of one core per task (training dominates).
 paper      GPU: 100 demos, paper stage presets (30k steps, batch 128), 20 episodes, seeds 0, 1, 2.
 =========  ======================================================================================
 """
@@ -100,11 +103,11 @@ SUITE_PRESETS = {
                          latency_iters=5, latency_rounds=1, latency_isolated=False,
                          stage_overrides={"teacher": dict(_MICRO_STAGE), "distill": dict(_MICRO_STAGE),
                                           "dp": dict(_MICRO_STAGE)}),
-    # sized for a 2-core CPU: teacher 3000 steps (~17 min), Diffusion Policy 1500 (~9 min), CD 1000 (~7 min) plus
-    # training-time and final evaluations: ~40-60 min per task at 1 thread (docs/results.md)
-    "cpu-small": SuitePreset("cpu-small", num_demos=100, episodes=20, seeds=(0,),
+    # sized for a 2-core CPU: teacher and Diffusion Policy 3000 optimiser steps each, CD 1000 on top of the
+    # teacher, plus training-time (validation) and final (40 test episodes) evaluations (docs/results.md)
+    "cpu-small": SuitePreset("cpu-small", num_demos=100, episodes=40, seeds=(0,),
                              stage_overrides={"distill": {"steps": 1000, "warmup_steps": 100, "eval_every": 500},
-                                              "dp": {"steps": 1500, "warmup_steps": 150, "eval_every": 500}}),
+                                              "dp": {"eval_every": 1000}}),
     "paper": SuitePreset("paper", num_demos=100, episodes=20, seeds=(0, 1, 2), threads=0),
 }
 
@@ -175,7 +178,8 @@ def _stage_config(stage: str, preset: SuitePreset, seed: int, extra: dict | None
 
 def _train_stage(stage: str, kind: str, data_dir: pathlib.Path, run_dir: pathlib.Path, cfg, *,
                  teacher: pathlib.Path | None = None) -> pathlib.Path:
-    """Train one stage through the engine's Python API; skip when ``last.pt`` is complete, else resume."""
+    """Train one stage through the engine's Python API (skip when ``last.pt`` is complete, else resume);
+    returns the run's selected checkpoint (:func:`_selected`)."""
     import torch
 
     from torchrl_frmd.checkpoint import load_checkpoint
@@ -186,7 +190,7 @@ def _train_stage(stage: str, kind: str, data_dir: pathlib.Path, run_dir: pathlib
     last = run_dir / "checkpoints" / "last.pt"
     resume = last.exists()
     if resume and int(load_checkpoint(last, kind)["step"]) >= cfg.steps:
-        return last
+        return _selected(last)
     if cfg.num_threads > 0:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)  # identical model init to `frmd train-*`
@@ -216,7 +220,13 @@ def _train_stage(stage: str, kind: str, data_dir: pathlib.Path, run_dir: pathlib
     engine.run(resume=resume)
     if not last.exists():
         raise SuiteError(f"training {stage} in {run_dir} finished without writing {last}")
-    return last
+    return _selected(last)
+
+
+def _selected(last: pathlib.Path) -> pathlib.Path:
+    """``best.pt`` beside ``last.pt`` (chosen on validation seeds), or ``last.pt`` when no evaluation ran."""
+    best = last.parent / "best.pt"
+    return best if best.exists() else last
 
 
 def _learning_curve(run_dir: pathlib.Path) -> tuple[list, list]:
@@ -244,14 +254,14 @@ def _policy_specs(ckpts: dict) -> dict:
 
 
 def _external_teacher(run: str, min_steps: int) -> pathlib.Path:
-    """``last.pt`` of an existing, finished teacher run (``--teacher-run TASK=DIR``)."""
+    """The selected checkpoint (``best.pt``) of an existing, finished teacher run (``--teacher-run TASK=DIR``)."""
     from torchrl_frmd.checkpoint import load_checkpoint, resolve_checkpoint
 
     last = resolve_checkpoint(run, "last")
     step = int(load_checkpoint(last, "teacher")["step"])
     if step < min_steps:
         raise SuiteError(f"teacher run {run} is not finished ({step}/{min_steps} steps); resume the suite later")
-    return last
+    return _selected(last)
 
 
 def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_root: str | None = None,
@@ -450,7 +460,7 @@ def success_table(results: Sequence[dict]) -> str:
     eps = sorted({r["episodes"] for r in results})
     seeds = sorted({len(r["seeds"]) for r in results})
     lines += ["", f"Success rate in % of {'/'.join(map(str, eps))} evaluation episodes per task and training seed "
-              f"({'/'.join(map(str, seeds))} seed(s); '± x' = std over seeds), final checkpoint (last.pt). Brackets: "
+              f"({'/'.join(map(str, seeds))} seed(s); '± x' = std over seeds), checkpoint best.pt, selected on validation seeds. Brackets: "
               "Wilson 95 % interval of the pooled episodes (per task and mean over tasks) and, for the mean of tier "
               "means, a Wilson interval at the Kish effective number of episodes of that weighted mean."]
     return "\n".join(lines)
