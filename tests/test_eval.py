@@ -212,3 +212,25 @@ def test_evaluate_keeps_the_callers_thread_count():
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(prev)
+
+
+def test_cli_split_and_exploration_pick_the_seeds_and_the_noise(monkeypatch, capsys):
+    import torchrl_frmd.eval as ev_mod
+    from torchrl.envs.utils import ExplorationType
+
+    seen = {}
+
+    def fake_evaluate(policy, task, episodes, seeds=None, exploration_type=None, **kw):
+        seen.update(seeds=list(seeds), exploration=exploration_type)
+        n = len(seeds)
+        return EvalResult(task, seeds=seeds, success=[True] * n, lengths=[3] * n, first_success=[2] * n,
+                          paths=[torch.zeros(4, 3)] * n, actions=[torch.zeros(3, 2)] * n, call_times=[1e-3] * n,
+                          n_exec=12, dt=0.1)
+
+    monkeypatch.setattr(ev_mod, "load_policy", lambda *a, **k: (None, {"metadata": {"task": "toy"}}))
+    monkeypatch.setattr(ev_mod, "evaluate", fake_evaluate)
+    assert ev_mod.cli(["ckpt.pt", "--episodes", "3", "--no-progress"]) == 0
+    assert seen == {"seeds": [100000, 100001, 100002], "exploration": ExplorationType.DETERMINISTIC}
+    assert ev_mod.cli(["ckpt.pt", "--episodes", "2", "--split", "validation", "--exploration", "random"]) == 0
+    assert seen == {"seeds": [200000, 200001], "exploration": ExplorationType.RANDOM}
+    assert "success 2/2" in capsys.readouterr().out

@@ -553,6 +553,11 @@ def cli(argv: list[str] | None = None) -> int:
                    help="expected checkpoint kind (error if it differs)")
     p.add_argument("--task", default=None, help="task (default: the task the checkpoint was trained on)")
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (seeds 100000, 100001, ...)")
+    p.add_argument("--split", choices=["test", "validation"], default="test",
+                   help="episode seeds: test (100000+, for reported numbers) or validation (200000+, the seeds "
+                        "that select best.pt and hyper-parameters)")
+    p.add_argument("--exploration", choices=["deterministic", "random"], default="deterministic",
+                   help="TorchRL exploration type: deterministic (zero initial latent) or random (sampled noise)")
     p.add_argument("--num-steps", type=int, default=None, help="sampler steps for teacher/dp")
     p.add_argument("--n-exec", type=int, default=12, help="actions executed per policy call")
     p.add_argument("--num-envs", type=int, default=1, help="episodes in parallel (ParallelEnv workers)")
@@ -573,8 +578,12 @@ def cli(argv: list[str] | None = None) -> int:
         if trained_on is not None and trained_on != task:
             print(f"frmd evaluate: warning: the checkpoint was trained on {trained_on}, evaluating on {task}",
                   file=sys.stderr)
-        res = evaluate(policy, task, a.episodes, max_steps=a.max_steps, num_envs=a.num_envs, n_exec=a.n_exec,
-                       progress=not a.no_progress)
+        from torchrl_frmd.tasks import eval_seeds, validation_seeds
+
+        seeds = (validation_seeds if a.split == "validation" else eval_seeds)(a.episodes)
+        exploration = ExplorationType.RANDOM if a.exploration == "random" else ExplorationType.DETERMINISTIC
+        res = evaluate(policy, task, a.episodes, seeds=seeds, max_steps=a.max_steps, num_envs=a.num_envs,
+                       n_exec=a.n_exec, exploration_type=exploration, progress=not a.no_progress)
     except (CheckpointError, ValueError) as e:
         print(f"frmd evaluate: error: {e}", file=sys.stderr)
         return 1
