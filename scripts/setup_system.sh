@@ -53,8 +53,18 @@ elif [[ -n "$vendor_icd" ]]; then
 elif [[ "$codename" == "bookworm" ]]; then
   src=/etc/apt/sources.list.d/backports.sources
   if [[ ! -f $src ]]; then
-    uri=$(awk '/^URIs:/{print $2; exit}' /etc/apt/sources.list.d/debian.sources 2>/dev/null || echo http://deb.debian.org/debian)
-    key=$(awk '/^Signed-By:/{print $2; exit}' /etc/apt/sources.list.d/debian.sources 2>/dev/null || echo /usr/share/keyrings/debian-archive-keyring.gpg)
+    # the backports suite comes from the mirror this machine's own apt sources name, never a guessed host
+    uri=$(awk '/^URIs:/{print $2; exit}' /etc/apt/sources.list.d/debian.sources 2>/dev/null || true)
+    [[ -n "$uri" ]] || uri=$(awk '$1 == "deb" && $0 !~ /security/ {for (i = 2; i <= NF; i++) if ($i ~ /:\/\//) {print $i; exit}}' \
+                             /etc/apt/sources.list 2>/dev/null | head -n 1 || true)
+    if [[ -z "$uri" ]]; then
+      log "error: this machine's apt sources (/etc/apt/sources.list.d/debian.sources, /etc/apt/sources.list) name no"
+      log "Debian mirror, so bookworm-backports cannot be added. Add a mirror to the apt sources, or install"
+      log "mesa-vulkan-drivers >= 24 yourself, then run this script again."
+      exit 1
+    fi
+    key=$(awk '/^Signed-By:/{print $2; exit}' /etc/apt/sources.list.d/debian.sources 2>/dev/null || true)
+    [[ -n "$key" ]] || key=/usr/share/keyrings/debian-archive-keyring.gpg
     log "adding bookworm-backports ($uri)"
     printf 'Types: deb\nURIs: %s\nSuites: bookworm-backports\nComponents: main\nSigned-By: %s\n' "$uri" "$key" | $SUDO tee $src >/dev/null
     updated=0
