@@ -18,10 +18,11 @@ Presets (``PRESETS[stage][name]``):
 name       what it is
 =========  ===========================================================================================
 micro      seconds on a CPU: tests and CI smoke runs (2-layer 32-wide transformer, 30 steps)
-cpu-small  honestly smaller than the paper, for a 2-core CPU: 4-layer 128-wide 4-head transformer,
-           batch 128, 3000 steps (5-25 min: ~0.1-0.5 s/step here), eval every 1000 steps on 20 episodes.
-           A prototype of this size reached 100% on drawer-open-v3 after ~150 s of training
-           (``reference/calibration.md``); dial-turn-v3 needs longer.
+cpu-small  honestly smaller than the paper, for a 2-core CPU: the teacher is a 4-layer 128-wide 4-head
+           full-attention encoder read out at the sigma token, without dropout (``backbone="encoder"``;
+           ``docs/teacher.md`` shows why it replaces MPD's causal decoder at this budget), batch 128, lr
+           3e-4, 3000 steps (~0.15-0.2 s/step here), eval every 1000 steps on 20 validation episodes.
+           Diffusion Policy keeps d_model 128 for its U-Net widths (64, 128, 256).
 paper      FRMD Sec. IV: 6 layers, 4 heads, 256 wide, attention dropout 0.3, batch 128, AdamW lr 1e-4,
            wd 1e-6, 30k steps, cosine with 500 warm-up steps, EMA 0.999 (teacher), target mu 0.95 (student).
            Meant for a GPU (~0.7 s/step at batch 256 on this CPU).
@@ -29,8 +30,8 @@ paper      FRMD Sec. IV: 6 layers, 4 heads, 256 wide, attention dropout 0.3, bat
 
 Examples:
     >>> cfg = get_preset("teacher", "cpu-small", steps=10)
-    >>> (cfg.n_layers, cfg.d_model, cfg.batch_size, cfg.steps)
-    (4, 128, 128, 10)
+    >>> (cfg.backbone, cfg.n_layers, cfg.d_model, cfg.dropout_attn, cfg.batch_size, cfg.steps)
+    ('encoder', 4, 128, 0.0, 128, 10)
     >>> import argparse
     >>> p = argparse.ArgumentParser(); add_config_args(p, TeacherConfig)
     >>> ns = p.parse_args(["--lr", "3e-4", "--no-progress"])
