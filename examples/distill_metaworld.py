@@ -9,9 +9,10 @@
 What it does, top to bottom (every stage is skipped when its output already exists in ``--workdir``):
 
 1. **demos**: ``--num-demos`` scripted-expert episodes (``torchrl_frmd.data.collect.collect_demos``).
-2. **teacher**: the MPD teacher, trained by the project's engine (``frmd train-teacher``).
-3. **student**: consistency distillation (Algorithm 1 of FRMD) by the same engine (``frmd distill``,
-   ``torchrl_frmd.actor.build_distillation``); the engine keeps the checkpoint with the best rollout success.
+2. **teacher**: the MPD teacher, trained by the project's engine (``run_stage("teacher", ...)``, what
+   ``frmd train-teacher`` runs).
+3. **student**: consistency distillation (Algorithm 1 of FRMD) by the same engine (``run_stage("distill", ...,
+   teacher=...)``, i.e. ``frmd distill``); the engine keeps the checkpoint with the best rollout success.
 4. **evaluation** on ``--episodes`` held-out seeds (``torchrl_frmd.tasks.eval_seeds``, disjoint from the demo
    seeds): FRMD (1 network evaluation per chunk), the teacher at ``--teacher-eval-steps`` (10) steps, and the
    teacher at **1** step -- without that last row nobody can tell what distillation added. Success (Wilson 95 %
@@ -79,13 +80,6 @@ def parse_args(argv=None) -> Config:
     return Config(**vars(p.parse_args(argv)))
 
 
-def run_stage(fn, argv: list[str], what: str) -> None:
-    print(f"\n=== {what}: {' '.join(argv)}", flush=True)
-    code = fn(argv)
-    if code:
-        raise SystemExit(f"{what} failed (exit code {code})")
-
-
 def has_checkpoint(run_dir: pathlib.Path) -> bool:
     return (run_dir / "checkpoints" / "last.pt").is_file()
 
@@ -99,8 +93,9 @@ def main(argv=None) -> int:
     from torchrl_frmd.bench import example_input, time_policy
     from torchrl_frmd.data.collect import collect_demos
     from torchrl_frmd.eval import evaluate
+    from torchrl_frmd.presets import get_preset
+    from torchrl_frmd.stages import run_stage
     from torchrl_frmd.teacher import MPDTeacher
-    from torchrl_frmd.train import cli_distill, cli_train_teacher
 
     work = pathlib.Path(cfg.workdir)
     work.mkdir(parents=True, exist_ok=True)
@@ -109,10 +104,8 @@ def main(argv=None) -> int:
     teacher_steps = cfg.teacher_steps or teacher_steps
     distill_steps = cfg.distill_steps or distill_steps
     train_eval = train_eval if cfg.train_eval_episodes is None else cfg.train_eval_episodes
-    common = ["--preset", cfg.preset, "--seed", str(cfg.seed), "--num-threads", str(cfg.threads), "--no-progress",
-              "--eval-episodes", str(train_eval)]
-    if cfg.max_steps:
-        common += ["--eval-max-steps", str(cfg.max_steps)]
+    common = dict(seed=cfg.seed, num_threads=cfg.threads, progress=False, eval_episodes=train_eval,
+                  eval_max_steps=cfg.max_steps or 0)
 
     # -- 1. demos ------------------------------------------------------------------------------------
     data_dir = pathlib.Path(cfg.data) if cfg.data else work / "data"
@@ -127,18 +120,19 @@ def main(argv=None) -> int:
     if cfg.teacher or has_checkpoint(teacher_dir):
         print(f"\n=== reusing the teacher in {teacher_dir}")
     else:
-        run_stage(cli_train_teacher, ["--data", str(data_dir), "--out", str(teacher_dir), "--steps",
-                                      str(teacher_steps), "--eval-every", str(max(teacher_steps // 3, 1)), *common],
-                  "teacher training")
+        print(f"\n=== teacher training: {teacher_steps} steps into {teacher_dir}", flush=True)
+        run_stage("teacher", data_dir, teacher_dir, get_preset("teacher", cfg.preset, steps=teacher_steps,
+                                                               eval_every=max(teacher_steps // 3, 1), **common))
 
     # -- 3. student (FRMD consistency distillation) --------------------------------------------------
     student_dir = work / "student"
     if has_checkpoint(student_dir):
         print(f"\n=== reusing the student in {student_dir} (delete it to distil again)")
     else:
-        run_stage(cli_distill, ["--teacher", str(teacher_dir), "--data", str(data_dir), "--out", str(student_dir),
-                                "--steps", str(distill_steps), "--eval-every", str(max(distill_steps // 3, 1)),
-                                *common], "consistency distillation")
+        print(f"\n=== consistency distillation: {distill_steps} steps into {student_dir}", flush=True)
+        run_stage("distill", data_dir, student_dir, get_preset("distill", cfg.preset, steps=distill_steps,
+                                                               eval_every=max(distill_steps // 3, 1), **common),
+                  teacher=teacher_dir)
 
     # -- 4. evaluation: FRMD (1 NFE) vs the teacher at K steps and at 1 step ----------------------------
     policies = {

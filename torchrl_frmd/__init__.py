@@ -19,12 +19,13 @@ _LAZY = {
     "MPDDenoiser": "torchrl_frmd.networks",
     "MPDTeacher": "torchrl_frmd.teacher",
     "FRMDActor": "torchrl_frmd.actor",
-    "ConsistencyModel": "torchrl_frmd.actor",
+    "ConsistencyModel": "torchrl_frmd.networks",
     "MPDLoss": "torchrl_frmd.losses",
     "ConsistencyDistillationLoss": "torchrl_frmd.losses",
     "make_env": "torchrl_frmd.envs",
     "DemoDataset": "torchrl_frmd.data.dataset",
     "evaluate": "torchrl_frmd.eval",
+    "run_stage": "torchrl_frmd.stages",
 }
 
 __all__ = ["ProDMPDecoder", "__version__", *_LAZY]

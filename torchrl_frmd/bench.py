@@ -38,12 +38,17 @@ import platform
 import subprocess
 import sys
 import time
-from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 
-__all__ = ["TracedNetwork", "LatencyStats", "time_policy", "time_interleaved", "count_flops", "set_threads", "example_input",
+from torchrl_frmd import keys as K
+from torchrl_frmd.envs import make_env
+from torchrl_frmd.eval import load_policy
+from torchrl_frmd.policy import present_inputs, trace_frozen
+
+__all__ = ["TracedNetwork", "LatencyStats", "time_policy", "time_interleaved", "count_flops", "set_threads",
+           "example_input",
            "time_isolated", "hardware_string", "policy_from_checkpoint", "policies_from_checkpoints"]
 
 
@@ -278,15 +283,9 @@ def example_input(policy=None, *, task: str | None = None, obs_dim: int | None =
     otherwise it is drawn around the policy normaliser's mean. Two previous actions (inside the demo
     action range) are set, so the initial-velocity path of the ProDMP policies is exercised.
     """
-    from tensordict import TensorDict
-
-    from torchrl_frmd import keys as K
-
     g = torch.Generator().manual_seed(seed)
     norm = getattr(policy, "normalizer", None)
     if task is not None:
-        from torchrl_frmd.envs import make_env
-
         env = make_env(task, obs=obs, seed=100000, frame_stack=frame_stack)
         td = env.reset().unsqueeze(0).expand(batch).clone()
         env.close()
@@ -312,8 +311,6 @@ def example_input(policy=None, *, task: str | None = None, obs_dim: int | None =
 def policy_from_checkpoint(path: str, *, num_steps: int | None = None, task: str | None = None,
                            frame_stack: int | None = None, kind: str | None = None):
     """``(policy, example_input)`` for a checkpoint: the default builder of :func:`time_isolated`."""
-    from torchrl_frmd.eval import load_policy
-
     policy, ckpt = load_policy(path, kind=kind, num_steps=num_steps)
     meta = ckpt.get("metadata", {}) or {}
     fs = int(frame_stack or meta.get("frame_stack", 3))
@@ -321,16 +318,15 @@ def policy_from_checkpoint(path: str, *, num_steps: int | None = None, task: str
 
 
 def policies_from_checkpoints(checkpoints: dict, *, task: str | None = None, frame_stack: int | None = None):
-    """``({name: policy}, example_input)`` for ``{name: {"path": ..., "num_steps": ..., "kind": ...}}``.
+    """``({name: policy}, example_input)`` for ``{name: {"path": ..., "kind": ..., **policy overrides}}``.
 
     The builder of interleaved isolated timing (``time_isolated(..., interleaved=True)``); the example input
     is built from the first policy's normaliser (all must share the task).
     """
-    from torchrl_frmd.eval import load_policy
-
     pols, fs = {}, frame_stack
     for name, spec in checkpoints.items():
-        pol, ckpt = load_policy(spec["path"], kind=spec.get("kind"), num_steps=spec.get("num_steps"))
+        overrides = {k: v for k, v in spec.items() if k not in ("path", "kind")}  # num_steps, ...
+        pol, ckpt = load_policy(spec["path"], kind=spec.get("kind"), **overrides)
         pols[name] = pol
         fs = fs or int((ckpt.get("metadata") or {}).get("frame_stack", 3))
     first = next(iter(pols.values()))
@@ -415,14 +411,12 @@ class TracedNetwork:
         self._cache: dict = {}
 
     def __call__(self, x, sigma, observation, init_pos, init_vel, pixels=None):
-        from torchrl_frmd.policy import _present, _trace_frozen
-
-        args = _present(x, sigma, observation, init_pos, init_vel, pixels)
+        args = present_inputs(x, sigma, observation, init_pos, init_vel, pixels)
         layout = (observation is not None, pixels is not None)
         key = (layout, tuple(a.shape for a in args), tuple(a.dtype for a in args))
         fn = self._cache.get(key)
         if fn is None:  # shape checks become constants in the trace: the key re-traces whenever a shape changes
-            fn = self._cache[key] = _trace_frozen(_FlatCall(self.model, layout).eval(), args)
+            fn = self._cache[key] = trace_frozen(_FlatCall(self.model, layout).eval(), args)
         out = fn(*args)
         return (out[0], out[1]) if len(out) == 2 else (out[0], None)
 

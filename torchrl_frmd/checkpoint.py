@@ -12,13 +12,14 @@ the previous file intact. :func:`load_checkpoint` turns every way a file can be 
 not a checkpoint, wrong ``kind``, unsupported ``format_version``) into a :class:`CheckpointError` that names
 the file and the problem; it never returns a half-read payload.
 
-Payload written by the training engine (:mod:`torchrl_frmd.train`); policies' ``from_checkpoint`` read the
-inference part (``kind``, ``model_config``, ``ema``, ``normalizer``, ``metadata``, ``config``):
+Payload written by the training engine (:mod:`torchrl_frmd.engine.state`); policies' ``from_checkpoint``
+(the template :meth:`torchrl_frmd.policy.ChunkPolicy.from_checkpoint_dict`) read the inference part
+(``kind``, ``model_config``, ``ema``, ``normalizer``, ``metadata``, ``config``):
 
 ================  ==================================================================================
 key               content
 ================  ==================================================================================
-kind              ``"teacher"`` | ``"student"`` | ``"dp"`` (any string for custom engines)
+kind              the writing stage's kind: ``"teacher"`` | ``"student"`` | ``"dp"`` | a plugin's
 format_version    :data:`FORMAT_VERSION`
 step              optimizer steps taken
 config            the run's config dataclass as a plain dict (``dataclasses.asdict``)
@@ -32,7 +33,7 @@ optimizer         ``optimizer.state_dict()``
 scheduler         ``scheduler.state_dict()``
 loss              ``loss_module.state_dict()`` (includes TorchRL target params ``target_*_params``)
 target_updater    ``SoftUpdate.state_dict()`` or ``None``
-rng               list (one entry per DDP rank) of {torch, cuda, numpy, python, sampler} RNG states
+rng               list (one entry per DDP rank) of {global: ``GlobalRNGState``, sampler} RNG states
 best              ``{"step": int, "success_rate": float}`` of the best evaluation so far (or ``None``)
 world_size        number of DDP processes that wrote it
 extra             builder-specific entries (``checkpoint_extra``), e.g. the teacher path of a student
@@ -63,7 +64,7 @@ from typing import Any, Mapping
 import torch
 
 __all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "resolve_checkpoint",
-           "atomic_torch_save", "to_plain", "CHECKPOINT_DIR"]
+           "atomic_torch_save", "atomic_write_text", "to_plain", "CHECKPOINT_DIR"]
 
 #: bumped whenever the payload layout changes incompatibly
 FORMAT_VERSION = 1
@@ -136,6 +137,22 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> pathlib.Path:
             pass
         raise
     return path
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` through a temp file in the same directory and ``os.replace`` (mode 0644)."""
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp_", suffix=os.path.basename(path))
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
 
 
 def save_checkpoint(path: str | os.PathLike, payload: Mapping[str, Any]) -> pathlib.Path:

@@ -6,6 +6,7 @@ is instant and a missing optional simulator only matters for the commands that n
 
 from __future__ import annotations
 
+import difflib
 import importlib
 import sys
 
@@ -14,9 +15,10 @@ COMMANDS = {
     "demo-prodmp": ("torchrl_frmd.prodmp:cli_demo", "decode a random ProDMP chunk and print its boundary errors"),
     "collect": ("torchrl_frmd.data.collect:cli", "collect expert demonstrations into a dataset directory"),
     "fit-report": ("torchrl_frmd.data.dataset:cli_fit_report", "ProDMP fit error of a dataset's chunks per num_basis"),
-    "train-teacher": ("torchrl_frmd.train:cli_train_teacher", "train the MPD teacher on a demo dataset"),
-    "distill": ("torchrl_frmd.train:cli_distill", "distil a teacher into the one-step FRMD student"),
-    "train-dp": ("torchrl_frmd.train:cli_train_dp", "train the Diffusion Policy baseline"),
+    "train": ("torchrl_frmd.stages.cli:cli_train", "train any registered stage: frmd train STAGE --data ... --out ..."),
+    "train-teacher": ("torchrl_frmd.stages.cli:cli_train_teacher", "train the MPD teacher on a demo dataset"),
+    "distill": ("torchrl_frmd.stages.cli:cli_distill", "distil a teacher into the one-step FRMD student"),
+    "train-dp": ("torchrl_frmd.stages.cli:cli_train_dp", "train the Diffusion Policy baseline"),
     "evaluate": ("torchrl_frmd.eval:cli", "roll out a checkpoint in its env and report success/smoothness"),
     "bench": ("torchrl_frmd.suite:cli", "benchmark suite: collect, train, distil, evaluate, report"),
 }
@@ -37,8 +39,6 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
-        import difflib
-
         close = difflib.get_close_matches(name, COMMANDS, n=3)
         hint = f" Did you mean: {', '.join(close)}?" if close else ""
         print(f"frmd: unknown command {name!r}.{hint}\n\n{_usage()}", file=sys.stderr)

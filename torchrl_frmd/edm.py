@@ -137,8 +137,13 @@ def karras_scalings(sigma: torch.Tensor, sigma_data: float = 0.5):
     return sigma_data ** 2 / denom, sigma * sigma_data * denom.rsqrt(), denom.rsqrt(), sigma.log() / 4
 
 
-def consistency_scalings(sigma: torch.Tensor, sigma_min: float = 0.05, beta: float = 100.0, gamma: float = 0.5):
+def consistency_scalings(sigma: torch.Tensor | float, sigma_min: float = 0.05, beta: float = 100.0,
+                         gamma: float = 0.5):
     """FRMD's boundary scalings (Eq. 11): ``c_skip = g^2/(b^2 t^2 + g^2)``, ``c_out = b t/sqrt(b^2 t^2 + g^2)``.
+
+    ``sigma`` is a tensor (the loss: per-sample levels) or a python float (a policy's fixed sampling levels:
+    the scalings are then python floats, computed in double precision, and a policy call spends no tensor op
+    on them). This is the only implementation of Eq. 11 in the package.
 
     The time is shifted, ``t = max(sigma - sigma_min, 0)``, so ``c_skip(sigma_min) = 1`` and
     ``c_out(sigma_min) = 0`` hold *exactly* (the consistency boundary condition ``f(x, sigma_min) = x``;
@@ -157,12 +162,18 @@ def consistency_scalings(sigma: torch.Tensor, sigma_min: float = 0.05, beta: flo
         (1.0, 0.0)
         >>> bool((c_skip[1:] < 0.01).all() and (c_out[1:] > 0.99).all())
         True
+        >>> consistency_scalings(0.05)
+        (1.0, 0.0)
     """
-    t = (sigma - sigma_min).clamp_min(0)
-    bt2 = (beta * t) ** 2
     # c_skip as 1 / (b^2 t^2 / g^2 + 1): exactly 1 at t = 0 for every gamma (g^2 / (0 + g^2) mixes a python
     # double with its float32 rounding and gives 0.99999994 for e.g. gamma = 1.3)
-    return 1.0 / (bt2 / gamma ** 2 + 1.0), beta * t * (bt2 + gamma ** 2).rsqrt()
+    if isinstance(sigma, torch.Tensor):
+        t = (sigma - sigma_min).clamp_min(0)
+        bt2 = (beta * t) ** 2
+        return 1.0 / (bt2 / gamma ** 2 + 1.0), beta * t * (bt2 + gamma ** 2).rsqrt()
+    t = max(float(sigma) - sigma_min, 0.0)
+    bt2 = (beta * t) ** 2
+    return 1.0 / (bt2 / gamma ** 2 + 1.0), beta * t / (bt2 + gamma ** 2) ** 0.5
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -27,9 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -42,6 +40,11 @@ from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_frmd import keys as K
+from torchrl_frmd import metrics as M
+from torchrl_frmd.checkpoint import CheckpointError, atomic_write_text, load_checkpoint
+from torchrl_frmd.envs import make_env
+from torchrl_frmd.registry import stage_for_kind
+from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
 __all__ = ["EvalResult", "evaluate", "wilson_interval", "load_policy", "cli"]
 
@@ -212,7 +215,7 @@ class EvalResult:
 
     def to_json(self, path: str) -> str:
         """Write :meth:`to_dict` as JSON atomically (temp file + ``os.replace``); returns ``path``."""
-        _atomic_write_text(path, json.dumps(self.to_dict()))
+        atomic_write_text(path, json.dumps(self.to_dict()))
         return path
 
     @classmethod
@@ -239,21 +242,6 @@ def _jsonable(v) -> bool:
         return True
     except (TypeError, ValueError):
         return False
-
-
-def _atomic_write_text(path: str, text: str) -> None:
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp_", suffix=os.path.basename(path))
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -335,7 +323,8 @@ def _run_episodes(env: EnvBase, actor, quotas: list[int], starts: list[int], str
             rolls.append(roll)
             new = roll.get(("next", "done")).reshape(n, -1).sum(-1)
             if bar is not None:
-                bar.update(int(torch.minimum(done_count + new, quotas_t).sum() - torch.minimum(done_count, quotas_t).sum()))
+                finished = torch.minimum(done_count + new, quotas_t).sum() - torch.minimum(done_count, quotas_t).sum()
+                bar.update(int(finished))
             done_count += new
             if bool((done_count >= quotas_t).all()):
                 break
@@ -366,7 +355,8 @@ def _split_episodes(roll: TensorDictBase, quotas: list[int], starts: list[int], 
             first = int(s[0]) if s.numel() else -1
             path = None
             if has_ee:
-                path = torch.cat([ee[i, begin:begin + 1].reshape(1, 3), ee_next[i, begin:end + 1].reshape(L, 3)]).float()
+                path = torch.cat([ee[i, begin:begin + 1].reshape(1, 3),
+                                  ee_next[i, begin:end + 1].reshape(L, 3)]).float()
             seed = int(ep_seed[i, begin]) if ep_seed is not None else starts[i] + k * stride
             calls = int((counter[i, begin:end + 1] == 1).sum()) if counter is not None else -1
             out.append(dict(seed=seed, success=first >= 0, length=L, first_success=first, path=path,
@@ -376,8 +366,6 @@ def _split_episodes(roll: TensorDictBase, quotas: list[int], starts: list[int], 
 
 
 def _episode_metrics(path: torch.Tensor | None, dt: float) -> dict:
-    from torchrl_frmd import metrics as M
-
     names = ("nonsmooth_robust", "nonsmooth_literal", "ldlj", "path_length_m", "nonsmooth_robust_per_m")
     if path is None or path.shape[0] < 3:
         return dict.fromkeys(names)
@@ -434,7 +422,6 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
     if seeds is None:
         if int(episodes) < 1:
             raise ValueError(f"evaluate needs at least one episode, got episodes={episodes}")
-        from torchrl_frmd.tasks import eval_seeds
         seeds = eval_seeds(int(episodes))
     seeds = [int(s) for s in seeds]
     if not seeds:
@@ -448,7 +435,6 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
     spec = None
     if env_factory is None or max_steps is None or dt is None:
         try:
-            from torchrl_frmd.tasks import get_task
             spec = get_task(task)
         except ValueError:
             if env_factory is None:
@@ -456,7 +442,6 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
     max_steps = int(max_steps if max_steps is not None else (spec.max_steps if spec is not None else 500))
     dt = float(dt if dt is not None else (spec.dt if spec is not None else 1.0))
     if env_factory is None:
-        from torchrl_frmd.envs import make_env
         env_factory = partial(make_env, task, obs=obs, max_steps=max_steps, terminate_on_success=True)
     parallel = num_envs > 1 if parallel is None else parallel
 
@@ -515,27 +500,20 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
 # ---------------------------------------------------------------------------------------------------
 # checkpoints and CLI
 # ---------------------------------------------------------------------------------------------------
-def load_policy(path: str, *, kind: str | None = None, num_steps: int | None = None):
-    """Build the policy stored in checkpoint ``path`` ("teacher" | "student" | "dp").
+def load_policy(path: str, *, kind: str | None = None, num_steps: int | None = None, **overrides):
+    """Build the policy stored in checkpoint ``path``; returns ``(policy, checkpoint payload)``.
 
-    ``kind`` checks the checkpoint's kind (clear error on mismatch); ``num_steps`` overrides the sampler
-    steps of a teacher or Diffusion Policy.
+    The checkpoint's ``kind`` names the stage that wrote it (:func:`torchrl_frmd.registry.stage_for_kind`:
+    ``"teacher"``, ``"student"``, ``"dp"``, or a registered plugin's), and that stage names the policy class.
+    ``kind`` checks the kind (clear error on mismatch); ``num_steps`` (and ``overrides``) replace the policy's
+    sampling options (``None`` keeps the run's).
     """
-    from torchrl_frmd.checkpoint import load_checkpoint
-
     ckpt = load_checkpoint(path, kind)
-    ckind = ckpt["kind"] if isinstance(ckpt, dict) else getattr(ckpt, "kind")
-    kw = {} if num_steps is None else {"num_steps": int(num_steps)}
-    if ckind == "teacher":
-        from torchrl_frmd.teacher import MPDTeacher
-        return MPDTeacher.from_checkpoint(path, **kw), ckpt
-    if ckind == "student":
-        from torchrl_frmd.actor import FRMDActor
-        return FRMDActor.from_checkpoint(path), ckpt
-    if ckind == "dp":
-        from torchrl_frmd.baselines.diffusion_policy import DiffusionPolicy
-        return DiffusionPolicy.from_checkpoint(path, **kw), ckpt
-    raise ValueError(f"checkpoint {path} has unknown kind {ckind!r}")
+    try:
+        stage = stage_for_kind(ckpt["kind"])
+    except ValueError as e:
+        raise ValueError(f"checkpoint {path} has unknown kind {ckpt['kind']!r}: {e}") from e
+    return stage.load_policy(ckpt, num_steps=num_steps, **overrides), ckpt
 
 
 def _ckpt_task(ckpt) -> str | None:
@@ -548,9 +526,10 @@ def _ckpt_task(ckpt) -> str | None:
 def cli(argv: list[str] | None = None) -> int:
     """``frmd evaluate CHECKPOINT [--task T] [--episodes 20] [--out results.json]``."""
     p = argparse.ArgumentParser(prog="frmd evaluate", description=cli.__doc__)
-    p.add_argument("checkpoint", help="path to a .pt checkpoint (teacher, student or dp)")
-    p.add_argument("--kind", choices=["teacher", "student", "dp"], default=None,
-                   help="expected checkpoint kind (error if it differs)")
+    p.add_argument("checkpoint", help="a .pt checkpoint or a run directory (of any registered stage: teacher, "
+                                      "student, dp, ...)")
+    p.add_argument("--kind", default=None, help="expected checkpoint kind, e.g. teacher, student, dp (error if "
+                                                "it differs)")
     p.add_argument("--task", default=None, help="task (default: the task the checkpoint was trained on)")
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (seeds 100000, 100001, ...)")
     p.add_argument("--split", choices=["test", "validation"], default="test",
@@ -558,7 +537,8 @@ def cli(argv: list[str] | None = None) -> int:
                         "that select best.pt and hyper-parameters)")
     p.add_argument("--exploration", choices=["deterministic", "random"], default="deterministic",
                    help="TorchRL exploration type: deterministic (zero initial latent) or random (sampled noise)")
-    p.add_argument("--num-steps", type=int, default=None, help="sampler steps for teacher/dp")
+    p.add_argument("--num-steps", type=int, default=None,
+                   help="sampler steps (teacher, dp; the student's multistep consistency steps); default: the run's")
     p.add_argument("--n-exec", type=int, default=12, help="actions executed per policy call")
     p.add_argument("--num-envs", type=int, default=1, help="episodes in parallel (ParallelEnv workers)")
     p.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's)")
@@ -567,8 +547,6 @@ def cli(argv: list[str] | None = None) -> int:
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
-    from torchrl_frmd.checkpoint import CheckpointError
-
     try:
         policy, ckpt = load_policy(a.checkpoint, kind=a.kind, num_steps=a.num_steps)
         task = a.task or _ckpt_task(ckpt)
@@ -578,8 +556,6 @@ def cli(argv: list[str] | None = None) -> int:
         if trained_on is not None and trained_on != task:
             print(f"frmd evaluate: warning: the checkpoint was trained on {trained_on}, evaluating on {task}",
                   file=sys.stderr)
-        from torchrl_frmd.tasks import eval_seeds, validation_seeds
-
         seeds = (validation_seeds if a.split == "validation" else eval_seeds)(a.episodes)
         exploration = ExplorationType.RANDOM if a.exploration == "random" else ExplorationType.DETERMINISTIC
         res = evaluate(policy, task, a.episodes, seeds=seeds, max_steps=a.max_steps, num_envs=a.num_envs,

@@ -21,6 +21,7 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from torchrl_frmd import edm, keys as K
+from torchrl_frmd.networks import ConsistencyModel
 
 
 @dataclass
@@ -130,7 +131,8 @@ class MPDLoss(LossModule):
         self.use_state = bool(default_state if use_state is None else use_state)
         self.convert_to_functional(actor_network, "actor_network")
         self.sigma_min, self.sigma_max = float(sigma_min), float(sigma_max)
-        self.sigma_distribution, self.sigma_loc, self.sigma_scale = sigma_distribution, float(sigma_loc), float(sigma_scale)
+        self.sigma_distribution = sigma_distribution
+        self.sigma_loc, self.sigma_scale = float(sigma_loc), float(sigma_scale)
         self.sigma_split = math.exp(self.sigma_loc) if sigma_split is None else float(sigma_split)
         self.mask_padding = bool(mask_padding)
         self.reduction = reduction
@@ -373,8 +375,6 @@ class ConsistencyDistillationLoss(LossModule):
     def from_teacher(cls, teacher_network: nn.Module, *, sigma_min: float = 0.05, sigma_max: float = 10.0,
                      beta: float = 100.0, gamma: float = 0.5, **kwargs) -> "ConsistencyDistillationLoss":
         """Student (and hence target) initialised from a deep copy of the teacher's weights (FRMD §III-D)."""
-        from torchrl_frmd.actor import ConsistencyModel
-
         student = ConsistencyModel(copy.deepcopy(teacher_network), sigma_min=sigma_min, sigma_max=sigma_max,
                                    beta=beta, gamma=gamma)
         student.train()

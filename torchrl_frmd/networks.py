@@ -46,7 +46,7 @@ from torchrl_frmd import edm
 from torchrl_frmd.encoders import ObservationEncoder
 from torchrl_frmd.prodmp import ProDMPDecoder
 
-__all__ = ["MPDDenoiser", "SigmaEmbedding", "BACKBONE_PRESETS", "as_batch_sigma"]
+__all__ = ["MPDDenoiser", "ConsistencyModel", "SigmaEmbedding", "BACKBONE_PRESETS", "as_batch_sigma"]
 
 #: default (n_layers, d_model, n_heads) per backbone; explicit arguments override them.
 BACKBONE_PRESETS = {
@@ -235,7 +235,8 @@ class MPDDenoiser(nn.Module):
             image_shape=None if image_shape is None else list(image_shape), num_cameras=int(num_cameras),
             image_feature_dim=int(image_feature_dim), encoder_kwargs=dict(encoder_kwargs or {}),
             sigma_data=float(sigma_data), init_vel_scale=init_vel_scale)
-        self.obs_dim, self.action_dim, self.horizon, self.obs_frames = obs_dim, int(action_dim), int(horizon), int(obs_frames)
+        self.obs_dim, self.action_dim = obs_dim, int(action_dim)
+        self.horizon, self.obs_frames = int(horizon), int(obs_frames)
         self.image_shape, self.sigma_data, self.dt = image_shape, float(sigma_data), float(dt)
         self.init_vel_scale = float(dt if init_vel_scale is None else init_vel_scale)
         d, D, H, m = d_model, self.action_dim, self.horizon, self.obs_frames
@@ -362,7 +363,8 @@ class MPDDenoiser(nn.Module):
         _, _, c_in, c_noise = edm.trajectory_scalings(sigma, self.sigma_data)  # each (B,)
         feats = self.encoder(observation, pixels)  # (B, m, E)
         if feats.shape[:2] != (b, self.obs_frames):
-            raise ValueError(f"expected {self.obs_frames} observation frames for batch {b}, got {tuple(feats.shape[:2])}")
+            raise ValueError(f"expected {self.obs_frames} observation frames for batch {b}, "
+                             f"got {tuple(feats.shape[:2])}")
         init = torch.cat([init_pos, init_vel * self.init_vel_scale], dim=-1)  # (B, 2D)
         memory = torch.cat([self.sigma_emb(c_noise.reshape(b))[:, None], self.init_emb(init)[:, None],
                             self.obs_emb(feats)], dim=1)  # (B, 2 + m, d)
@@ -372,3 +374,91 @@ class MPDDenoiser(nn.Module):
         params = self.head(h).reshape(b, self.action_dim, self.num_basis + 1)  # (B, D, N+1)
         traj = self.decoder(params, init_pos, init_vel)  # (B, H, D)
         return traj, params
+
+
+class ConsistencyModel(nn.Module):
+    """Consistency function ``f_θ = c_skip·x + c_out·D_θ`` around an MPD-style denoiser (Eq. 11 of FRMD).
+
+    Args:
+        denoiser: a module with the ``MPDDenoiser`` interface
+            ``forward(x, sigma, observation, init_pos, init_vel, pixels=None) -> (x0_hat (B,H,D), params)``.
+            ``params`` may be ``None`` for denoisers that have no ProDMP head (toy problems).
+        sigma_min: the boundary noise level where ``f(x, σ_min) = x`` exactly (MPD's 0.05).
+        sigma_max: the noise level of one-step inference (MPD's 10).
+        beta: the scaling β of the boundary scalings; 100 confines a teacher-initialised student's start-up
+            inconsistency ``c_skip + c_out − 1`` to σ < 0.06 (see ``edm.consistency_scalings``).
+        gamma: the balance value γ_d (0.5).
+
+    Examples:
+        >>> import torch
+        >>> from torch import nn
+        >>> class Toy(nn.Module):
+        ...     def forward(self, x, sigma, observation, init_pos, init_vel, pixels=None):
+        ...         return torch.tanh(x) * 3, None
+        >>> cm = ConsistencyModel(Toy())
+        >>> x = torch.randn(4, 12, 2)
+        >>> f, _ = cm(x, torch.full((4, 1, 1), 0.05), None, torch.zeros(4, 2), torch.zeros(4, 2))
+        >>> bool(torch.equal(f, x))  # the boundary condition holds bit-exactly
+        True
+        >>> f, _ = cm(x, torch.full((4, 1, 1), 10.0), None, torch.zeros(4, 2), torch.zeros(4, 2))
+        >>> f.shape, bool(torch.allclose(f, torch.tanh(x) * 3, atol=1e-2))  # c_out(σ_max) ≈ 1
+        (torch.Size([4, 12, 2]), True)
+    """
+
+    def __init__(self, denoiser: nn.Module, sigma_min: float = 0.05, sigma_max: float = 10.0, beta: float = 100.0,
+                 gamma: float = 0.5):
+        super().__init__()
+        if not 0 < sigma_min < sigma_max:
+            raise ValueError(f"need 0 < sigma_min < sigma_max, got sigma_min={sigma_min}, sigma_max={sigma_max}")
+        if beta <= 0 or gamma <= 0:
+            raise ValueError(f"beta and gamma must be positive, got beta={beta}, gamma={gamma}")
+        self.denoiser = denoiser
+        self.sigma_min, self.sigma_max = float(sigma_min), float(sigma_max)
+        self.beta, self.gamma = float(beta), float(gamma)
+
+    def scalings(self, sigma: torch.Tensor):
+        """``(c_skip, c_out)`` at ``sigma``; exactly ``(1, 0)`` at σ_min."""
+        return edm.consistency_scalings(sigma, sigma_min=self.sigma_min, beta=self.beta, gamma=self.gamma)
+
+    def forward(self, x: torch.Tensor, sigma: torch.Tensor, observation: torch.Tensor | None,
+                init_pos: torch.Tensor, init_vel: torch.Tensor, pixels: torch.Tensor | None = None):
+        """``(f (B, H, D), params)``; ``sigma`` is (B, 1, 1) (or broadcastable to it)."""
+        x0_hat, params = self.denoiser(x, sigma, observation, init_pos, init_vel, pixels=pixels)  # (B, H, D)
+        c_skip, c_out = self.scalings(sigma)  # (B, 1, 1) each
+        return c_skip * x + c_out * x0_hat, params
+
+    @property
+    def config(self) -> dict:
+        """Constructor kwargs for :meth:`from_config`: the scalings plus the denoiser's own ``config``."""
+        cfg = {"sigma_min": self.sigma_min, "sigma_max": self.sigma_max, "beta": self.beta, "gamma": self.gamma}
+        denoiser_cfg = getattr(self.denoiser, "config", None)
+        if denoiser_cfg is not None:
+            cfg["denoiser"] = dict(denoiser_cfg)
+        return cfg
+
+    @classmethod
+    def from_config(cls, config: dict) -> "ConsistencyModel":
+        """Rebuild (untrained) from :attr:`config`; the denoiser is an ``MPDDenoiser``."""
+        config = dict(config)
+        if "denoiser" not in config:
+            raise ValueError("config has no 'denoiser' entry (the MPDDenoiser config)")
+        return cls(MPDDenoiser.from_config(config.pop("denoiser")), **config)
+
+    @property
+    def uses_state(self) -> bool:
+        """Whether the denoiser reads ``"observation"`` (``True`` for denoisers that do not say)."""
+        return bool(getattr(self.denoiser, "uses_state", True))
+
+    @property
+    def uses_pixels(self) -> bool:
+        """Whether the denoiser reads ``"pixels"`` (``False`` for denoisers that do not say)."""
+        return bool(getattr(self.denoiser, "uses_pixels", False))
+
+    def optim_groups(self, weight_decay: float = 1e-3, **kwargs) -> list[dict]:
+        """The denoiser's AdamW groups (MPD's decay / no-decay split) when it defines them."""
+        if hasattr(self.denoiser, "optim_groups"):
+            return self.denoiser.optim_groups(weight_decay, **kwargs)
+        return [{"params": [p for p in self.parameters() if p.requires_grad], "weight_decay": weight_decay}]
+
+    def extra_repr(self) -> str:
+        return ", ".join(f"{k}={v}" for k, v in self.config.items() if k != "denoiser")

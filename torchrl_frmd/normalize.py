@@ -76,6 +76,28 @@ class Normalizer(nn.Module):
         return cls(loc, std, mid - half, mid + half)
 
     @classmethod
+    def from_state_dict(cls, state) -> "Normalizer":
+        """Rebuild from :meth:`state_dict` (a checkpoint's ``normalizer``) or the lists of ``metadata.json``.
+
+        Examples:
+            >>> norm = Normalizer.identity(3, 2)
+            >>> Normalizer.from_state_dict(norm.state_dict()).obs_dim
+            3
+            >>> Normalizer.from_state_dict({"obs_loc": [0.0], "obs_scale": [2.0], "action_min": [-1.0],
+            ...                             "action_max": [3.0]}).action_max.tolist()
+            [3.0]
+        """
+        if isinstance(state, Normalizer):
+            return state
+        if state is None:
+            raise ValueError("no normaliser state (the checkpoint or dataset has no 'normalizer' entry)")
+        names = ("obs_loc", "obs_scale", "action_min", "action_max")
+        missing = [n for n in names if n not in state]
+        if missing:
+            raise ValueError(f"the normaliser state lacks {missing}")
+        return cls(*(torch.as_tensor(state[n]) for n in names))
+
+    @classmethod
     def identity(cls, obs_dim: int, action_dim: int) -> "Normalizer":
         """A normaliser that changes nothing (obs) and maps [-1, 1] actions to themselves."""
         return cls(torch.zeros(obs_dim), torch.ones(obs_dim), -torch.ones(action_dim), torch.ones(action_dim))

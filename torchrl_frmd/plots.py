@@ -20,6 +20,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from torchrl_frmd.metrics import nonsmooth_points_robust  # noqa: E402
+
 __all__ = ["plot_learning_curves", "plot_trajectories", "plot_latency", "METHOD_COLORS"]
 
 #: fixed colours per method label prefix, so every figure reads the same way
@@ -90,8 +92,6 @@ def plot_trajectories(paths: Mapping[str, torch.Tensor], *, title: str = "", out
         (2, 'dp: N=1')
         >>> plt.close(fig)
     """
-    from torchrl_frmd.metrics import nonsmooth_points_robust
-
     n = max(1, len(paths))
     fig = plt.figure(figsize=(3.2 * n, 3.2))
     for i, (name, path) in enumerate(paths.items()):

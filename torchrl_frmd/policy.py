@@ -27,9 +27,9 @@ behave exactly as in eager mode. What stays eager is the TensorDict wiring (a fe
 
 from __future__ import annotations
 
-from typing import Sequence
-
+import os
 import warnings
+from typing import Any, Sequence
 
 import torch
 from torch import nn
@@ -38,11 +38,14 @@ from tensordict.nn import InteractionType, TensorDictModuleBase
 from tensordict.nn.probabilistic import interaction_type
 
 from torchrl_frmd import keys as K
+from torchrl_frmd.checkpoint import load_checkpoint
 from torchrl_frmd.normalize import Normalizer, init_conditions
 
-__all__ = ["ChunkPolicy", "initial_noise"]
+__all__ = ["ChunkPolicy", "initial_noise", "ZERO_NOISE_TYPES", "trace_frozen", "present_inputs",
+           "checkpoint_weights", "checkpoint_dt"]
 
-_ZERO_NOISE_TYPES = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN,
+#: interaction types under which every sampler starts from (and injects) zero noise
+ZERO_NOISE_TYPES = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN,
                      InteractionType.MEDIAN)
 
 
@@ -63,7 +66,7 @@ def initial_noise(shape: Sequence[int], sigma_max: float, *, device=None, dtype=
     """
     mode = interaction_type()
     mode = default if mode is None else mode
-    if mode in _ZERO_NOISE_TYPES:
+    if mode in ZERO_NOISE_TYPES:
         return torch.zeros(shape, device=device, dtype=dtype)
     if generator is not None and generator.device != torch.device(device or "cpu"):
         noise = torch.randn(shape, generator=generator, dtype=dtype).to(device)
@@ -183,6 +186,55 @@ class ChunkPolicy(TensorDictModuleBase):
             tensordict.set(K.MP_PARAMS, params)
         return tensordict
 
+    # -- persistence: the one checkpoint template of every policy -----------------------------------------
+    #: the checkpoint ``kind`` the class loads (``from_checkpoint`` refuses other kinds)
+    checkpoint_kind: str | None = None
+    #: the network class rebuilt from the checkpoint's ``model_config`` (``model_class.from_config``)
+    model_class: type | None = None
+
+    @classmethod
+    def from_checkpoint(cls, path: str | os.PathLike, *, use_ema: bool = True, **overrides) -> "ChunkPolicy":
+        """Rebuild the policy from a checkpoint file or a run directory (``best.pt``, else ``last.pt``).
+
+        ``overrides`` replace constructor options (``num_steps``, ``sampler``, ``clip``...; ``None`` values are
+        ignored); by default the run's evaluation settings (:meth:`checkpoint_options`) are used. ``use_ema``
+        picks the EMA weights (the ones to deploy) when the checkpoint has them. Raises
+        :class:`~torchrl_frmd.checkpoint.CheckpointError` on a missing, corrupt or other-kind file.
+        """
+        return cls.from_checkpoint_dict(load_checkpoint(path, expected_kind=cls.checkpoint_kind), use_ema=use_ema,
+                                        **overrides)
+
+    @classmethod
+    def from_checkpoint_dict(cls, ckpt: dict, *, use_ema: bool = True, **overrides) -> "ChunkPolicy":
+        """Like :meth:`from_checkpoint` on an already-loaded payload (:func:`torchrl_frmd.checkpoint.load_checkpoint`).
+
+        The template: the network from ``model_config`` (:meth:`model_from_checkpoint`), the normaliser
+        (``Normalizer.from_state_dict``), the control period (:func:`checkpoint_dt`), then
+        ``cls(network, normaliser, dt, **options)`` in eval mode.
+        """
+        model = cls.model_from_checkpoint(ckpt, use_ema=use_ema)
+        normalizer = Normalizer.from_state_dict(ckpt.get("normalizer"))
+        options = {**cls.checkpoint_options(ckpt), **{k: v for k, v in overrides.items() if v is not None}}
+        return cls(model, normalizer, checkpoint_dt(ckpt), **options).eval()
+
+    @classmethod
+    def model_from_checkpoint(cls, ckpt: dict, *, use_ema: bool = True) -> nn.Module:
+        """The network of a checkpoint: ``model_class.from_config(model_config)`` with its EMA (or raw) weights."""
+        config = ckpt.get("model_config") or (ckpt.get("config") or {}).get("model")
+        if not isinstance(config, dict) or cls.model_class is None:
+            raise ValueError(f"the checkpoint has no 'model_config': it was not written for a {cls.__name__}")
+        model = cls.model_class.from_config(config)
+        try:
+            model.load_state_dict(checkpoint_weights(ckpt, use_ema=use_ema))
+        except RuntimeError as e:
+            raise ValueError(f"the checkpoint's weights do not fit its model_config: {e}") from e
+        return model.eval()
+
+    @classmethod
+    def checkpoint_options(cls, ckpt: dict) -> dict[str, Any]:
+        """Constructor options recorded by the training run (e.g. its evaluation sampler); none by default."""
+        return {}
+
     # -- deployment fast path ------------------------------------------------------------------------
     _fast = None  # the compiled whole call (_CompiledCall), or None (eager); never a submodule/state_dict entry
     _latent_feed = None  # set only while the compiled graph runs or is traced
@@ -291,10 +343,10 @@ class _CompiledCall:
             object.__setattr__(policy, "_latent_feed", None)
         shapes = feed.shapes
         module = _WholeCall(policy, (obs is not None, pix is not None, is_init is not None)).eval()
-        example = _present(obs, pix, prev, num_prev, is_init) + tuple(torch.zeros(s, device=prev.device)
+        example = present_inputs(obs, pix, prev, num_prev, is_init) + tuple(torch.zeros(s, device=prev.device)
                                                                       for s in shapes)
         if self.backend == "jit":
-            fn = _trace_frozen(module, example)
+            fn = trace_frozen(module, example)
         else:
             kw = {"dynamic": False, **self.compile_kwargs}
             fn = torch.compile(module, backend=self.backend, **kw)
@@ -302,7 +354,7 @@ class _CompiledCall:
 
     def __call__(self, policy: ChunkPolicy, obs, pix, prev, num_prev, is_init=None):
         mode = interaction_type()
-        zero = (policy.default_interaction_type if mode is None else mode) in _ZERO_NOISE_TYPES
+        zero = (policy.default_interaction_type if mode is None else mode) in ZERO_NOISE_TYPES
         # the number of draws may depend on the exploration type (e.g. DDPM injects noise only when random);
         # the key is built from shapes/dtypes directly: this runs on every call, so it stays a few microseconds
         key = (None if obs is None else (obs.shape, obs.dtype), None if pix is None else (pix.shape, pix.dtype),
@@ -317,11 +369,11 @@ class _CompiledCall:
         if latents is None:
             latents = tuple(initial_noise(s, 1.0, device=prev.device, generator=policy.generator,
                                           default=policy.default_interaction_type) for s in shapes)
-        out = fn(*_present(obs, pix, prev, num_prev, is_init), *latents)
+        out = fn(*present_inputs(obs, pix, prev, num_prev, is_init), *latents)
         return (out[0], out[1]) if len(out) == 2 else (out[0], None)
 
 
-def _trace_frozen(module: nn.Module, example: tuple):
+def trace_frozen(module: nn.Module, example: tuple):
     """``torch.jit.freeze(torch.jit.trace(module, example))`` without autograd. The tracer's warnings are
     silenced: python-float constants and shape checks are baked in, and callers re-trace per input signature."""
     with torch.no_grad(), warnings.catch_warnings():
@@ -334,6 +386,23 @@ def _like(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     return t if t.shape == ref.shape else t.reshape(ref.shape)
 
 
-def _present(*tensors) -> tuple:
+def present_inputs(*tensors) -> tuple:
     """The given inputs in order, without the absent (``None``) ones: the positional layout of the graph."""
     return tuple(t for t in tensors if t is not None)
+
+
+def checkpoint_weights(ckpt: dict, *, use_ema: bool = True) -> dict:
+    """The state dict to deploy from a checkpoint payload: ``ema`` when present and ``use_ema``, else ``model``."""
+    state = ckpt.get("ema") if use_ema and ckpt.get("ema") is not None else ckpt.get("model")
+    if state is None:
+        raise ValueError("the checkpoint has neither 'ema' nor 'model' weights")
+    return state
+
+
+def checkpoint_dt(ckpt: dict) -> float:
+    """The control period of a checkpoint: ``metadata["dt"]``, else the run config's or the model config's."""
+    meta, config = ckpt.get("metadata") or {}, ckpt.get("config") or {}
+    dt = meta.get("dt", config.get("dt", (ckpt.get("model_config") or {}).get("dt")))
+    if dt is None:
+        raise ValueError("the checkpoint records no control period 'dt' (metadata, config or model_config)")
+    return float(dt)

@@ -1,6 +1,6 @@
 """Typed training configs (one dataclass per stage), named presets, and argparse wiring.
 
-One :class:`TrainConfig` holds what the training engine (:mod:`torchrl_frmd.train`) needs for every stage
+One :class:`TrainConfig` holds what the training engine (:mod:`torchrl_frmd.engine`) needs for every stage
 (optimiser, schedule, EMA, evaluation, checkpoints, logging, DDP-free knobs). Each stage adds its model and
 method fields:
 
@@ -197,7 +197,8 @@ class DistillConfig(TrainConfig):
     weighting: str = _f("uniform", "lambda(sigma_n): uniform or iCT's 1/(sigma_{n+k}-sigma_n)",
                         choices=("uniform", "ict"))
     boundary_beta: float = _f(100.0, "beta of the boundary scalings: confines the start-up inconsistency of a "
-                              "teacher-initialised student to the lowest grid interval (10 degraded it, 1 collapses it)")
+                              "teacher-initialised student to the lowest grid interval (10 degraded it, 1 "
+                              "collapses it)")
     boundary_gamma: float = _f(0.5, "gamma of the boundary scalings")
     target_ema: float = _f(0.95, "mu of the EMA target theta- <- mu theta- + (1-mu) theta (TorchRL SoftUpdate eps)")
     teacher_ema: bool = _f(True, "initialise the student from (and distil) the teacher's EMA weights")
@@ -216,19 +217,37 @@ class DistillConfig(TrainConfig):
 
 
 @dataclass
-class DPConfig(_ModelFields, TrainConfig):
-    """Diffusion Policy baseline: the engine fields plus its denoiser and DDPM/DDIM settings."""
+class DPConfig(TrainConfig):
+    """Diffusion Policy baseline: the engine fields plus exactly the knobs its builder reads (no transformer
+    fields: the baseline is a 1-D conv U-Net, Chi et al. 2023)."""
 
-    num_train_timesteps: int = _f(100, "DDPM training timesteps")
-    eval_num_steps: int = _f(10, "DDIM inference steps during evaluation", resume_ok=True)
+    # -- data windows --
+    horizon: int = _f(12, "action-chunk length H (must match the dataset windows; divisible by 2^(levels-1))")
+    frame_stack: int = _f(3, "observation frames m (must match the dataset windows)")
+    # -- network --
+    d_model: int = _f(256, "U-Net size class when down_dims is empty: >= 256 paper widths (256 512 1024), >= 128 "
+                           "cpu-small (64 128 256), else micro (16 32 64)")
     down_dims: tuple[int, ...] = _f((), "U-Net channel widths, one per level (Chi et al.: 256 512 1024); empty: "
-                                        "from d_model (>= 256: 256 512 1024, >= 128: 64 128 256, else 16 32 64)")
+                                        "from d_model")
+    kernel_size: int = _f(5, "temporal kernel of the U-Net's conv blocks")
+    n_groups: int = _f(8, "GroupNorm groups of the U-Net's conv blocks (must divide every width)")
+    # -- diffusion --
+    num_train_timesteps: int = _f(100, "DDPM training timesteps")
+    mask_padding: bool = _f(False, "leave padded chunk steps (action_is_pad) out of the loss (Chi et al. keep them)")
+    eval_sampler: str = _f("ddim", "sampler during evaluation: DDIM (eta = 0) or the full DDPM chain",
+                           choices=("ddim", "ddpm"), resume_ok=True)
+    eval_num_steps: int = _f(10, "DDIM inference steps during evaluation", resume_ok=True)
 
     def __post_init__(self):
         TrainConfig.__post_init__(self)
-        self._check_model()
+        _check(self.horizon >= 1, "horizon", f"must be >= 1, got {self.horizon}")
+        _check(self.frame_stack >= 1, "frame_stack", f"must be >= 1, got {self.frame_stack}")
+        _check(self.d_model >= 1, "d_model", f"must be >= 1, got {self.d_model}")
         self.down_dims = tuple(int(c) for c in self.down_dims)
         _check(all(c > 0 for c in self.down_dims), "down_dims", f"must be positive widths, got {self.down_dims}")
+        _check(self.kernel_size >= 1 and self.kernel_size % 2 == 1, "kernel_size",
+               f"must be odd and >= 1 (same padding), got {self.kernel_size}")
+        _check(self.n_groups >= 1, "n_groups", f"must be >= 1, got {self.n_groups}")
         _check(self.num_train_timesteps >= 2, "num_train_timesteps", "must be >= 2")
         _check(self.eval_num_steps >= 1, "eval_num_steps", f"must be >= 1, got {self.eval_num_steps}")
 
@@ -240,10 +259,9 @@ _MICRO = dict(steps=30, batch_size=32, warmup_steps=5, eval_every=0, eval_episod
 _MICRO_NET = dict(n_layers=2, n_heads=2, d_model=32, dropout_attn=0.0)
 _CPU = dict(steps=3000, batch_size=128, lr=3e-4, eval_every=1000, eval_episodes=20, ckpt_every=500,
             log_every=50)
-_CPU_NET = dict(n_layers=4, n_heads=4, d_model=128, dropout_attn=0.1)  # Diffusion Policy's (d_model sizes its U-Net)
 # the teacher: full-attention encoder read out at the sigma token, no dropout (docs/teacher.md: MPD's causal
 # decoder with dropout 0.1 learned several times slower at this budget; it stays `--backbone transformer`)
-_CPU_TEACHER_NET = dict(_CPU_NET, backbone="encoder", dropout_attn=0.0)
+_CPU_TEACHER_NET = dict(n_layers=4, n_heads=4, d_model=128, backbone="encoder", dropout_attn=0.0)
 _PAPER = dict(steps=30_000, batch_size=128, lr=1e-4, weight_decay=1e-6, warmup_steps=500, grad_clip=1.0,
               eval_every=2000, eval_episodes=20, ckpt_every=2000)
 _PAPER_NET = dict(n_layers=6, n_heads=4, d_model=256, dropout_attn=0.3)
@@ -257,9 +275,10 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
     "distill": {"micro": {**_MICRO, "num_scales": 10},
                 "cpu-small": {**_CPU, "steps": 2000, "lr": 1e-4, "eval_every": 500, "eval_at_start": True},
                 "paper": {**_PAPER, "target_ema": 0.95, "eval_at_start": True}},
-    "dp": {"micro": {**_MICRO, **_MICRO_NET, "num_train_timesteps": 10, "eval_num_steps": 2},
-           "cpu-small": {**_CPU, **_CPU_NET},
-           "paper": {**_PAPER, **_PAPER_NET}},
+    # Diffusion Policy: d_model picks the U-Net widths (micro 16-64, cpu-small 64-256, paper 256-1024)
+    "dp": {"micro": {**_MICRO, "d_model": 32, "num_train_timesteps": 10, "eval_num_steps": 2},
+           "cpu-small": {**_CPU, "d_model": 128},
+           "paper": {**_PAPER, "d_model": 256}},
 }
 
 

@@ -103,7 +103,8 @@ class ProDMPDecoder(nn.Module):
                  quadrature_step: float = 2e-4, dtype: torch.dtype | None = None):
         super().__init__()
         if num_dof < 1 or num_basis < 1 or traj_steps < 1:
-            raise ValueError(f"num_dof, num_basis and traj_steps must be >= 1, got {num_dof}, {num_basis}, {traj_steps}")
+            raise ValueError(f"num_dof, num_basis and traj_steps must be >= 1, got {num_dof}, {num_basis}, "
+                             f"{traj_steps}")
         if dt <= 0 or precompute_dt <= 0 or quadrature_step <= 0:
             raise ValueError(f"dt, precompute_dt and quadrature_step must be > 0, got {dt}, {precompute_dt}, "
                              f"{quadrature_step}")
@@ -352,7 +353,8 @@ def cli_demo(argv: list[str] | None = None) -> int:
     torch.manual_seed(0)
     dec = ProDMPDecoder(args.num_dof, args.num_basis, args.dt, auto_scale_basis=True).double()
     params = torch.randn(args.batch, args.num_dof, args.num_basis + 1, dtype=torch.float64)
-    y0, dy0 = torch.randn(args.batch, args.num_dof, dtype=torch.float64), torch.randn(args.batch, args.num_dof, dtype=torch.float64)
+    y0 = torch.randn(args.batch, args.num_dof, dtype=torch.float64)
+    dy0 = torch.randn(args.batch, args.num_dof, dtype=torch.float64)
     pos, vel = dec.decode(params, y0, dy0)
     p0, v0 = dec.decode_at(torch.zeros(1, dtype=torch.float64), params, y0, dy0)
     ref = integrate_dmp(dec, params[:4], y0[:4], dy0[:4], substeps=200)

@@ -28,7 +28,8 @@ import dataclasses
 import difflib
 from typing import Optional
 
-__all__ = ["TaskSpec", "SUITE", "get_task", "eval_seeds", "validation_seeds", "demo_seeds", "DEMO_SEED_BASE",
+__all__ = ["TaskSpec", "SUITE", "get_task", "task_slug", "eval_seeds", "validation_seeds", "demo_seeds",
+           "DEMO_SEED_BASE",
            "EVAL_SEED_BASE", "VALIDATION_SEED_BASE",
            "metaworld_task_names", "maniskill_task_names", "MISSING_EXTRA", "mujoco_gl_defaults"]
 
@@ -116,6 +117,11 @@ SUITE: dict[str, TaskSpec] = {s.task_id: s for s in [
 # ManiSkill's defaults so the expert fits.
 _MANISKILL_EXTRA_LIMITS = {"LiftPegUpright-v1": 250, "PullCubeTool-v1": 350, "StackPyramid-v1": 300,
                            "PlaceSphere-v1": 100}
+
+
+def task_slug(task_id: str) -> str:
+    """A task id as a directory name: ``"metaworld/drawer-open-v3"`` -> ``"metaworld_drawer-open-v3"``."""
+    return task_id.replace("/", "_")
 
 
 def eval_seeds(n: int) -> list[int]:

@@ -26,7 +26,6 @@ Sampling always runs the denoiser in eval mode (no attention dropout) and withou
 from __future__ import annotations
 
 import contextlib
-import os
 from typing import Any
 
 import torch
@@ -35,7 +34,7 @@ from tensordict.nn import InteractionType
 from torchrl_frmd import edm
 from torchrl_frmd.networks import MPDDenoiser
 from torchrl_frmd.normalize import Normalizer
-from torchrl_frmd.policy import ChunkPolicy
+from torchrl_frmd.policy import ChunkPolicy, checkpoint_dt
 
 __all__ = ["MPDTeacher", "SCHEDULES"]
 
@@ -131,7 +130,8 @@ class MPDTeacher(ChunkPolicy):
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {self.schedule!r}")
         if int(self.num_steps) < 1:
             raise ValueError(f"num_steps must be >= 1, got {self.num_steps}")
-        self.num_steps, self.sigma_min, self.sigma_max = int(self.num_steps), float(self.sigma_min), float(self.sigma_max)
+        self.num_steps = int(self.num_steps)
+        self.sigma_min, self.sigma_max = float(self.sigma_min), float(self.sigma_max)
         self.sigmas(device="cpu")  # validates the range
         return self
 
@@ -192,59 +192,23 @@ class MPDTeacher(ChunkPolicy):
 
     # -- deployment: compile() / eager() come from ChunkPolicy (the whole sampler loop as one graph) --------
 
-    # -- persistence --------------------------------------------------------------------------------
-    @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, *, use_ema: bool = True, **overrides) -> "MPDTeacher":
-        """Rebuild the teacher from a ``kind="teacher"`` checkpoint (a file, or a run directory -> best.pt).
-
-        ``overrides`` replace the constructor options (``num_steps``, ``sampler``, ``schedule``, ...); by
-        default the run's ``eval_sampler``/``eval_num_steps`` are used. ``use_ema`` picks the EMA weights
-        (the ones to deploy) when the checkpoint has them. Raises
-        :class:`~torchrl_frmd.checkpoint.CheckpointError` on a missing, corrupt or non-teacher file.
-        """
-        from torchrl_frmd.checkpoint import load_checkpoint
-
-        return cls.from_checkpoint_dict(load_checkpoint(path, expected_kind="teacher"), use_ema=use_ema,
-                                        **overrides)
+    # -- persistence: ChunkPolicy.from_checkpoint / from_checkpoint_dict (the shared template) -----------
+    checkpoint_kind = "teacher"
+    model_class = MPDDenoiser
 
     @classmethod
-    def from_checkpoint_dict(cls, ckpt: dict, *, use_ema: bool = True, **overrides) -> "MPDTeacher":
-        """Like :meth:`from_checkpoint` on an already-loaded payload (``torchrl_frmd.checkpoint``)."""
-        return cls(*cls.parts_from_checkpoint(ckpt, use_ema=use_ema), **{**_sampler_options(ckpt), **overrides}).eval()
-
-    @staticmethod
-    def parts_from_checkpoint(ckpt: dict, *, use_ema: bool = True) -> tuple[MPDDenoiser, Normalizer, float]:
-        """``(denoiser, normalizer, dt)`` of a teacher checkpoint payload (e.g. for distillation)."""
+    def checkpoint_options(cls, ckpt: dict) -> dict[str, Any]:
+        """The run's evaluation sampler (``TeacherConfig.eval_sampler``/``eval_num_steps``), if recorded."""
         config = ckpt.get("config") or {}
-        model_cfg = ckpt.get("model_config") or config.get("model")
-        if not isinstance(model_cfg, dict):
-            raise ValueError("the checkpoint has no 'model_config' (MPDDenoiser.config): cannot rebuild the teacher")
-        denoiser = MPDDenoiser.from_config(model_cfg)
-        state = ckpt.get("ema") if use_ema and ckpt.get("ema") is not None else ckpt.get("model")
-        if state is None:
-            raise ValueError("the checkpoint has neither 'ema' nor 'model' weights")
-        try:
-            denoiser.load_state_dict(state)
-        except RuntimeError as e:
-            raise ValueError(f"the checkpoint's weights do not fit its model_config: {e}") from e
-        norm_state = ckpt.get("normalizer")
-        if norm_state is None:
-            raise ValueError("the checkpoint has no 'normalizer' state")
-        normalizer = Normalizer(norm_state["obs_loc"], norm_state["obs_scale"], norm_state["action_min"],
-                                norm_state["action_max"])
-        meta = ckpt.get("metadata") or {}
-        dt = meta.get("dt", config.get("dt", model_cfg.get("dt")))
-        if dt is None:
-            raise ValueError("the checkpoint records no control period 'dt' (metadata, config or model_config)")
-        return denoiser.eval(), normalizer, float(dt)
+        opts = {}
+        if config.get("eval_sampler") is not None:
+            opts["sampler"] = config["eval_sampler"]
+        if config.get("eval_num_steps") is not None:
+            opts["num_steps"] = int(config["eval_num_steps"])
+        return opts
 
-
-def _sampler_options(ckpt: dict) -> dict[str, Any]:
-    """The run's evaluation sampler (``TeacherConfig.eval_sampler``/``eval_num_steps``), if recorded."""
-    config = ckpt.get("config") or {}
-    opts = {}
-    if config.get("eval_sampler") is not None:
-        opts["sampler"] = config["eval_sampler"]
-    if config.get("eval_num_steps") is not None:
-        opts["num_steps"] = int(config["eval_num_steps"])
-    return opts
+    @classmethod
+    def parts_from_checkpoint(cls, ckpt: dict, *, use_ema: bool = True) -> tuple[MPDDenoiser, Normalizer, float]:
+        """``(denoiser, normalizer, dt)`` of a teacher checkpoint payload (e.g. for distillation)."""
+        return (cls.model_from_checkpoint(ckpt, use_ema=use_ema), Normalizer.from_state_dict(ckpt.get("normalizer")),
+                checkpoint_dt(ckpt))

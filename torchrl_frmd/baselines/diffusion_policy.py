@@ -42,13 +42,14 @@ source (``torchrl/modules/tensordict_module/actors.py``, ``torchrl/objectives/di
 What is reused instead: the :class:`~torchrl.objectives.LossModule` machinery (``_AcceptedKeys``,
 ``set_keys``, ``convert_to_functional``, ``_reduce_loss``), the project's :class:`ChunkPolicy` wiring (raw env
 keys in, env-scale ``"action_chunk"`` out, executed by ``MultiStepActorWrapper``), the shared encoder, the
-training engine (``frmd train-dp`` -> :func:`build_training`) and ``torchrl.modules.MLP``-free plain convs.
+training engine (``frmd train-dp`` -> :func:`torchrl_frmd.stages.dp.build_training`) and
+``torchrl.modules.MLP``-free plain convs.
 """
 
 from __future__ import annotations
 
+import importlib
 import math
-import os
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -63,10 +64,10 @@ from torchrl.objectives import LossModule
 from torchrl_frmd import keys as K
 from torchrl_frmd.encoders import ObservationEncoder
 from torchrl_frmd.normalize import Normalizer
-from torchrl_frmd.policy import _ZERO_NOISE_TYPES, ChunkPolicy
+from torchrl_frmd.policy import ZERO_NOISE_TYPES, ChunkPolicy
 
 __all__ = ["DDPMSchedule", "squaredcos_cap_v2_betas", "ConditionalUnet1D", "DiffusionUnet", "DiffusionPolicy",
-           "DiffusionPolicyLoss", "build_training", "DP_SIZES", "dp_size_for"]
+           "DiffusionPolicyLoss", "DP_SIZES", "dp_size_for"]
 
 #: U-Net channel widths (down_dims) per size; "paper" is Chi et al.'s (256, 512, 1024)
 DP_SIZES = {"micro": (16, 32, 64), "cpu-small": (64, 128, 256), "paper": (256, 512, 1024)}
@@ -104,7 +105,9 @@ class DDPMSchedule(nn.Module):
         >>> t = torch.tensor([0, 99])
         >>> xt = sch.add_noise(x0, eps, t)
         >>> # an oracle epsilon-predictor recovers x0 exactly with DDIM from any latent
-        >>> oracle = lambda x, tt: (x - sch.abar[tt].sqrt().view(-1, 1, 1) * x0) / (1 - sch.abar[tt]).sqrt().view(-1, 1, 1)
+        >>> def oracle(x, tt):
+        ...     a = sch.abar[tt].view(-1, 1, 1)
+        ...     return (x - a.sqrt() * x0) / (1 - a).sqrt()
         >>> out = sch.ddim_sample(oracle, torch.randn(2, 12, 3), num_steps=10)
         >>> torch.allclose(out, x0, atol=1e-5), sch.ddim_timesteps(10).tolist()[:3]
         (True, [90, 80, 70])
@@ -308,7 +311,8 @@ class DiffusionUnet(nn.Module):
                            down_dims=[int(c) for c in down_dims], kernel_size=int(kernel_size),
                            n_groups=int(n_groups), step_embed_dim=step_embed_dim, num_cameras=int(num_cameras),
                            image_feature_dim=int(image_feature_dim), encoder_kwargs=dict(encoder_kwargs or {}))
-        self.obs_dim, self.action_dim, self.horizon, self.obs_frames = obs_dim, int(action_dim), int(horizon), int(obs_frames)
+        self.obs_dim, self.action_dim = obs_dim, int(action_dim)
+        self.horizon, self.obs_frames = int(horizon), int(obs_frames)
         # the same encoder construction as the MPD teacher (networks.MPDDenoiser): fair comparison
         self.encoder = ObservationEncoder(obs_dim, image_shape, None, num_cameras=num_cameras,
                                           image_feature_dim=image_feature_dim, **(encoder_kwargs or {}))
@@ -401,33 +405,20 @@ class DiffusionPolicy(ChunkPolicy):
             return self.schedule.ddim_sample(eps_fn, x, self.num_steps)
         mode = interaction_type()
         mode = self.default_interaction_type if mode is None else mode
-        stochastic = mode not in _ZERO_NOISE_TYPES  # DETERMINISTIC/MODE/MEAN: no injected noise either
+        stochastic = mode not in ZERO_NOISE_TYPES  # DETERMINISTIC/MODE/MEAN: no injected noise either
         noise_fn = (lambda s: self.noise(s, 1.0, like=x)) if stochastic else None
         return self.schedule.ddpm_sample(eps_fn, x, noise_fn)
 
-    @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, *, use_ema: bool = True, **overrides) -> "DiffusionPolicy":
-        """Load a ``kind="dp"`` checkpoint (EMA weights by default); ``overrides``: num_steps, sampler, clip."""
-        from torchrl_frmd.checkpoint import load_checkpoint
-
-        return cls.from_checkpoint_dict(load_checkpoint(path, expected_kind="dp"), use_ema=use_ema, **overrides)
+    # -- persistence: ChunkPolicy.from_checkpoint / from_checkpoint_dict (the shared template) -----------
+    checkpoint_kind = "dp"
+    model_class = DiffusionUnet
 
     @classmethod
-    def from_checkpoint_dict(cls, ckpt: dict, *, use_ema: bool = True, **overrides) -> "DiffusionPolicy":
-        model = DiffusionUnet.from_config(ckpt["model_config"])
-        state = ckpt.get("ema") if use_ema and ckpt.get("ema") is not None else ckpt["model"]
-        model.load_state_dict(state)
-        ns = ckpt["normalizer"]
-        normalizer = Normalizer(ns["obs_loc"], ns["obs_scale"], ns["action_min"], ns["action_max"])
+    def checkpoint_options(cls, ckpt: dict) -> dict:
+        """The run's DDIM steps, sampler and training timesteps (``DPConfig``; defaults 10, ddim, 100)."""
         config = ckpt.get("config", {}) or {}
-        kw = dict(num_steps=int(config.get("eval_num_steps", 10)),
-                  sampler=str(config.get("eval_sampler", "ddim")),
-                  num_train_timesteps=int(config.get("num_train_timesteps", 100)))
-        kw.update({k: v for k, v in overrides.items() if v is not None})
-        dt = (ckpt.get("metadata") or {}).get("dt")
-        if dt is None:
-            raise ValueError("the checkpoint's metadata has no dt")
-        return cls(model, normalizer, float(dt), **kw).eval()
+        return dict(num_steps=int(config.get("eval_num_steps", 10)), sampler=str(config.get("eval_sampler", "ddim")),
+                    num_train_timesteps=int(config.get("num_train_timesteps", 100)))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -521,7 +512,7 @@ class DiffusionPolicyLoss(LossModule):
 
 
 # ---------------------------------------------------------------------------------------------------
-# engine builder
+# sizes
 # ---------------------------------------------------------------------------------------------------
 def dp_size_for(cfg) -> tuple[int, int, int]:
     """U-Net ``down_dims`` of a :class:`~torchrl_frmd.presets.DPConfig`.
@@ -537,40 +528,9 @@ def dp_size_for(cfg) -> tuple[int, int, int]:
     return DP_SIZES["paper"] if d >= 256 else DP_SIZES["cpu-small"] if d >= 128 else DP_SIZES["micro"]
 
 
-def build_training(dataset, cfg):
-    """The engine builder of ``frmd train-dp`` (``torchrl_frmd.train`` builder protocol).
-
-    Returns a :class:`~torchrl_frmd.train.TrainingSetup`: (``DiffusionPolicyLoss``, the ``DiffusionUnet``
-    (optimised and EMA'd), no target updater, ``{}``, a policy factory building a :class:`DiffusionPolicy`
-    with the config's ``eval_num_steps`` DDIM steps).
-    """
-    from torchrl_frmd.train import TrainingSetup, _meta, _obs_modes, check_dataset_fits, image_shape
-
-    check_dataset_fits(dataset, cfg)
-    norm = dataset.normalizer
-    obs_dim = _meta(dataset, "obs_dim") or norm.obs_dim
-    action_dim = _meta(dataset, "action_dim") or norm.action_dim
-    dt = _meta(dataset, "dt")
-    if dt is None:
-        raise ValueError("the dataset metadata gives no dt")
-    if (norm.obs_dim, norm.action_dim) != (int(obs_dim), int(action_dim)):
-        raise ValueError(f"dataset metadata says obs_dim={obs_dim}, action_dim={action_dim} but its normalizer "
-                         f"has {norm.obs_dim}, {norm.action_dim}")
-    horizon = int(getattr(cfg, "horizon", 12))
-    levels = len(dp_size_for(cfg))
-    if horizon % (2 ** (levels - 1)):
-        raise ValueError(f"Diffusion Policy's U-Net halves the chunk {levels - 1} times: horizon={horizon} must be "
-                         f"divisible by {2 ** (levels - 1)}")
-    use_state, use_pixels = _obs_modes(dataset)
-    model = DiffusionUnet(int(obs_dim) if use_state else None, int(action_dim), horizon=horizon,
-                          obs_frames=int(getattr(cfg, "frame_stack", 3)),
-                          image_shape=image_shape(dataset) if use_pixels else None, down_dims=dp_size_for(cfg),
-                          kernel_size=int(getattr(cfg, "kernel_size", 5)), n_groups=int(getattr(cfg, "n_groups", 8)))
-    T = int(getattr(cfg, "num_train_timesteps", 100))
-    loss = DiffusionPolicyLoss(model, num_train_timesteps=T, mask_padding=bool(getattr(cfg, "mask_padding", False)))
-    steps, sampler = int(getattr(cfg, "eval_num_steps", 10)), str(getattr(cfg, "eval_sampler", "ddim"))
-
-    def policy_factory(m: nn.Module) -> DiffusionPolicy:
-        return DiffusionPolicy(m, norm, float(dt), num_steps=min(steps, T), sampler=sampler, num_train_timesteps=T)
-
-    return TrainingSetup(loss, model, None, {}, policy_factory)
+def __getattr__(name: str):
+    """``build_training`` moved to :mod:`torchrl_frmd.stages.dp` (the stage floor, above the models): the old
+    import path resolves there by name on first use, without an import edge from this floor upwards."""
+    if name == "build_training":
+        return getattr(importlib.import_module("torchrl_frmd.stages.dp"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,20 +1,11 @@
-"""Expert demonstrations: collection (:mod:`.collect`) and the windowed replay buffer (:mod:`.dataset`).
+"""Expert demonstrations: collection (:mod:`.collect`), the windowed replay buffer (:mod:`.dataset`) and the
+typed facts of a dataset (:mod:`.info`).
 
-Imports are lazy so ``import torchrl_frmd.data`` does not pull simulators in.
+Nothing here imports a simulator at import time: the experts open theirs when an episode runs.
 """
 
-from __future__ import annotations
+from torchrl_frmd.data.collect import collect_demos
+from torchrl_frmd.data.dataset import DemoDataset, load_demos
+from torchrl_frmd.data.info import DatasetInfo
 
-__all__ = ["collect_demos", "DemoDataset", "load_demos"]
-
-
-def __getattr__(name):
-    if name == "collect_demos":
-        from torchrl_frmd.data.collect import collect_demos
-
-        return collect_demos
-    if name in ("DemoDataset", "load_demos"):
-        from torchrl_frmd.data import dataset
-
-        return getattr(dataset, name)
-    raise AttributeError(name)
+__all__ = ["collect_demos", "DemoDataset", "load_demos", "DatasetInfo"]

@@ -49,6 +49,9 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from torchrl_frmd.envs import make_env
+from torchrl_frmd.envs.common import stack_steps, step_record
+from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.tasks import DEMO_SEED_BASE, EVAL_SEED_BASE, TaskSpec, get_task
 
 __all__ = ["collect_demos", "cli", "FORMAT_VERSION", "content_checksum", "file_checksums", "write_dataset",
@@ -69,8 +72,6 @@ _WORKER_CACHE: dict = {}
 def _worker_env(task: TaskSpec, obs: str, max_steps: int, image_size: int):
     key = (task.task_id, task.control_mode, obs, max_steps, image_size)
     if key not in _WORKER_CACHE:
-        from torchrl_frmd.envs import make_env
-
         _WORKER_CACHE.clear()
         _WORKER_CACHE[key] = make_env(task, obs=obs, max_steps=max_steps, image_size=image_size,
                                       terminate_on_success=False, frame_stack=1)
@@ -85,7 +86,7 @@ def run_expert_episode(task: TaskSpec, seed: int, *, obs: str = "state", max_ste
     if task.simulator == "metaworld":
         return _metaworld_episode(env, task, seed, max_steps, extra_steps)
     if task.simulator == "maniskill":
-        from torchrl_frmd.envs.maniskill import run_motion_planner
+        from torchrl_frmd.envs.maniskill import run_motion_planner  # lazy: the ManiSkill adapter (simulator extra)
 
         return run_motion_planner(env, task, seed, max_steps, extra_steps)
     raise ValueError(f"no expert for simulator {task.simulator!r}")  # pragma: no cover
@@ -107,7 +108,7 @@ def _metaworld_episode(env, task: TaskSpec, seed: int, max_steps: int, extra_ste
             action = np.clip(policy.get_action(base.last_raw_obs), -1.0, 1.0).astype(np.float32)
         td["action"] = torch.from_numpy(action)
         td = env.step(td)
-        steps.append(_step_record(td))
+        steps.append(step_record(td))
         if succeeded_at is None and bool(td["next", "success"]):
             succeeded_at = t
         if succeeded_at is not None and t >= succeeded_at + extra_steps:
@@ -117,28 +118,7 @@ def _metaworld_episode(env, task: TaskSpec, seed: int, max_steps: int, extra_ste
         td = step_mdp(td)
     if succeeded_at is None:
         return None
-    return _stack_steps(steps, seed)
-
-
-def _step_record(td) -> dict:
-    """Per-step entries of a make_env tensordict (frame_stack=1 collection env)."""
-    rec = {"action": td["action"], "ee_pos": td["ee_pos"],
-           "next_ee_pos": td["next", "ee_pos"], "next_success": td["next", "success"],
-           "next_terminated": td["next", "terminated"], "next_truncated": td["next", "truncated"]}
-    if "observation" in td.keys():
-        rec["observation"] = td["observation"][-1]
-        rec["next_observation"] = td["next", "observation"][-1]
-    if "pixels" in td.keys():
-        rec["pixels"] = td["pixels"][-1]
-    return {k: v.detach().cpu().clone() for k, v in rec.items()}
-
-
-def _stack_steps(steps: list[dict], seed: int, extra: dict | None = None) -> dict:
-    out = {k: torch.stack([s[k] for s in steps]).numpy() for k in steps[0]}
-    if extra:
-        out.update(extra)
-    out["seed"] = seed
-    return out
+    return stack_steps(steps, seed)
 
 
 def _episode_job(args):
@@ -224,8 +204,6 @@ def write_dataset(out_dir: str | Path, data: TensorDict, metadata: dict, *, over
     and normalisation statistics) is written last, then the directory is renamed into place. On any error the
     temp dir is removed and ``out_dir`` is untouched.
     """
-    from torchrl_frmd.normalize import Normalizer
-
     out_dir = Path(out_dir)
     _check_out_dir(out_dir, overwrite)
     out_dir.parent.mkdir(parents=True, exist_ok=True)

@@ -32,7 +32,10 @@ from torchrl.data.datasets.common import BaseDatasetExperienceReplay
 from torchrl.data.replay_buffers.samplers import Sampler
 
 from torchrl_frmd import keys as K
+from torchrl_frmd.data.collect import FORMAT_VERSION, content_checksum, file_checksums
+from torchrl_frmd.data.info import DatasetInfo
 from torchrl_frmd.normalize import Normalizer, init_conditions
+from torchrl_frmd.prodmp import ProDMPDecoder
 
 __all__ = ["DemoDataset", "ShardSampler", "load_demos", "window_indices", "DatasetError", "cli_fit_report"]
 
@@ -50,8 +53,6 @@ def load_demos(path: str | Path, *, verify: bool = True) -> tuple[TensorDict, di
         DatasetError: partial (no ``metadata.json``: an interrupted collection), unreadable metadata, other
             ``format_version``, checksum mismatch (naming the changed files), or NaN/inf values (naming the file).
     """
-    from torchrl_frmd.data.collect import FORMAT_VERSION, content_checksum, file_checksums
-
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"dataset directory {path} does not exist")
@@ -183,6 +184,10 @@ class DemoDataset(BaseDatasetExperienceReplay):
         seed: sampler seed (the generator is seeded with ``seed + rank``); ``None`` = random.
         verify: check the content checksum (reads every file once).
         normalizer: use these statistics instead of the dataset's (e.g. a policy checkpoint's).
+
+    Attributes:
+        info: the :class:`~torchrl_frmd.data.info.DatasetInfo` of the windows (task, dims, dt, obs mode, image
+            shape, frame stack, horizon), read once here.
         use_pixels: include ``"pixels"`` windows (default: when the dataset has them).
         transform, prefetch, pin_memory: forwarded to the replay buffer.
 
@@ -218,7 +223,7 @@ class DemoDataset(BaseDatasetExperienceReplay):
         self.horizon, self.frame_stack = horizon, frame_stack
         self.dt = float(meta["dt"])
         if normalizer is None:
-            normalizer = Normalizer(**{k: torch.tensor(v) for k, v in meta["normalizer"].items()})
+            normalizer = Normalizer.from_state_dict(meta["normalizer"])
         self._normalizer = normalizer
         has_state = "observation" in raw.keys()
         has_pixels = "pixels" in raw.keys()
@@ -239,6 +244,11 @@ class DemoDataset(BaseDatasetExperienceReplay):
         if self.use_pixels:
             windows["pixels_index"] = obs_idx
         data = TensorDict(windows, batch_size=[raw.shape[0]])
+        mode = meta.get("obs_mode") or "state"
+        if not self.use_pixels and "pixels" in mode and has_state:
+            mode = "state"  # pixels recorded but not windowed: the windows carry state only
+        self.info = DatasetInfo.from_metadata({**meta, "obs_mode": mode}, normalizer=normalizer, horizon=horizon,
+                                              frame_stack=frame_stack)
         if sampler is None:
             sampler = ShardSampler(rank, world_size, seed)
         self.rank, self.world_size = rank, world_size
@@ -314,8 +324,6 @@ def fit_report(path: str | Path, num_basis=(4, 6, 8, 10, 12, 16), *, horizon: in
     Fits every (sub-sampled) non-padded window's chunk with ``ProDMPDecoder.fit`` from its own initial
     conditions and reports RMSE and max error of the reconstruction in normalised action units.
     """
-    from torchrl_frmd.prodmp import ProDMPDecoder
-
     ds = DemoDataset(path, batch_size=1, horizon=horizon)
     w = ds.windows()
     keep = (~w[K.ACTION_IS_PAD].any(-1)).nonzero().squeeze(-1)

@@ -54,11 +54,11 @@ def make_base_env(task: str | TaskSpec, *, obs: str = "state", seed: int = 0, se
     if camera is not None:
         kw["camera"] = camera
     if spec.simulator == "metaworld":
-        from torchrl_frmd.envs.metaworld import MetaWorldEnv
+        from torchrl_frmd.envs.metaworld import MetaWorldEnv  # lazy: the MetaWorld adapter (simulator extra)
 
         return MetaWorldEnv(spec, **kw)
     if spec.simulator == "maniskill":
-        from torchrl_frmd.envs.maniskill import ManiSkillEnv
+        from torchrl_frmd.envs.maniskill import ManiSkillEnv  # lazy: the ManiSkill adapter (simulator extra)
 
         return ManiSkillEnv(spec, **kw)
     raise ValueError(f"unknown simulator {spec.simulator!r}")  # pragma: no cover

@@ -17,7 +17,7 @@ from torchrl.envs import EnvBase
 
 from torchrl_frmd.tasks import TaskSpec
 
-__all__ = ["SeededTaskEnv", "done_spec"]
+__all__ = ["SeededTaskEnv", "done_spec", "step_record", "stack_steps"]
 
 
 def done_spec(device) -> Composite:
@@ -27,7 +27,8 @@ def done_spec(device) -> Composite:
 
 
 class SeededTaskEnv(EnvBase):
-    """Base of :class:`~torchrl_frmd.envs.metaworld.MetaWorldEnv` and :class:`~torchrl_frmd.envs.maniskill.ManiSkillEnv`.
+    """Base of :class:`~torchrl_frmd.envs.metaworld.MetaWorldEnv` and
+    :class:`~torchrl_frmd.envs.maniskill.ManiSkillEnv`.
 
     Args:
         spec: the task (``torchrl_frmd.tasks.get_task``).
@@ -111,3 +112,28 @@ class SeededTaskEnv(EnvBase):
     def next_episode_seed(self) -> int:
         """Seed the next ``reset()`` will use."""
         return self._next_seed
+
+
+# ---------------------------------------------------------------------------------------------------
+# per-step records of a demo episode (written by the experts of data/collect.py and envs/maniskill.py)
+# ---------------------------------------------------------------------------------------------------
+def step_record(td) -> dict:
+    """Per-step entries of a make_env tensordict (frame_stack=1 collection env)."""
+    rec = {"action": td["action"], "ee_pos": td["ee_pos"],
+           "next_ee_pos": td["next", "ee_pos"], "next_success": td["next", "success"],
+           "next_terminated": td["next", "terminated"], "next_truncated": td["next", "truncated"]}
+    if "observation" in td.keys():
+        rec["observation"] = td["observation"][-1]
+        rec["next_observation"] = td["next", "observation"][-1]
+    if "pixels" in td.keys():
+        rec["pixels"] = td["pixels"][-1]
+    return {k: v.detach().cpu().clone() for k, v in rec.items()}
+
+
+def stack_steps(steps: list[dict], seed: int, extra: dict | None = None) -> dict:
+    """One episode's :func:`step_record` list as per-key stacked numpy arrays, plus its episode ``seed``."""
+    out = {k: torch.stack([s[k] for s in steps]).numpy() for k in steps[0]}
+    if extra:
+        out.update(extra)
+    out["seed"] = seed
+    return out

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from torchrl_frmd.envs.common import SeededTaskEnv
+from torchrl_frmd.envs.common import SeededTaskEnv, stack_steps, step_record
 from torchrl_frmd.envs.metaworld import SETUP_HINT
 from torchrl_frmd.tasks import MISSING_EXTRA, TaskSpec
 
@@ -168,15 +168,13 @@ class _PlannerDriver:
         return obs, info
 
     def step(self, action):
-        from torchrl_frmd.data.collect import _step_record
-
         if len(self.records) >= self.max_steps:
             raise _EpisodeTooLong(self.max_steps)
         td = self.td
         state = self.unwrapped.get_state().reshape(-1).float()  # env state before the action
         td["action"] = torch.as_tensor(np.asarray(action), dtype=torch.float32).reshape(-1)
         td = self.env.step(td)
-        rec = _step_record(td)
+        rec = step_record(td)
         rec["env_state"] = state
         self.records.append(rec)
         self.success_once |= bool(td["next", "success"])
@@ -213,6 +211,4 @@ def run_motion_planner(env, task: TaskSpec, seed: int, max_steps: int, extra_ste
         return None
     if not bool(_scalar(res[-1]["success"])):
         return None
-    from torchrl_frmd.data.collect import _stack_steps
-
-    return _stack_steps(driver.records, seed)
+    return stack_steps(driver.records, seed)

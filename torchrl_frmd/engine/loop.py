@@ -1,0 +1,407 @@
+"""The training loop shared by every stage: one optimiser step, periodic evaluation, the weight EMA.
+
+The loop is a plain offline loop, the shape of TorchRL's offline examples (``rb.sample()`` -> loss ->
+backward -> ``optimizer.step()`` -> ``updater.step()``), with what a long run needs around it:
+
+* AdamW over ``model.optim_groups(weight_decay)`` when the model defines it (MPD's decay/no-decay split),
+  else over all parameters; linear warm-up then cosine decay (:func:`~torchrl_frmd.engine.optim.warmup_cosine_schedule`,
+  a ``LambdaLR`` stepped every optimizer step); optional global grad-norm clipping.
+* An EMA copy of the model (``torch.optim.swa_utils.AveragedModel``) with MPD's warm-up
+  ``decay_k = min(decay, 1 - (1 + k)^-power)``: evaluation and export use these weights.
+* ``target_updater.step()`` (TorchRL ``SoftUpdate``) after **every** optimizer step, never inside the loss.
+* Periodic evaluation through a callback ``evaluate(model, step) -> {"success_rate": ..., ...}`` on the EMA
+  model; ``best.pt`` tracks the best rollout success (ties go to the later step), because a loss such as
+  the CD loss does not track policy quality (calibration: the CD loss keeps falling while success drops).
+  The callback runs under a forked RNG, so evaluating never changes the training randomness; every result is
+  appended to ``RUN_DIR/eval_history.jsonl`` (:mod:`torchrl_frmd.engine.history`).
+* TorchRL loggers (``CSVLogger`` by default; ``train/*`` and ``eval/*`` scalars), a tqdm bar.
+* Atomic checkpoints every ``ckpt_every`` steps holding everything needed for an **exact resume**
+  (:mod:`torchrl_frmd.engine.state`): the following losses are bit-identical to an uninterrupted run.
+* Failure modes: a NaN/inf loss or gradient stops the run with :class:`NonFiniteLossError` (the step, and a
+  dump of the offending batch in ``RUN_DIR/nonfinite_step_N.pt``), leaving the last good checkpoint untouched;
+  ``resume=True`` without a checkpoint, with a corrupt one, with another ``kind``, world size or an
+  incompatible config raises :class:`~torchrl_frmd.engine.state.ResumeError` /
+  :class:`~torchrl_frmd.checkpoint.CheckpointError`; starting fresh in a directory that has checkpoints raises
+  too (never a silent overwrite).
+
+Distributed data parallel: :mod:`torchrl_frmd.engine.distributed`.
+
+Examples:
+    A toy regression trained through the engine (the EMA and a target network included):
+
+    >>> import tempfile, torch
+    >>> from tensordict import TensorDict
+    >>> from torchrl.objectives import LossModule, SoftUpdate
+    >>> from torchrl_frmd.presets import TrainConfig
+    >>> class Toy(LossModule):
+    ...     actor_network: torch.nn.Module
+    ...     actor_network_params: object
+    ...     target_actor_network_params: object
+    ...     def __init__(self, net):
+    ...         super().__init__()
+    ...         self.convert_to_functional(net, "actor_network", create_target_params=True)
+    ...     def forward(self, tensordict):
+    ...         with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+    ...             pred = self.actor_network(tensordict["x"])
+    ...         return TensorDict(loss_mse=((pred - tensordict["y"]) ** 2).mean())
+    >>> torch.manual_seed(0)  # doctest: +ELLIPSIS
+    <torch._C.Generator object at ...>
+    >>> net = torch.nn.Linear(3, 1)
+    >>> loss = Toy(net)
+    >>> updater = SoftUpdate(loss, eps=0.9)
+    >>> w = torch.tensor([[1.0, -2.0, 0.5]])
+    >>> def sample():
+    ...     x = torch.randn(64, 3)
+    ...     return TensorDict(x=x, y=x @ w.T, batch_size=[64])
+    >>> cfg = TrainConfig(steps=200, lr=3e-2, warmup_steps=10, ema_decay=0.9, eval_every=0, eval_episodes=0,
+    ...                   ckpt_every=100, progress=False, logger="none")
+    >>> engine = Engine(loss, sample, cfg, model=net, run_dir=tempfile.mkdtemp(), kind="toy",
+    ...                 target_updater=updater)
+    >>> result = engine.run()
+    >>> result.step, result.losses[-1] < 1e-2 * result.losses[0]
+    (200, True)
+    >>> sorted(p.name for p in (engine.run_dir / "checkpoints").iterdir())
+    ['last.pt', 'step_0000100.pt', 'step_0000200.pt']
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import random
+import sys
+import time
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from tqdm.auto import tqdm
+
+from torchrl_frmd.checkpoint import CHECKPOINT_DIR, atomic_torch_save
+from torchrl_frmd.engine import state
+from torchrl_frmd.engine.distributed import (allreduce_grads, broadcast_from_rank0, broadcast_object, current_dist,
+                                             resolve_device)
+from torchrl_frmd.engine.history import EvalHistory, ScalarBuffer, make_logger
+from torchrl_frmd.engine.optim import make_ema, optimizer_groups, update_ema, warmup_cosine_schedule
+from torchrl_frmd.presets import TrainConfig
+
+__all__ = ["Engine", "TrainResult", "NonFiniteLossError"]
+
+
+class NonFiniteLossError(RuntimeError):
+    """The loss (or gradient norm) became NaN/inf at ``step``; ``batch_path`` holds the offending batch."""
+
+    def __init__(self, step: int, what: str, batch_path: str | None):
+        self.step, self.what, self.batch_path = step, what, batch_path
+        where = f"; batch dumped to {batch_path}" if batch_path else ""
+        super().__init__(f"non-finite {what} at step {step}{where}. The last good checkpoint is kept.")
+
+
+@dataclasses.dataclass
+class TrainResult:
+    """Outcome of :meth:`Engine.run`.
+
+    Attributes:
+        step: optimizer steps completed (``cfg.steps`` unless interrupted).
+        losses: the summed ``loss_*`` of every step run by *this* call (rank-local in DDP).
+        best_success_rate, best_step: best evaluation so far (``None`` when never evaluated).
+        last_eval: the metrics of the last evaluation.
+        run_dir, last_checkpoint, best_checkpoint: paths (checkpoints ``None`` when not written).
+        seconds: wall time of this call.
+    """
+
+    step: int
+    losses: list
+    best_success_rate: float | None
+    best_step: int | None
+    last_eval: dict | None
+    run_dir: pathlib.Path
+    last_checkpoint: pathlib.Path | None
+    best_checkpoint: pathlib.Path | None
+    seconds: float
+
+
+class Engine:
+    """The training loop shared by every stage (module docstring: what it does and its guarantees).
+
+    Args:
+        loss_module: TorchRL ``LossModule``; ``loss_module(batch)`` -> TensorDict with ``loss_*`` entries.
+        sample_batch: the demo source: an object with ``.sample()`` (a ``DemoDataset``) or a zero-argument
+            callable returning a TensorDict batch. Its ``generator`` (``torch.Generator``), when present,
+            is checkpointed for exact resume; without one, sampling must use torch's global RNG.
+        cfg: a :class:`~torchrl_frmd.presets.TrainConfig` (or stage subclass).
+
+    Keyword Args:
+        model: the optimised module (shares its parameters with ``loss_module``).
+        run_dir: output directory (``checkpoints/``, ``logs/``, ``config.json``, ``eval_history.jsonl``).
+        kind: checkpoint kind (``"teacher"``, ``"student"``, ``"dp"``...), checked on resume and load.
+        target_updater: TorchRL ``SoftUpdate``/``HardUpdate``, stepped after every optimizer step.
+        evaluate: ``evaluate(model, step) -> dict`` with ``"success_rate"``, run on the EMA model (eval mode,
+            no grad, isolated RNG) every ``cfg.eval_every`` steps and at the end, on rank 0 only.
+        normalizer: module whose ``state_dict`` is saved as ``normalizer``.
+        metadata: dataset metadata saved as ``metadata``.
+        checkpoint_extra: plain data saved under ``extra``.
+        logger: a TorchRL logger; default: built from ``cfg.logger`` under ``run_dir`` (rank 0 only).
+        callbacks: ``fn(engine, step, loss_td)`` called after every step (e.g. to stop or inspect).
+    """
+
+    def __init__(self, loss_module: nn.Module, sample_batch: Any, cfg: TrainConfig, *, model: nn.Module,
+                 run_dir: str | os.PathLike, kind: str, target_updater: Any = None,
+                 evaluate: Callable[[nn.Module, int], Mapping[str, float]] | None = None,
+                 normalizer: nn.Module | None = None, metadata: Mapping | None = None,
+                 checkpoint_extra: Mapping | None = None, logger: Any = None,
+                 callbacks: Sequence[Callable] = ()):
+        if not isinstance(cfg, TrainConfig):
+            raise TypeError(f"cfg must be a TrainConfig (or stage subclass), got {type(cfg).__name__}")
+        self.cfg, self.kind = cfg, kind
+        self.dist = current_dist()
+        self.device = resolve_device(cfg.device, self.dist.local_rank)
+        self.run_dir = pathlib.Path(run_dir)
+        self.ckpt_dir = self.run_dir / CHECKPOINT_DIR
+        self.data = sample_batch
+        self._sample = sample_batch.sample if hasattr(sample_batch, "sample") else sample_batch
+        if not callable(self._sample):
+            raise TypeError("sample_batch must have .sample() or be callable")
+        self.evaluate_fn, self.callbacks = evaluate, list(callbacks)
+        self.normalizer, self.metadata = normalizer, dict(metadata or {})
+        self.checkpoint_extra = dict(checkpoint_extra or {})
+        self.target_updater = target_updater
+
+        model.to(self.device)
+        loss_module.to(self.device)
+        self.model, self.loss_module = model, loss_module
+
+        groups = optimizer_groups(model, cfg.weight_decay)
+        self.params = [p for g in groups for p in g["params"]]
+        opt_ids = {id(p) for p in self.params}
+        if len(opt_ids) != len(self.params):
+            raise ValueError("model.optim_groups returned a parameter twice")
+        missing = [n for n, p in loss_module.named_parameters() if p.requires_grad and id(p) not in opt_ids]
+        if missing:
+            raise ValueError(f"the loss has trainable parameters the optimizer would not update: {missing[:5]}"
+                             " (the loss must share the model's Parameter objects, e.g. convert_to_functional)")
+        if not self.params:
+            raise ValueError("the model has no trainable parameters")
+        self.optimizer = torch.optim.AdamW(groups, lr=cfg.lr, betas=cfg.betas, eps=cfg.adam_eps,
+                                           weight_decay=cfg.weight_decay)
+        self.scheduler = warmup_cosine_schedule(self.optimizer, cfg.warmup_steps, cfg.steps, cfg.lr_schedule)
+
+        if self.dist.enabled:  # every rank starts from rank 0's weights (targets and buffers included)
+            broadcast_from_rank0(list(loss_module.parameters()) + list(loss_module.buffers())
+                                 + list(model.parameters()) + list(model.buffers()))
+        self.ema = make_ema(model, cfg.ema_decay, cfg.ema_power)
+        self.step = 0
+        self.last_grad_norm: float | None = None
+        self.best: dict | None = None
+        self.last_eval: dict | None = None
+        self.history = EvalHistory(self.run_dir)
+        self._logger = logger
+        self._logger_given = logger is not None
+        self._scalars = ScalarBuffer()
+        self._last_loss: float | None = None
+
+    # -- public helpers ------------------------------------------------------------------------------
+    @property
+    def eval_model(self) -> nn.Module:
+        """The weights to evaluate/export: the EMA copy when enabled, else the model itself."""
+        return self.ema.module if self.ema is not None else self.model
+
+    def state_payload(self) -> dict:
+        """The checkpoint payload of the current state (:func:`torchrl_frmd.engine.state.payload`)."""
+        return state.payload(self)
+
+    # -- the loop ------------------------------------------------------------------------------------
+    def run(self, resume: bool = False) -> TrainResult:
+        """Train until ``cfg.steps`` (continuing from ``RUN_DIR/checkpoints/last.pt`` when ``resume``)."""
+        cfg, t0 = self.cfg, time.time()
+        if cfg.num_threads > 0:
+            torch.set_num_threads(cfg.num_threads)
+        if resume:
+            state.resume(self)
+        else:
+            if (self.ckpt_dir / "last.pt").exists():
+                raise state.ResumeError(f"{self.ckpt_dir} already holds checkpoints: pass resume=True (--resume) "
+                                        "to continue that run, or choose another run directory")
+            seed = cfg.seed + self.dist.rank  # different loss noise / dropout per rank
+            torch.manual_seed(seed), np.random.seed(seed % 2**32), random.seed(seed)
+        self.model.train()
+        if self.dist.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            (self.run_dir / "config.json").write_text(json.dumps(
+                {"kind": self.kind, "config_class": type(cfg).__name__, **dataclasses.asdict(cfg)}, indent=2))
+            self.history.truncate(self.step if resume else -1)  # evaluations after the checkpoint run again
+        self._scalars = ScalarBuffer(self._make_logger(resumed=resume))
+        bar = self._make_bar()
+        losses: list[float] = []
+        window: list[float] = []
+        last_ckpt = best_ckpt = None
+        try:
+            if cfg.eval_at_start and self.step == 0 and self._eval_enabled():
+                self._do_eval(bar)
+                best_ckpt = self._write_checkpoint(periodic=False, best=True) or best_ckpt
+            while self.step < cfg.steps:
+                loss_td, loss_value, grad_norm = self._train_step()
+                self.step += 1
+                losses.append(loss_value)
+                window.append(loss_value)
+                for cb in self.callbacks:
+                    cb(self, self.step, loss_td)
+                final = self.step == cfg.steps
+                if self.dist.is_main and (self.step % cfg.log_every == 0 or final):
+                    self._log_train(bar, window, loss_td, grad_norm)
+                    window = []
+                improved = False
+                if self._eval_enabled() and ((cfg.eval_every and self.step % cfg.eval_every == 0) or final):
+                    improved = self._do_eval(bar)
+                periodic = (cfg.ckpt_every and self.step % cfg.ckpt_every == 0) or final
+                if periodic or improved:
+                    written = self._write_checkpoint(periodic=bool(periodic), best=improved)
+                    if periodic and written:
+                        last_ckpt = self.ckpt_dir / "last.pt"
+                    if improved and written:
+                        best_ckpt = self.ckpt_dir / "best.pt"
+                if bar is not None:
+                    bar.update(1)
+        except NonFiniteLossError:
+            self._scalars.commit()  # the curve up to the divergence is what the user needs to see
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
+        if last_ckpt is None and (self.ckpt_dir / "last.pt").exists():
+            last_ckpt = self.ckpt_dir / "last.pt"
+        if best_ckpt is None and (self.ckpt_dir / "best.pt").exists():
+            best_ckpt = self.ckpt_dir / "best.pt"
+        return TrainResult(self.step, losses, self.best and self.best["success_rate"],
+                           self.best and self.best["step"], self.last_eval, self.run_dir, last_ckpt, best_ckpt,
+                           time.time() - t0)
+
+    # -- one step ------------------------------------------------------------------------------------
+    def _train_step(self):
+        cfg = self.cfg
+        batch = self._sample()
+        if not isinstance(batch, TensorDictBase):
+            raise TypeError(f"the sampler must return a TensorDict, got {type(batch).__name__}")
+        batch = batch.to(self.device)
+        loss_td = self.loss_module(batch)
+        loss_keys = [k for k in loss_td.keys() if isinstance(k, str) and k.startswith("loss_")]
+        if not loss_keys:
+            raise KeyError(f"the loss module returned no 'loss_*' entry (keys: {list(loss_td.keys())})")
+        loss = sum(loss_td.get(k) for k in loss_keys)
+        if loss.ndim:
+            raise ValueError(f"loss entries must be scalars (reduced), got shape {tuple(loss.shape)}")
+        step = self.step + 1
+        if not self.dist.enabled and not torch.isfinite(loss):
+            self._nonfinite(step, "loss", batch, loss_td)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        loss_value = loss.detach()
+        if self.dist.enabled:
+            loss_value = allreduce_grads(self.params, loss_value, self.dist.world_size)
+            if not torch.isfinite(loss_value):
+                self._nonfinite(step, "loss (on some rank)", batch, loss_td)
+        grad_norm = None
+        if cfg.grad_clip > 0:
+            grad_norm = torch.nn.utils.clip_grad_norm_(self.params, cfg.grad_clip)
+            if not torch.isfinite(grad_norm):
+                self._nonfinite(step, "gradient norm", batch, loss_td)
+        self.optimizer.step()
+        self.scheduler.step()
+        if self.target_updater is not None:
+            self.target_updater.step()
+        update_ema(self.ema, self.model)
+        self.last_grad_norm = None if grad_norm is None else float(grad_norm)
+        # in DDP the recorded loss is the mean over ranks (the loss of the combined batch)
+        return loss_td, float(loss_value), self.last_grad_norm
+
+    def _nonfinite(self, step: int, what: str, batch: TensorDictBase, loss_td: TensorDictBase):
+        path = None
+        if self.dist.is_main:
+            path = self.run_dir / f"nonfinite_step_{step:07d}.pt"
+            dump = {"step": step, "what": what, "batch": batch.detach().cpu().to_dict(),
+                    "loss": {k: v.detach().cpu() for k, v in loss_td.items() if isinstance(v, torch.Tensor)}}
+            atomic_torch_save(dump, path)
+        raise NonFiniteLossError(step, what, None if path is None else str(path))
+
+    # -- evaluation ----------------------------------------------------------------------------------
+    def _eval_enabled(self) -> bool:
+        return self.evaluate_fn is not None and self.cfg.eval_episodes > 0
+
+    def _do_eval(self, bar) -> bool:
+        """Evaluate on rank 0; returns whether ``best`` improved (broadcast to every rank)."""
+        improved = False
+        if self.dist.is_main:
+            model = self.eval_model
+            was_training = model.training
+            model.eval()
+            try:
+                with state.isolated_rng(self.device), torch.no_grad():
+                    metrics = dict(self.evaluate_fn(model, self.step))
+            finally:
+                model.train(was_training)
+            if "success_rate" not in metrics:
+                raise KeyError(f"the evaluate callback must return 'success_rate', got {sorted(metrics)}")
+            metrics = {k: float(v) for k, v in metrics.items()}
+            self.last_eval = {"step": self.step, **metrics}
+            self.history.append(self.last_eval)
+            sr = metrics["success_rate"]
+            if self.best is None or sr >= self.best["success_rate"]:
+                self.best = {"step": self.step, "success_rate": sr}
+                improved = True
+            for k, v in metrics.items():
+                self._scalars.add(f"eval/{k}", v, self.step)
+            if bar is not None:
+                bar.set_postfix(self._postfix(), refresh=False)
+        if self.dist.enabled:
+            improved, self.best = broadcast_object((improved, self.best))
+        return improved
+
+    # -- checkpoints ---------------------------------------------------------------------------------
+    def _write_checkpoint(self, periodic: bool, best: bool):
+        data = state.payload(self)  # collective in DDP (RNG gather): every rank calls it
+        if not self.dist.is_main:
+            return None
+        written = state.write_checkpoints(self.ckpt_dir, self.step, data, periodic=periodic, best=best,
+                                          keep=self.cfg.keep_checkpoints)
+        if periodic:  # a resume starts here: the scalars up to this step are final
+            self._scalars.commit()
+        return written
+
+    # -- logging -------------------------------------------------------------------------------------
+    def _make_logger(self, resumed: bool):
+        if not self.dist.is_main or self.cfg.logger == "none":
+            return None
+        if self._logger_given:
+            return self._logger
+        self._logger = make_logger(self.cfg, self.run_dir, log_hparams=not resumed)
+        return self._logger
+
+    def _make_bar(self):
+        if not (self.cfg.progress and self.dist.is_main):
+            return None
+        return tqdm(total=self.cfg.steps, initial=self.step, desc=self.kind, dynamic_ncols=True, file=sys.stderr)
+
+    def _postfix(self) -> dict:
+        out = {}
+        if self._last_loss is not None:
+            out["loss"] = f"{self._last_loss:.4g}"
+        if self.last_eval is not None:
+            out["sr"] = f"{self.last_eval['success_rate']:.2f}"
+        return out
+
+    def _log_train(self, bar, window, loss_td, grad_norm):
+        self._last_loss = sum(window) / len(window)
+        scalars = {"train/loss": self._last_loss, "train/lr": self.optimizer.param_groups[0]["lr"]}
+        if grad_norm is not None:
+            scalars["train/grad_norm"] = grad_norm
+        for k, v in loss_td.items():
+            if isinstance(k, str) and isinstance(v, torch.Tensor) and v.numel() == 1:
+                scalars[f"train/{k}"] = float(v.detach())
+        for k, v in scalars.items():
+            self._scalars.add(k, v, self.step)
+        if bar is not None:
+            bar.set_postfix(self._postfix(), refresh=False)

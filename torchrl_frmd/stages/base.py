@@ -1,0 +1,91 @@
+"""What a stage is: the :class:`Stage` record and the :class:`TrainingSetup` its builder returns.
+
+Builder protocol (``Stage.build(dataset, cfg, **inputs) -> TrainingSetup``): ``dataset`` is a
+``torchrl_frmd.data.dataset.DemoDataset`` (``.sample()``, ``.normalizer``, ``.info``, ``.metadata``) already
+sharded for this rank, ``cfg`` an instance of ``Stage.config``, ``inputs`` the checkpoint paths of the stages
+named in ``Stage.inputs`` (e.g. ``teacher=`` for distillation). A builder raises a clear ``ValueError`` when the
+dataset does not fit (:meth:`~torchrl_frmd.data.info.DatasetInfo.check`) and returns:
+
+================  ===========================================================================================
+loss_module       a TorchRL ``LossModule``; ``loss_module(batch)`` returns a TensorDict whose ``loss_*``
+                  entries are summed and optimised; other scalar entries are logged as diagnostics
+model             the ``nn.Module`` whose parameters are optimised, EMA'd and exported (shares its
+                  ``Parameter`` objects with the loss, as ``convert_to_functional`` does); ``model.config``
+                  (a dict, if present) is stored as ``model_config``; ``model.optim_groups(wd)`` if present
+                  gives the AdamW groups
+target_updater    ``SoftUpdate(loss_module, eps=mu)`` or ``None``; built once, before the engine
+checkpoint_extra  dict of plain data stored under ``extra`` (e.g. the teacher path); may be ``None``
+policy_factory    ``policy_factory(model) -> TensorDictModule`` building the env policy (raw obs in,
+                  env-scale ``"action_chunk"`` out) around an (EMA) model, for evaluation; may be ``None``
+================  ===========================================================================================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, Mapping, NamedTuple
+
+from torch import nn
+
+from torchrl_frmd.presets import TrainConfig
+
+__all__ = ["Stage", "TrainingSetup"]
+
+
+class TrainingSetup(NamedTuple):
+    """What a stage builder returns (see the module docstring's builder protocol)."""
+
+    loss_module: nn.Module
+    model: nn.Module
+    target_updater: Any = None
+    checkpoint_extra: dict | None = None
+    policy_factory: Callable[[nn.Module], nn.Module] | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One training method, as a plugin of the engine, the CLI, ``frmd evaluate`` and the suite.
+
+    Attributes:
+        name: registry, preset and CLI name (``frmd train NAME``), e.g. ``"distill"``.
+        kind: the ``kind`` of its checkpoints (checked on resume and load), e.g. ``"student"``.
+        config: its config dataclass (a :class:`~torchrl_frmd.presets.TrainConfig` subclass).
+        build: ``build(dataset, cfg, **inputs) -> TrainingSetup`` (module docstring).
+        policy: the policy class its checkpoints rebuild (``policy.from_checkpoint_dict(ckpt, **overrides)``).
+        presets: preset name -> field overrides of ``config`` (``micro``, ``cpu-small``, ``paper``).
+        inputs: stages whose selected checkpoint this one trains from, passed to ``build`` by name
+            (distillation: ``("teacher",)``, so ``run_stage("distill", ..., teacher=PATH)``).
+        method: name of its run directories and result rows in ``frmd bench suite`` (default: ``name``).
+        evaluations: the suite's evaluation rows of one trained run, ``{row: {"label": ..., **overrides}}``
+            (``overrides`` go to the policy, e.g. ``{"num_steps": 1}``); default: one row ``method``.
+        description: one line, shown by ``frmd train --help``.
+    """
+
+    name: str
+    kind: str
+    config: type
+    build: Callable[..., TrainingSetup]
+    policy: type
+    presets: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
+    inputs: tuple[str, ...] = ()
+    method: str = ""
+    evaluations: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
+    description: str = ""
+
+    def __post_init__(self):
+        if not (isinstance(self.config, type) and issubclass(self.config, TrainConfig)):
+            raise TypeError(f"stage {self.name!r}: config must be a TrainConfig subclass, got {self.config!r}")
+        if not self.method:
+            object.__setattr__(self, "method", self.name)
+        if not self.evaluations:
+            object.__setattr__(self, "evaluations", {self.method: {"label": self.description or self.method}})
+
+    def preset(self, name: str = "cpu-small", **overrides) -> TrainConfig:
+        """The config of preset ``name`` with ``overrides`` (validated by the config's ``__post_init__``)."""
+        if name not in self.presets:
+            raise ValueError(f"unknown preset {name!r} for {self.name}; choose from {sorted(self.presets)}")
+        return self.config(**{**self.presets[name], **overrides})
+
+    def load_policy(self, ckpt: dict, **overrides) -> nn.Module:
+        """The env policy of a loaded checkpoint payload of this stage (``None`` overrides are ignored)."""
+        return self.policy.from_checkpoint_dict(ckpt, **overrides)

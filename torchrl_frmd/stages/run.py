@@ -1,0 +1,137 @@
+"""One entry point for every method: :func:`run_stage` (dataset -> builder -> evaluator -> engine -> run).
+
+The CLI (``frmd train-teacher``, ``frmd distill``, ``frmd train-dp``, ``frmd train STAGE``), the benchmark
+suite and the examples all train through it, so the sequence is written once::
+
+    stage = registry.get_stage(name)                      # imported on first use
+    torch.manual_seed(cfg.seed)                            # identical model init on every rank
+    dataset = DemoDataset(data, ..., rank, world_size)     # this rank's shard; dataset.info
+    setup = stage.build(dataset, cfg, **inputs)            # loss, model, target updater, policy factory
+    evaluate = rollout_evaluator(setup.policy_factory, ...) # validation-seed rollouts for best.pt
+    Engine(setup..., kind=stage.kind).run(resume)
+"""
+
+from __future__ import annotations
+
+import functools
+import inspect
+import os
+from typing import Callable, Sequence
+
+import torch
+from torch import nn
+
+from torchrl_frmd import eval as rollouts
+from torchrl_frmd.data.dataset import DemoDataset
+from torchrl_frmd.data.info import DatasetInfo
+from torchrl_frmd.engine import Engine, TrainResult
+from torchrl_frmd.engine.distributed import current_dist
+from torchrl_frmd.envs import make_env
+from torchrl_frmd.presets import TrainConfig
+from torchrl_frmd.registry import get_stage
+from torchrl_frmd.stages.base import TrainingSetup
+from torchrl_frmd.tasks import validation_seeds
+
+__all__ = ["run_stage", "rollout_evaluator", "checkpoint_metadata", "build_stage"]
+
+
+def rollout_evaluator(policy_factory: Callable[[nn.Module], nn.Module], task: str, *, episodes: int,
+                      obs_mode: str = "state", frame_stack: int = 3, image_size: int | None = None,
+                      max_steps: int | None = None, seeds: Sequence[int] | None = None,
+                      **eval_kwargs) -> Callable[[nn.Module, int], dict]:
+    """An ``evaluate(model, step)`` callback of the engine: build the policy around ``model`` and roll it out.
+
+    The rollouts go through :func:`torchrl_frmd.eval.evaluate` (looked up at each call). Episodes use the task's
+    validation seeds (:func:`torchrl_frmd.tasks.validation_seeds`, disjoint from the demo and the final
+    evaluation seeds, since these rollouts pick ``best.pt``) unless ``seeds`` is given, so every evaluation of a
+    run sees the same episodes. The env is built with the dataset's ``frame_stack`` and ``image_size`` so that
+    it produces the windows the model was trained on.
+    """
+
+    def evaluate(model: nn.Module, step: int) -> dict:
+        policy = policy_factory(model)
+        env_kw = {"obs": obs_mode, "frame_stack": frame_stack, "max_steps": max_steps, "terminate_on_success": True}
+        if image_size:
+            env_kw["image_size"] = int(image_size)
+        rollout = rollouts.evaluate
+        kw = {"obs": obs_mode, "max_steps": max_steps, "progress": False, "record": False,
+              "env_factory": functools.partial(make_env, task, **env_kw), **eval_kwargs}
+        accepted = inspect.signature(rollout).parameters
+        kw = {k: v for k, v in kw.items() if k in accepted}
+        ep_seeds = list(seeds) if seeds is not None else list(validation_seeds(episodes))
+        res = rollout(policy, task, len(ep_seeds), seeds=ep_seeds, **kw)
+        out = {"success_rate": float(res.success_rate)}
+        lengths = getattr(res, "lengths", None)
+        if lengths:
+            out["episode_length"] = float(sum(lengths) / len(lengths))
+        return out
+
+    return evaluate
+
+
+def checkpoint_metadata(dataset) -> dict:
+    """The ``metadata`` a checkpoint stores for a dataset: its ``metadata`` with the dims resolved (from the
+    normaliser when the metadata lacks them) and without the normaliser (stored once, as ``normalizer``)."""
+    md = dict(getattr(dataset, "metadata", {}) or {})
+    info = DatasetInfo.of(dataset)
+    md["obs_dim"] = md.get("obs_dim") or info.obs_dim
+    md["action_dim"] = md.get("action_dim") or info.action_dim
+    md.pop("normalizer", None)
+    return md
+
+
+def build_stage(name: str, dataset, cfg: TrainConfig, **inputs) -> TrainingSetup:
+    """``get_stage(name).build(dataset, cfg, **inputs)``, checking the config class and the named inputs."""
+    stage = get_stage(name)
+    if not isinstance(cfg, stage.config):
+        raise TypeError(f"stage {name!r} trains from a {stage.config.__name__}, got a {type(cfg).__name__}")
+    missing = [i for i in stage.inputs if inputs.get(i) is None]
+    unknown = sorted(set(inputs) - set(stage.inputs))
+    if missing or unknown:
+        raise ValueError(f"stage {name!r} needs the inputs {list(stage.inputs)} (checkpoint paths); missing "
+                         f"{missing}, unknown {unknown}")
+    return TrainingSetup(*stage.build(dataset, cfg, **inputs))
+
+
+def run_stage(name: str, data: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig | str | None = None, *,
+              resume: bool = False, **inputs) -> TrainResult:
+    """Train stage ``name`` on the demo dataset ``data`` into the run directory ``out``.
+
+    Args:
+        name: a registered stage (:func:`torchrl_frmd.registry.stage_names`: ``"teacher"``, ``"distill"``,
+            ``"dp"``, ...).
+        data: demo dataset directory (``frmd collect``).
+        out: run directory (``checkpoints/``, ``logs/``, ``config.json``, ``eval_history.jsonl``).
+        cfg: the stage's config, or the name of one of its presets (default ``"cpu-small"``).
+
+    Keyword Args:
+        resume: continue ``out/checkpoints/last.pt`` exactly (the config must match).
+        **inputs: the checkpoints the stage trains from (``Stage.inputs``), e.g. ``teacher=RUN_DIR``.
+
+    Returns:
+        The engine's :class:`~torchrl_frmd.engine.TrainResult`.
+
+    Under ``torchrun`` (an initialised process group) each rank trains on its shard of the demos.
+    """
+    stage = get_stage(name)
+    if cfg is None or isinstance(cfg, str):
+        cfg = stage.preset(cfg or "cpu-small")
+    ctx = current_dist()
+    if cfg.num_threads > 0:
+        torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)  # identical model init on every rank (and for every caller)
+    dataset = DemoDataset(data, batch_size=cfg.batch_size, horizon=getattr(cfg, "horizon", 12),
+                          frame_stack=getattr(cfg, "frame_stack", 3), rank=ctx.rank, world_size=ctx.world_size,
+                          seed=cfg.seed)
+    setup = build_stage(name, dataset, cfg, **inputs)
+    info = dataset.info
+    evaluate = None
+    if setup.policy_factory is not None and cfg.eval_episodes > 0 and info.task:
+        evaluate = rollout_evaluator(setup.policy_factory, info.task, episodes=cfg.eval_episodes,
+                                     obs_mode=info.obs_mode, frame_stack=getattr(cfg, "frame_stack", 3),
+                                     image_size=info.image_shape[-1] if info.image_shape else None,
+                                     max_steps=cfg.eval_max_steps or None)
+    engine = Engine(setup.loss_module, dataset, cfg, model=setup.model, run_dir=out, kind=stage.kind,
+                    target_updater=setup.target_updater, evaluate=evaluate, normalizer=dataset.normalizer,
+                    metadata=checkpoint_metadata(dataset), checkpoint_extra=setup.checkpoint_extra)
+    return engine.run(resume=resume)

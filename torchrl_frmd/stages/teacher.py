@@ -1,0 +1,40 @@
+"""The MPD teacher stage: ``MPDDenoiser`` + ``MPDLoss`` on the demo windows, evaluated as ``MPDTeacher``."""
+
+from __future__ import annotations
+
+from torch import nn
+
+from torchrl_frmd.data.info import DatasetInfo
+from torchrl_frmd.losses import MPDLoss
+from torchrl_frmd.networks import MPDDenoiser
+from torchrl_frmd.presets import PRESETS, TeacherConfig
+from torchrl_frmd.stages.base import Stage, TrainingSetup
+from torchrl_frmd.teacher import MPDTeacher
+
+__all__ = ["build_teacher_training", "STAGE"]
+
+
+def build_teacher_training(dataset, cfg: TeacherConfig) -> TrainingSetup:
+    """Denoiser + ``MPDLoss`` + teacher policy factory for a demo dataset (the teacher stage's builder)."""
+    info = DatasetInfo.of(dataset)
+    info.check(cfg)
+    denoiser = MPDDenoiser(info.obs_dim if info.use_state else None, info.action_dim, horizon=cfg.horizon,
+                           obs_frames=cfg.frame_stack, dt=info.dt, backbone=cfg.backbone, n_layers=cfg.n_layers,
+                           n_heads=cfg.n_heads, d_model=cfg.d_model, dropout_attn=cfg.dropout_attn,
+                           num_basis=cfg.num_basis, image_shape=info.image_shape if info.use_pixels else None)
+    loss = MPDLoss(denoiser, sigma_min=cfg.sigma_min, sigma_max=cfg.sigma_max)
+    normalizer = dataset.normalizer
+
+    def policy_factory(model: nn.Module) -> nn.Module:
+        return MPDTeacher(model, normalizer, info.dt, num_steps=cfg.eval_num_steps, sampler=cfg.eval_sampler,
+                          sigma_min=cfg.sigma_min, sigma_max=cfg.sigma_max)
+
+    return TrainingSetup(loss, denoiser, None, {}, policy_factory)
+
+
+STAGE = Stage(
+    name="teacher", kind="teacher", config=TeacherConfig, build=build_teacher_training, policy=MPDTeacher,
+    presets=PRESETS["teacher"], method="teacher",
+    # the same checkpoint at 1 step too: without that row nobody can tell what distillation added
+    evaluations={"teacher": {"label": "MPD teacher"}, "teacher-1": {"label": "teacher, 1 step", "num_steps": 1}},
+    description="train the MPD teacher (ProDMP transformer denoiser, EDM loss) on a demo dataset")
