@@ -1,7 +1,8 @@
 # torchrl_frmd — one-command set-up, demo and tests on a fresh machine.
 #
 #   make demo    set up (if needed) and run the main job on its small embedded default
-#   make test    set up (if needed) and run the test suite (the exact command CI runs)
+#   make test    set up (if needed), lint (ruff) and run the test suite (the exact command CI runs)
+#   make lint    ruff only
 #
 # Set-up is idempotent: a stamp file records that .venv matches pyproject.toml.
 
@@ -14,7 +15,7 @@ export MUJOCO_GL ?= osmesa
 export PYOPENGL_PLATFORM ?= osmesa
 export RL_WARNINGS ?= 0
 
-.PHONY: setup system demo test bench clean-venv
+.PHONY: setup system demo lint test bench clean-venv
 
 setup: $(STAMP) system
 
@@ -33,7 +34,10 @@ system:
 demo: setup
 	$(PY) examples/distill_metaworld.py
 
-test: setup
+lint: setup
+	$(PY) -m ruff check .
+
+test: lint
 	$(PY) -m pytest -q
 
 bench: setup

@@ -214,7 +214,8 @@ def table(results: list[dict], n_exec: int) -> str:
                 if name == "frmd_1":
                     vs = f"{f / bare:.3f}x (p10 {f10 / bare10:.3f}x)"
                 lines.append(f"| {mode} | {name} | {r['nfe']} | {r['p50']:.3f} | {r['p90']:.3f} | {r['p99']:.3f} | "
-                             f"{r['per_step_p50']:.4f} | {ratio} | {ceil} | {rc} | {vs} | {r['p10']:.3f} | {rc10} | {rb} | "
+                             f"{r['per_step_p50']:.4f} | {ratio} | {ceil} | {rc} | {vs} | {r['p10']:.3f} | {rc10} | "
+                             f"{rb} | "
                              f"{rp} |")
     return "\n".join(lines)
 

@@ -51,7 +51,8 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     dec = ProDMPDecoder(num_dof=7, num_basis=12, dt=0.0125, auto_scale_basis=True)
-    print(f"# bench_prodmp  torch {torch.__version__}  threads={args.threads}  {platform.processor() or platform.machine()}")
+    cpu = platform.processor() or platform.machine()
+    print(f"# bench_prodmp  torch {torch.__version__}  threads={args.threads}  {cpu}")
     print("| batch | positions (ms) | pos + vel (ms) | pos fwd+bwd (ms) | loop ref pos + vel (ms) | speed-up |")
     print("|---|---|---|---|---|---|")
     for batch in (1, 256):

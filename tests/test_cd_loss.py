@@ -133,7 +133,8 @@ def test_student_and_target_start_from_the_teacher():
     teacher = _tiny_teacher(seed=3)
     loss = ConsistencyDistillationLoss.from_teacher(teacher, num_scales=10)
     for key, value in loss.teacher_network_params.items(True, True):
-        assert torch.equal(loss.actor_network_params.get(("denoiser",) + (key if isinstance(key, tuple) else (key,))), value)
+        key = key if isinstance(key, tuple) else (key,)
+        assert torch.equal(loss.actor_network_params.get(("denoiser",) + key), value)
     with pytest.raises(ValueError, match="share parameters"):
         ConsistencyDistillationLoss(ConsistencyModel(teacher), teacher)
 
@@ -164,7 +165,8 @@ def test_teacher_steps_one_vs_k():
     cond = (None, None, torch.zeros(8, D), torch.zeros(8, D))
     exact = exact_ode_map(m, s)
     # the exact flow composes: one jump == k grid steps
-    torch.testing.assert_close(mk("one", exact).teacher_estimate(x, n, cond), mk("k", exact).teacher_estimate(x, n, cond))
+    torch.testing.assert_close(mk("one", exact).teacher_estimate(x, n, cond),
+                               mk("k", exact).teacher_estimate(x, n, cond))
     # Euler does not: k small steps are closer to the exact flow than one big one
     ref = mk("one", exact).teacher_estimate(x, n, cond)
     err_one = (mk("one", "euler").teacher_estimate(x, n, cond) - ref).abs().max()
@@ -223,7 +225,8 @@ def test_online_and_target_share_dropout_masks(share):
     outs = []
     for _ in range(2):
         torch.manual_seed(7)
-        with torch.no_grad(), loss.target_actor_network_params.to_module(loss.actor_network, preserve_module_state=False):
+        target = loss.target_actor_network_params
+        with torch.no_grad(), target.to_module(loss.actor_network, preserve_module_state=False):
             outs.append(loss.actor_network(x, s, None, torch.zeros(4, D), torch.zeros(4, D))[0])
     assert torch.equal(outs[0], outs[1])
 

@@ -30,7 +30,8 @@ def env_td(B, obs_dim=5, D=2, m=3):
 def test_cosine_schedule_matches_its_closed_form():
     T = 100
     abar = torch.cumprod(1 - squaredcos_cap_v2_betas(T), 0)
-    f = lambda t: math.cos((t / T + 0.008) / 1.008 * math.pi / 2) ** 2
+    def f(t):
+        return math.cos((t / T + 0.008) / 1.008 * math.pi / 2) ** 2
     for t in (0, 10, 50, 90):  # abar_t = f(t+1)/f(0) while no beta is capped
         assert math.isclose(float(abar[t]), f(t + 1) / f(0), rel_tol=1e-9)
     assert float(abar[-1]) < 1e-3  # almost pure noise at t = T-1
@@ -164,7 +165,8 @@ def test_toy_bimodal_samples_cover_both_modes():
     ramp = torch.linspace(-1, 1, 12).view(1, 12, 1)
     for _ in range(250):
         sign = torch.randint(0, 2, (64, 1, 1)).float() * 2 - 1
-        td = TensorDict({"observation": torch.zeros(64, 3, 2), "action_chunk": sign * 0.6 + 0.2 * ramp.expand(64, 12, 2),
+        td = TensorDict({"observation": torch.zeros(64, 3, 2),
+                         "action_chunk": sign * 0.6 + 0.2 * ramp.expand(64, 12, 2),
                          "action_is_pad": torch.zeros(64, 12, dtype=torch.bool)}, [64])
         opt.zero_grad()
         loss(td)["loss_diffusion"].backward()
@@ -184,7 +186,8 @@ def _tiny_dataset(tmp_path):
     from torchrl_frmd.data.dataset import DemoDataset
 
     g = torch.Generator().manual_seed(0)
-    eps = [{"action": (torch.rand(n, 2, generator=g) * 2 - 1).numpy(), "observation": torch.randn(n, 5, generator=g).numpy(),
+    eps = [{"action": (torch.rand(n, 2, generator=g) * 2 - 1).numpy(),
+            "observation": torch.randn(n, 5, generator=g).numpy(),
             "next_observation": torch.randn(n, 5, generator=g).numpy(), "ee_pos": torch.zeros(n, 3).numpy(),
             "next_ee_pos": torch.zeros(n, 3).numpy(), "next_success": torch.ones(n, 1, dtype=torch.bool).numpy(),
             "next_terminated": torch.zeros(n, 1, dtype=torch.bool).numpy(),

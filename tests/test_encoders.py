@@ -81,7 +81,8 @@ def test_image_encoder_two_cameras():
     pix = torch.randint(0, 256, (2, 3, 2, 3, 64, 64), dtype=torch.uint8)
     out = enc(pix)
     assert out.shape == (2, 3, 16)
-    torch.testing.assert_close(out[..., 8:], enc.backbones[1](pix[:, :, 1].reshape(6, 3, 64, 64) / 255.).reshape(2, 3, 8))
+    second = enc.backbones[1](pix[:, :, 1].reshape(6, 3, 64, 64) / 255.).reshape(2, 3, 8)
+    torch.testing.assert_close(out[..., 8:], second)
     with pytest.raises(ValueError, match="pixels must be"):
         enc(pix[:, :, 0])  # one camera given, two expected
 

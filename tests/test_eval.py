@@ -51,7 +51,8 @@ class ToyReach(EnvBase):
         return TensorDict(observation=self.hist.clone(), ee_pos=self.pos.clone(), success=s,
                           episode_seed=torch.tensor([self.seed_now]),
                           mp=TensorDict(prev_action=self.prev.clone(), num_prev=torch.tensor([min(self.nprev, 2)])),
-                          done=s | (self.t >= self.max_steps), terminated=s.clone(), truncated=~s & (self.t >= self.max_steps),
+                          done=s | (self.t >= self.max_steps), terminated=s.clone(),
+                          truncated=~s & (self.t >= self.max_steps),
                           reward=s.float())
 
     def _step(self, td):

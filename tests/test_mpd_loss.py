@@ -23,7 +23,8 @@ def _batch(b=B, seed=0):
     pad[0, 8:] = True
     return TensorDict({"observation": torch.randn(b, 3, S, generator=g),
                        "action_chunk": torch.rand(b, H, D, generator=g) * 2 - 1, "action_is_pad": pad,
-                       ("mp", "init_pos"): torch.rand(b, D, generator=g), ("mp", "init_vel"): torch.randn(b, D, generator=g)},
+                       ("mp", "init_pos"): torch.rand(b, D, generator=g),
+                       ("mp", "init_vel"): torch.randn(b, D, generator=g)},
                       [b])
 
 
@@ -90,7 +91,8 @@ def test_padding_mask():
     loss = MPDLoss(_Spy(), mask_padding=True)
     out = loss(td)
     n_valid = B * H * D - 4 * D
-    torch.testing.assert_close(out["loss_diffusion"], td["action_chunk"].pow(2).sum(-1)[~td["action_is_pad"]].sum() / n_valid)
+    expected = td["action_chunk"].pow(2).sum(-1)[~td["action_is_pad"]].sum() / n_valid
+    torch.testing.assert_close(out["loss_diffusion"], expected)
 
 
 def test_set_keys_remaps_and_resets():

@@ -1,6 +1,5 @@
 """ProDMP decoder: boundary conditions, ODE agreement, linearity, fitting, gradients, layouts, compile."""
 
-import math
 
 import pytest
 import torch

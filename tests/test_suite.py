@@ -65,7 +65,8 @@ def test_plots_have_the_expected_series(suite_dir):
     import matplotlib.pyplot as plt
 
     res = json.loads((suite_dir / SLUG / "task_result.json").read_text())
-    fig = plots.plot_learning_curves({m: [tuple(v) for v in res["curves"][m].values()] for m in ("teacher", "frmd", "dp")})
+    curves = {m: [tuple(v) for v in res["curves"][m].values()] for m in ("teacher", "frmd", "dp")}
+    fig = plots.plot_learning_curves(curves)
     assert [ln.get_label().split(" ")[0] for ln in fig.axes[0].lines] == ["teacher", "frmd", "dp"]
     plt.close(fig)
     fig = plots.plot_latency(res["latency"])
@@ -113,8 +114,8 @@ def test_report_can_be_rebuilt_from_results(suite_dir):
 def test_both_aggregations_reproduce_the_paper_convention():
     """Tier means 99.2 / 66.3 / 29.0 over 4 / 5 / 3 tasks: mean of tier means 64.8, mean over tasks 67.9."""
     def task(i, tier, rate):
-        return {"task": f"t{i}", "tier": tier, "methods": {"m": {"0": {"success_rate": rate, "successes": round(rate * 1000),
-                                                                       "episodes": 1000}}}}
+        run = {"success_rate": rate, "successes": round(rate * 1000), "episodes": 1000}
+        return {"task": f"t{i}", "tier": tier, "methods": {"m": {"0": run}}}
 
     rs = ([task(i, "easy", 0.992) for i in range(4)] + [task(i + 4, "medium", 0.663) for i in range(5)]
           + [task(i + 9, "hard", 0.290) for i in range(3)])

@@ -196,8 +196,8 @@ def test_from_checkpoint_round_trip_and_errors(tmp_path):
                                    atol=0, rtol=0)
         online = MPDTeacher.from_checkpoint(path, use_ema=False, num_steps=2)
         assert online.num_steps == 2
-        torch.testing.assert_close(online(td.clone())["action_chunk"],
-                                   MPDTeacher(net, norm, dt=0.1, sampler="heun", num_steps=2)(td.clone())["action_chunk"])
+        reference = MPDTeacher(net, norm, dt=0.1, sampler="heun", num_steps=2)
+        torch.testing.assert_close(online(td.clone())["action_chunk"], reference(td.clone())["action_chunk"])
     save_checkpoint(tmp_path / "student.pt", {**payload, "kind": "student"})
     with pytest.raises(CheckpointError, match="expected a 'teacher'"):
         MPDTeacher.from_checkpoint(tmp_path / "student.pt")
