@@ -12,27 +12,39 @@ The code now lives one concept per module (``docs/design.md``):
 ``cli_train_teacher``, ``cli_distill``, ...          :mod:`torchrl_frmd.stages.cli`
 ==================================================  ======================================================
 
-This module sits on the top floor (it imports the engine and the stages; nothing imports it).
+Every name resolves on first access (module ``__getattr__``, like the package's own lazy API), so
+``from torchrl_frmd.train import Engine`` imports the engine only, not the stages or the simulators.
 """
 
 from __future__ import annotations
 
-from torchrl_frmd.data.info import DatasetInfo
-from torchrl_frmd.engine import (DistContext, Engine, NonFiniteLossError, ResumeError, TrainResult, init_distributed,
-                                 make_ema, warmup_cosine_schedule)
-from torchrl_frmd.stages import TrainingSetup, rollout_evaluator, run_stage
-from torchrl_frmd.stages.cli import cli_distill, cli_train, cli_train_dp, cli_train_teacher
-from torchrl_frmd.stages.teacher import build_teacher_training
+import importlib
 
-__all__ = ["Engine", "TrainResult", "TrainingSetup", "NonFiniteLossError", "ResumeError", "DistContext",
-           "init_distributed", "warmup_cosine_schedule", "make_ema", "rollout_evaluator", "run_stage",
-           "build_teacher_training", "check_dataset_fits", "image_shape", "cli_train", "cli_train_teacher",
-           "cli_distill", "cli_train_dp"]
+from torchrl_frmd.data.info import DatasetInfo
+
+#: public name -> the module that defines it now
+_MOVED = {
+    **dict.fromkeys(["Engine", "TrainResult", "NonFiniteLossError", "ResumeError", "DistContext", "init_distributed",
+                     "warmup_cosine_schedule", "make_ema"], "torchrl_frmd.engine"),
+    **dict.fromkeys(["TrainingSetup", "rollout_evaluator", "run_stage"], "torchrl_frmd.stages"),
+    "build_teacher_training": "torchrl_frmd.stages.teacher",
+    **dict.fromkeys(["cli_train", "cli_train_teacher", "cli_distill", "cli_train_dp"], "torchrl_frmd.stages.cli"),
+}
+
+__all__ = [*_MOVED, "check_dataset_fits", "image_shape"]
+
+
+def __getattr__(name: str):
+    if name in _MOVED:
+        value = getattr(importlib.import_module(_MOVED[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def check_dataset_fits(dataset, cfg) -> None:
     """Raise ``ValueError`` when the dataset's windows do not fit the config: ``DatasetInfo.of(dataset).check(cfg)``."""
-    DatasetInfo.of(dataset).check(cfg)
+    return DatasetInfo.of(dataset).check(cfg)
 
 
 def image_shape(dataset) -> tuple[int, int, int]:

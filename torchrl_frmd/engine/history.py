@@ -29,9 +29,6 @@ import os
 import pathlib
 from typing import Any
 
-from torchrl.record.loggers import get_logger
-from torchrl.record.loggers.csv import CSVLogger
-
 from torchrl_frmd.checkpoint import atomic_write_text
 
 __all__ = ["EVAL_HISTORY", "EvalHistory", "read_eval_history", "learning_curve", "ScalarBuffer", "make_logger"]
@@ -98,8 +95,12 @@ def make_logger(cfg, run_dir: pathlib.Path, *, log_hparams: bool):
     if cfg.logger == "none":
         return None
     if cfg.logger == "csv":
+        from torchrl.record.loggers.csv import CSVLogger  # torchrl's logger package loads on first use
+
         logger = CSVLogger(exp_name="logs", log_dir=str(run_dir))
     else:
+        from torchrl.record.loggers import get_logger
+
         try:
             logger = get_logger(cfg.logger, logger_name=str(run_dir), experiment_name="logs")
         except ImportError as e:

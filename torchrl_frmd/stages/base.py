@@ -42,7 +42,7 @@ class TrainingSetup(NamedTuple):
     policy_factory: Callable[[nn.Module], nn.Module] | None = None
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True, repr=False)
 class Stage:
     """One training method, as a plugin of the engine, the CLI, ``frmd evaluate`` and the suite.
 
@@ -79,6 +79,10 @@ class Stage:
             object.__setattr__(self, "method", self.name)
         if not self.evaluations:
             object.__setattr__(self, "evaluations", {self.method: {"label": self.description or self.method}})
+
+    def __repr__(self) -> str:
+        return (f"Stage(name={self.name!r}, kind={self.kind!r}, config={self.config.__name__}, "
+                f"policy={self.policy.__name__}, inputs={self.inputs!r}, method={self.method!r})")
 
     def preset(self, name: str = "cpu-small", **overrides) -> TrainConfig:
         """The config of preset ``name`` with ``overrides`` (validated by the config's ``__post_init__``)."""
