@@ -3,7 +3,7 @@
 Small pure functions, each citing where it comes from. Conventions (variance-exploding, as EDM and MPD):
 a noisy sample is ``x = x0 + sigma * eps``; a *denoiser* is a callable ``denoiser(x, sigma) -> x0_hat`` with
 ``x`` of shape (B, H, D) and ``sigma`` of shape (B, 1, 1) — per-sample sigmas are always given that shape
-(MPD's Heun/DPM++ samplers broadcast a (B,) sigma against the last dim; ``prodmp_and_mpd.md`` §6.1).
+(MPD's Heun/DPM++ samplers broadcast a (B,) sigma against the last dim; ``docs/prodmp.md`` §Sigma shape).
 
 References: Karras et al. 2022 (EDM), Song et al. 2023 (Consistency Models), Lu et al. 2022 (DPM-Solver,
 DPM-Solver++), Scheikl et al. 2024 (MPD), FRMD (Eq. 11).
@@ -148,7 +148,7 @@ def consistency_scalings(sigma: torch.Tensor, sigma_min: float = 0.05, beta: flo
     default ``beta`` = 100 only the first interval of the default CD grid (Karras, N = 40, [0.05, 10]) has a gap
     above 0.05; with LCM's ``beta`` = 10 seven grid levels (sigma < 0.2) do, and distillation from such a
     start degraded a drawer-open student from 100 % to 50 % success in 500 steps while ``beta`` = 100 kept 100 %
-    (``docs/frmd.md``). ``beta`` = 1 collapses it (``reference/calibration.md`` trap 1).
+    (``docs/frmd.md``). ``beta`` = 1 collapses it (``docs/calibration.md`` §Trap 1).
 
     Examples:
         >>> import torch
@@ -181,7 +181,7 @@ def ode_step(denoiser: Denoiser, x: torch.Tensor, sigma, sigma_next, solver: str
 
     * ``"euler"``: ``x + (s' - s) (x - D(x, s)) / s`` (Karras et al. 2022, Alg. 2 without the correction).
     * ``"ddim"``: DPM-Solver-1, ``(s'/s) x + (1 - s'/s) D(x, s)``; algebraically equal to Euler for this
-      parameterisation (``prodmp_and_mpd.md`` §6), kept as its own name for parity with the literature.
+      parameterisation (``docs/prodmp.md`` §Samplers), kept as its own name for parity with the literature.
     * ``"heun"``: Karras et al. 2022, Alg. 2 (2nd order); plain Euler where ``sigma_next == 0``.
 
     ``sigma``/``sigma_next`` may be scalars, (B,) or (B, 1, 1). This is also FRMD's teacher "k-step estimate"

@@ -1,7 +1,7 @@
 """Observation encoders: per-frame features for the denoisers' observation tokens.
 
 Every encoder maps an observation *history* of m frames to m feature vectors, one per frame, so the
-denoiser can give each frame its own memory token (``reference/prodmp_and_mpd.md`` §4, step 3)::
+denoiser can give each frame its own memory token (``docs/prodmp.md`` §Denoiser tokens, step 3)::
 
     observation (B, m, S) float   --StateEncoder-->  (B, m, E_s)
     pixels (B, m, 3, h, w) uint8  --ImageEncoder-->  (B, m, 128)       (one ResNet18GN per camera)

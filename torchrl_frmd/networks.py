@@ -1,12 +1,12 @@
 """The MPD denoiser: noisy action chunk + observations + initial conditions -> ProDMP trajectory.
 
 MPD (Scheikl et al. 2024) preconditions its denoiser with ``c_skip = 0, c_out = 1`` (FRMD Eq. 6,
-``reference/prodmp_and_mpd.md`` §5), so the denoised chunk *is* a ProDMP trajectory::
+``docs/prodmp.md`` §Preconditioning and loss), so the denoised chunk *is* a ProDMP trajectory::
 
     D(x; sigma) = ProDMP( E(c_in * x, c_noise, obs, y0, dy0), y0, dy0 ),   c_in = 1/sqrt(sigma^2 + sigma_d^2),
                                                                           c_noise = ln(sigma) / 4
 
-and always meets the initial conditions ``(y0, dy0)``. The network ``E`` (tokens, §4 of the reference):
+and always meets the initial conditions ``(y0, dy0)``. The network ``E`` (tokens: ``docs/prodmp.md`` §Denoiser tokens):
 
     x (B, H, D) --c_in, Linear(D, d)----------------------------> action tokens (B, H, d) + pos. emb.
     c_noise (B,) --sinusoidal(d), Linear(d, 4d), Mish, Linear--> sigma token    (B, 1, d) \
@@ -17,7 +17,7 @@ and always meets the initial conditions ``(y0, dy0)``. The network ``E`` (tokens
 
 The init token is an addition to MPD, whose env appends the last action and its velocity to the
 observation instead: with a relative goal the network outputs ``g = target - y0`` and so must see ``y0``
-(calibration trap 5). ``dy0`` is a finite difference that reaches ~160 in normalised units per second at
+(``docs/calibration.md`` §Trap 5). ``dy0`` is a finite difference that reaches ~160 in normalised units per second at
 ``dt = 0.0125``; it enters as ``dy0 * dt`` (the last per-step change), which is O(0.01-1).
 
 Backbones. ``"transformer"`` is MPD's (6 layers, 4 heads, 256 wide, attention dropout 0.3 -- FRMD Table II):
@@ -63,7 +63,7 @@ def as_batch_sigma(sigma: torch.Tensor | float, batch: int, like: torch.Tensor) 
     """Any accepted noise level -> shape (B,): a scalar, (B,), (B, 1) or (B, 1, 1).
 
     Shape (B, 1, 1) is the one that broadcasts against (B, H, D); a (B,) sigma must never touch a
-    (B, H, D) tensor directly (``prodmp_and_mpd.md`` §6.1). Everything inside the denoiser works on (B,).
+    (B, H, D) tensor directly (``docs/prodmp.md`` §Sigma shape). Everything inside the denoiser works on (B,).
 
     Examples:
         >>> import torch
@@ -180,7 +180,8 @@ class MPDDenoiser(nn.Module):
         alpha, alpha_phase, basis_bandwidth_factor, relative_goal: ProDMP constants (MPD's agent preset).
         auto_scale_basis: scale each basis column by ``1/max Phi`` so unit-size outputs make unit-size
             motions. Defaults to True: without it the head must emit weights in the hundreds (max Phi_w is
-            ~1e-3) and the loss plateaued ~6x higher on this CPU (calibration trap 3); MPD's default is False.
+            ~1e-3) and the loss plateaued ~6x higher on this CPU (``docs/calibration.md`` §Trap 3); MPD's
+            default is False.
         image_shape: ``(3, h, w)`` to read pixels (ResNet18GN per camera), else ``None``.
         num_cameras, image_feature_dim: image encoder options (one ResNet per camera, 128-d each).
         encoder_kwargs: extra :class:`~torchrl_frmd.encoders.ObservationEncoder` arguments (e.g.
@@ -316,7 +317,8 @@ class MPDDenoiser(nn.Module):
         return self.decoder.num_basis
 
     def optim_groups(self, weight_decay: float = 1e-3, encoder_weight_decay: float | None = 1e-6) -> list[dict]:
-        """AdamW parameter groups as MPD (``prodmp_and_mpd.md`` §7, ``CausalTransformer.get_optim_groups``).
+        """AdamW parameter groups as MPD (``CausalTransformer.get_optim_groups``; ``docs/prodmp.md`` §Optimiser
+        groups).
 
         Weight decay on Linear / attention / conv weights; none on biases, norms and position embeddings;
         the observation encoder in its own group with ``encoder_weight_decay`` (``None``: same rule as the

@@ -3,7 +3,7 @@
 Actions are min-max scaled to [-1, 1] (MPD's ``normalize_symmetrically``); state observations are
 standardised by their demo mean and a floored std (many Meta-World dims are constant). The same module
 turns the env's previous commanded actions into the ProDMP initial conditions, so that online inputs
-equal the dataset windows (``reference/prodmp_and_mpd.md`` §3.2).
+equal the dataset windows (``docs/prodmp.md`` §Initial conditions and decode times).
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ Probabilistic Dynamic Movement Primitives (Li et al., 2023) write the solution o
 
 in closed form (FRMD Eq. 1-2): ``y = c1*y1 + c2*y2 + Phi^T [w; g]``, where ``y1, y2`` solve the homogeneous
 ODE and ``c1, c2`` are fixed by the initial conditions. With the initial time at 0 (MPD's convention; see
-``reference/prodmp_and_mpd.md`` §1.6), ``s = t / tau`` and ``e = exp(-alpha*s/2)``:
+``docs/prodmp.md`` §Closed form at initial time 0), ``s = t / tau`` and ``e = exp(-alpha*s/2)``:
 
     y(t)   = y0 + s*e*tau*dy0 + (1 - (1 + alpha*s/2)*e) * g~ + Phi_w(s)^T w~                              (2)
     dy(t)  = (1 - alpha*s/2)*e*dy0 + (alpha^2*s/(4*tau))*e * g~ + Phi'_w(s)^T w~ / tau                     (3)
@@ -70,8 +70,8 @@ class ProDMPDecoder(nn.Module):
         num_basis_outside: centres placed outside [0, tau]. Defaults to 0.
         relative_goal: the goal parameter is an offset from ``init_pos``. Defaults to True.
         auto_scale_basis: scale each column by ``1 / max_s Phi(s)`` over s in [0, 6] so that unit-size
-            parameters give unit-size motions (well-conditioned for learning, ``prodmp_and_mpd.md`` §2.1).
-            Defaults to False (MPD's default).
+            parameters give unit-size motions (well-conditioned for learning, ``docs/prodmp.md`` §Weight
+            magnitudes and auto-scaling). Defaults to False (MPD's default).
         weights_scale: scalar or (N,) extra scale on the weights. Defaults to 1.0.
         goal_scale: extra scale on the goal. Defaults to 1.0.
         precompute_dt: quadrature step (seconds) of the basis integrals (MPD: 0.01). It is rounded down so
@@ -207,7 +207,8 @@ class ProDMPDecoder(nn.Module):
         """``basis_w @ w + c_g*g + c_v0*dy0 + c_y0*y0`` (the y0 term is skipped when ``c_y0`` is None).
 
         With a relative goal the y0 coefficient is ``xi_1 + Phi_g = 1`` for positions and
-        ``dxi_1 + dPhi_g = 0`` for velocities (``prodmp_and_mpd.md`` §1.6); callers pass 1.0 / None.
+        ``dxi_1 + dPhi_g = 0`` for velocities (``docs/prodmp.md`` §Closed form at initial time 0); callers
+        pass 1.0 / None.
         """
         out = torch.einsum("hn,...dn->...hd", basis_w, w)            # (*B, H, D)
         out = out + c_g[:, None] * g.unsqueeze(-2) + c_v0[:, None] * dy0.unsqueeze(-2)
