@@ -7,7 +7,7 @@ Eq. 6 of FRMD) and wraps it in the consistency parameterisation
 
 with the boundary scalings of :func:`torchrl_frmd.edm.consistency_scalings`, which measure noise from
 ``σ_min`` (t = σ − σ_min) so that ``f_θ(τ, σ_min) == τ`` holds *exactly*
-(``reference/consistency_distillation.md`` §2). Inference is one network evaluation at σ_max::
+(``docs/frmd.md`` §The boundary condition). Inference is one network evaluation at σ_max::
 
     τ_T ~ N(0, σ_max² I)  (zero under DETERMINISTIC)  ->  f_θ(τ_T, o, σ_max)  ->  action_chunk (B, H, D)
 

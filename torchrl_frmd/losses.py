@@ -39,7 +39,8 @@ class WindowKeys:
 # MPDLoss (teacher: denoising score matching)
 # ---------------------------------------------------------------------------------------------------
 class MPDLoss(LossModule):
-    """MPD's denoising score-matching loss for the teacher (FRMD Eq. 7; ``prodmp_and_mpd.md`` §5).
+    """MPD's denoising score-matching loss for the teacher (FRMD Eq. 7; ``docs/prodmp.md`` §Preconditioning and
+    loss).
 
     For each demo window (normalised chunk ``a`` (B, H, D), observations, initial conditions):
 
@@ -363,8 +364,9 @@ class ConsistencyDistillationLoss(LossModule):
                                                         actor_network.sigma_max, schedule=schedule, rho=rho))
         # Student: online params (trainable) + target params θ⁻ (cloned buffers, moved only by SoftUpdate).
         self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
-        # Teacher: frozen. Its params become buffers (torchrl_notes §1.3): they follow .to(device) and the
-        # state_dict, but are not in parameters() (no optimiser, no gradient) and not EMA'd.
+        # Teacher: frozen. Its params become buffers (docs/data.md §Frozen teacher and target parameters): they
+        # follow .to(device) and the state_dict, but are not in parameters() (no optimiser, no gradient) and
+        # not EMA'd.
         self.convert_to_functional(teacher_network, "teacher_network", create_target_params=False)
         self.teacher_network_params = TensorDictParams(self.teacher_network_params.data, no_convert=True)
         self.teacher_network.eval()
@@ -431,7 +433,7 @@ class ConsistencyDistillationLoss(LossModule):
         with torch.no_grad(), _eval_mode(self.teacher_network), \
                 self.teacher_network_params.to_module(self.teacher_network, preserve_module_state=False):
             # preserve_module_state=False: writing buffers into a module that holds Parameters would otherwise
-            # turn them into Parameter(requires_grad=True) (torchrl_notes §1.3).
+            # turn them into Parameter(requires_grad=True) (docs/data.md §Frozen teacher and target parameters).
             if self.teacher_steps == "one":
                 return step(x_nk, i_n + self.skip, i_n)
             x = x_nk
@@ -474,7 +476,7 @@ class ConsistencyDistillationLoss(LossModule):
         # Dropout-mask sharing: the online call runs inside fork_rng, which restores the RNG state on exit,
         # so the target call below replays the same random stream and draws the *same* dropout masks.
         # Different masks would put mask noise into the consistency target (a gap that does not vanish at
-        # convergence); this is what openai/consistency_models does (consistency_distillation.md §4).
+        # convergence); this is what openai/consistency_models does (docs/frmd.md §Dropout masks).
         rng_devices = [device] if device.type == "cuda" else []
         with torch.random.fork_rng(devices=rng_devices, enabled=self.share_dropout_rng):
             with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):

@@ -11,7 +11,7 @@ backward -> ``optimizer.step()`` -> ``updater.step()``), with what a long run ne
 * ``target_updater.step()`` (TorchRL ``SoftUpdate``) after **every** optimizer step, never inside the loss.
 * Periodic evaluation through a callback ``evaluate(model, step) -> {"success_rate": ..., ...}`` on the EMA
   model; ``best.pt`` tracks the best rollout success (ties go to the later step), because a loss such as
-  the CD loss does not track policy quality (``reference/calibration.md``, trap 2). The callback runs under a
+  the CD loss does not track policy quality (``docs/calibration.md`` §Trap 2). The callback runs under a
   forked RNG, so evaluating never changes the training randomness.
 * TorchRL loggers (``CSVLogger`` by default; ``train/*`` and ``eval/*`` scalars), a tqdm bar.
 * Atomic checkpoints (:mod:`torchrl_frmd.checkpoint`) every ``ckpt_every`` steps holding everything needed
