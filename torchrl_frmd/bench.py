@@ -1,8 +1,8 @@
-"""Inference-latency protocol of ``reference/evaluation_protocol.md`` §6: how a policy call is timed.
+"""Inference-latency protocol of ``docs/protocol.md`` §Latency: how a policy call is timed.
 
 One *policy call* is what :class:`~torchrl_frmd.policy.ChunkPolicy` does per chunk: observation
 normalisation, initial conditions, every network evaluation (NFE), the ProDMP decode (if any) and the
-un-normalisation -- everything but ``env.step``. The protocol (§6.1):
+un-normalisation -- everything but ``env.step``. The protocol (``docs/protocol.md`` §Timing procedure):
 
 1. **isolation and threads**: a dedicated process (:func:`time_isolated`), ``torch.set_num_threads(t)``,
    ``set_num_interop_threads(1)`` and ``OMP_NUM_THREADS=MKL_NUM_THREADS=t`` set *before* torch is imported;
@@ -14,8 +14,8 @@ un-normalisation -- everything but ``env.step``. The protocol (§6.1):
 4. report p50/p90/p99 per call and **per env step** = per call / n_exec (n_exec stated), NFE per call and
    FLOPs per call counted by ``torch.utils.flop_counter.FlopCounterMode`` with the fused
    ``nn.MultiheadAttention`` fast path **disabled** (``torch.backends.mha.set_fastpath_enabled(False)``;
-   otherwise the attention kernel is invisible to the counter: 101 instead of 151 MFLOP on the reference
-   model).
+   otherwise the attention kernel is invisible to the counter: 101 instead of 151 MFLOP on a 6-layer,
+   256-wide transformer, ``docs/protocol.md`` §FLOPs).
 
 Examples:
     >>> import torch
@@ -49,7 +49,7 @@ __all__ = ["TracedNetwork", "LatencyStats", "time_policy", "time_interleaved", "
 
 @dataclasses.dataclass
 class LatencyStats:
-    """Timings of one policy under the §6 protocol (milliseconds).
+    """Timings of one policy under the latency protocol (``docs/protocol.md`` §Latency), in milliseconds.
 
     Attributes:
         name: label (method and setting). ``times_ms``: every timed call.
@@ -150,7 +150,8 @@ def _call(policy, td: TensorDictBase):
 
 
 def count_flops(policy, example_td: TensorDictBase) -> int:
-    """FLOPs of one call, with the fused MHA fast path disabled so attention is counted (§6.1.5)."""
+    """FLOPs of one call, with the fused MHA fast path disabled so attention is counted
+    (``docs/protocol.md`` §FLOPs)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     mha = getattr(torch.backends, "mha", None)
@@ -169,7 +170,7 @@ def count_flops(policy, example_td: TensorDictBase) -> int:
 def time_policy(policy, example_td: TensorDictBase, *, warmup: int = 30, iters: int = 300, min_time_s: float = 0.0,
                 threads: int | None = 1, n_exec: int = 12, nfe: int | None = None, name: str | None = None,
                 flops: bool = True, mode: str = "inference_mode") -> LatencyStats:
-    """Time ``policy(example_td)`` under the §6 protocol in *this* process (see :func:`time_isolated`).
+    """Time ``policy(example_td)`` under the latency protocol in *this* process (see :func:`time_isolated`).
 
     Args:
         policy: a TensorDict module (a ChunkPolicy); put in eval mode.

@@ -1,13 +1,14 @@
 """Evaluation harness: deterministic TorchRL rollouts of a chunk policy, success, paths and in-loop timings.
 
 One call to :func:`evaluate` runs ``episodes`` episodes of a task on fixed, per-episode seeds
-(``tasks.eval_seeds``, disjoint from the demo seeds; ``reference/evaluation_protocol.md`` §2-§4) and
+(``tasks.eval_seeds``, disjoint from the demo seeds; ``docs/protocol.md`` §Seeds, §Success and stopping) and
 returns an :class:`EvalResult` holding, per episode: the seed, any-step success, the episode length, the
 first-success step, the recorded end-effector path ``ee_pos`` (T+1, 3) (reset position, then one sample
 after every control step), the executed actions (T, D) and the smoothness metrics of
-:mod:`torchrl_frmd.metrics` computed on that same path (§4: smoothness and latency come from the same
-rollouts). The wall time of every policy call made inside the rollout loop is logged too, as the
-cross-check of the isolated latency protocol in :mod:`torchrl_frmd.bench` (§6.1.6).
+:mod:`torchrl_frmd.metrics` computed on that same path (``docs/protocol.md`` §Reporting: smoothness and latency
+come from the same rollouts). The wall time of every policy call made inside the rollout loop is logged too, as the
+cross-check of the isolated latency protocol in :mod:`torchrl_frmd.bench` (``docs/protocol.md`` §In-loop
+cross-check).
 
 Execution (``n_exec`` actions per policy call; the policy writes a chunk of H actions)::
 
@@ -143,7 +144,7 @@ class EvalResult:
         return wilson_interval(self.num_successes, self.num_episodes)
 
     def call_time_quantiles(self, qs: Sequence[float] = (0.5, 0.9, 0.99)) -> dict:
-        """In-loop policy call time quantiles in milliseconds (the §6.1.6 cross-check)."""
+        """In-loop policy call time quantiles in milliseconds (``docs/protocol.md`` §In-loop cross-check)."""
         if not self.call_times:
             return {f"p{round(q * 100)}": float("nan") for q in qs}
         t = torch.tensor(self.call_times, dtype=torch.float64) * 1e3

@@ -1,4 +1,4 @@
-"""Motion-smoothness metrics of an end-effector path (``reference/evaluation_protocol.md`` §5).
+"""Motion-smoothness metrics of an end-effector path (``docs/protocol.md`` §Smoothness).
 
 The FRMD paper (Sec. IV) counts "non-smooth transitions" ``N = #{i : k_i > k_max}`` with ``k_max = 1`` along
 the end-effector path, but gives no units, sampling or masking. This module makes every convention
@@ -21,8 +21,9 @@ nonsmooth_count_robust    resample at constant arc length ds = 5 mm, lengths in 
 ========================= ===================================================================== =========
 
 The literal count saturates on scripted experts (53-100 % of points exceed 1 m^-1); the robust one is
-monotone in jitter and flags chunk-boundary jumps (protocol §5.2). Companion scale-free metrics:
-:func:`ldlj` (log dimensionless jerk, recommended) and :func:`sparc` (spectral arc length, secondary).
+monotone in jitter and flags chunk-boundary jumps (``docs/protocol.md`` §Calibration on expert paths).
+Companion scale-free metrics: :func:`ldlj` (log dimensionless jerk, recommended) and :func:`sparc` (spectral
+arc length, secondary).
 All functions are pure torch on a single path.
 """
 
@@ -37,7 +38,7 @@ __all__ = ["menger_curvature", "finite_difference_curvature", "nonsmooth_count_l
            "resample_arclength", "path_length", "ldlj", "sparc", "speed_profile", "LITERAL_MIN_STEP",
            "ROBUST_SPACING"]
 
-#: literal count: chords shorter than this (metres) make k_i undefined (0.1 mm, protocol §5.1)
+#: literal count: chords shorter than this (metres) make k_i undefined (0.1 mm, docs/protocol.md §Curvature count)
 LITERAL_MIN_STEP = 1e-4
 #: robust count: arc-length resampling step (metres)
 ROBUST_SPACING = 0.005
@@ -68,7 +69,8 @@ def path_length(path: torch.Tensor) -> torch.Tensor:
 
 
 def menger_curvature(path: torch.Tensor, min_step: float = 0.0) -> torch.Tensor:
-    """Three-point curvature ``k_i = 2|a x b| / (|a||b||a+b|)`` at every interior point (protocol §5.1).
+    """Three-point curvature ``k_i = 2|a x b| / (|a||b||a+b|)`` at every interior point
+    (``docs/protocol.md`` §Curvature count).
 
     Args:
         path: (T, 3) (or (T, 2)) positions.
@@ -246,8 +248,8 @@ def sparc(path: torch.Tensor, dt: float, *, fc: float = 10.0, amp_threshold: flo
     normalised by its DC value, cut at ``fc`` Hz and then adaptively at the last frequency above
     ``amp_threshold``; SPARC is minus the arc length of that curve with the frequency axis normalised to
     [0, 1]. Higher (closer to 0) is smoother; a minimum-jerk reach scores about -1.4. Use on filtered or
-    decoded paths only (noisy raw positions make it non-monotone, protocol §5.3); at 20 Hz control the
-    10 Hz cut-off is at Nyquist.
+    decoded paths only (noisy raw positions make it non-monotone, ``docs/protocol.md`` §Jerk metrics); at 20 Hz
+    control the 10 Hz cut-off is at Nyquist.
 
     Examples:
         >>> import torch

@@ -8,8 +8,8 @@ For every task (default: the 12-task suite of :data:`torchrl_frmd.tasks.SUITE`) 
       frmd_s<seed>/               FRMD student run     (frmd distill from teacher_s<seed>/checkpoints/best.pt)
       dp_s<seed>/                 Diffusion Policy run (frmd train-dp)
       eval/<method>_s<seed>.json  EvalResult of the selected checkpoint (best.pt) on the held-out test seeds
-      latency.json                §6 latency of every method (seed-0 checkpoints), one isolated process,
-                                  methods interleaved in rounds
+      latency.json                latency of every method (seed-0 checkpoints; docs/protocol.md §Latency),
+                                  one isolated process, methods interleaved in rounds
       task_result.json            written last: the task is done
 
 Methods: ``teacher`` (MPD at its evaluation sampler/steps), ``teacher-1`` (the same checkpoint at 1 step,
@@ -80,7 +80,8 @@ class SuitePreset:
         num_demos: demos collected per task. episodes: final evaluation episodes per method and seed.
         seeds: training seeds. eval_max_steps: episode limit of every evaluation (``None``: the task's).
         threads: ``torch.set_num_threads`` for training and evaluation.
-        latency_warmup, latency_iters, latency_rounds: §6 protocol sizes; latency_isolated: fresh process.
+        latency_warmup, latency_iters, latency_rounds: latency protocol sizes (``docs/protocol.md`` §Timing
+        procedure); latency_isolated: fresh process.
         stage_overrides: ``{"teacher"|"distill"|"dp": {field: value}}`` on top of the stage presets.
     """
 
@@ -346,7 +347,8 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
 
 
 def measure_latency(specs: dict, preset: SuitePreset, *, log=_log, task: str | None = None) -> dict:
-    """§6 latency of every method, interleaved in one (isolated, for real presets) process."""
+    """Latency (``docs/protocol.md`` §Latency) of every method, interleaved in one (isolated, for real presets)
+    process."""
     from torchrl_frmd import bench
 
     kw = dict(warmup=preset.latency_warmup, iters=preset.latency_iters, rounds=preset.latency_rounds)
@@ -374,7 +376,7 @@ def _task_rate(res: dict, method: str) -> tuple[float, float, int, int]:
 
 
 def aggregate_success(results: Sequence[dict], method: str) -> dict:
-    """Per-tier and overall success of ``method`` with both aggregations (``reference/...`` §4, §6.1).
+    """Per-tier and overall success of ``method`` with both aggregations (``docs/protocol.md`` §Reporting).
 
     * ``tier_means[t]``: mean over the tier's tasks.
     * ``mean_of_tier_means`` (FRMD's convention) with a Wilson 95 % interval at the Kish effective sample
@@ -517,7 +519,7 @@ def smoothness_table(results: Sequence[dict]) -> str:
     lines += ["", "Mean per evaluation episode. Robust N: path resampled every 5 mm of arc length, Menger curvature "
               "in cm⁻¹, k > 1 (turn > 29° between 5 mm chords); literal N: raw control-rate samples, metres, "
               "k > 1 m⁻¹, chords < 0.1 mm masked (saturates on real paths); LDLJ: log dimensionless jerk of the "
-              "speed profile (higher = smoother). Definitions: torchrl_frmd/metrics.py, evaluation_protocol.md §5."]
+              "speed profile (higher = smoother). Definitions: torchrl_frmd/metrics.py, docs/protocol.md §Smoothness."]
     return "\n".join(lines)
 
 

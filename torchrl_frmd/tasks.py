@@ -2,13 +2,13 @@
 
 Task ids are namespaced strings, ``"metaworld/<name>-v3"`` or ``"maniskill/<EnvId>"``. The suite, its tiers
 (4 easy / 5 medium / 3 hard), episode limits and expert success rates follow
-``reference/evaluation_protocol.md`` §1 (a proposal; the paper names no task list). Any other MetaWorld v3
+``docs/protocol.md`` §Tasks (a proposal; the paper names no task list). Any other MetaWorld v3
 task or ManiSkill env id still resolves through :func:`get_task`, with the simulator's defaults.
 
-Seeds (protocol §2-§3): demos use episode seeds ``DEMO_SEED_BASE + k`` (k < ``EVAL_SEED_BASE``), evaluation
-uses :func:`eval_seeds`, so the two sets are disjoint by construction. The rollouts *during* training that pick
-``best.pt`` use :func:`validation_seeds`, a third disjoint set, so a final evaluation of ``best.pt`` on the
-evaluation seeds is not biased by the selection.
+Seeds (``docs/protocol.md`` §Seeds): demos use episode seeds ``DEMO_SEED_BASE + k`` (k < ``EVAL_SEED_BASE``),
+evaluation uses :func:`eval_seeds`, so the two sets are disjoint by construction. The rollouts *during* training
+that pick ``best.pt`` use :func:`validation_seeds`, a third disjoint set, so a final evaluation of ``best.pt`` on
+the evaluation seeds is not biased by the selection.
 
 Examples:
     >>> spec = get_task("metaworld/drawer-open-v3")
@@ -96,7 +96,7 @@ def _ms(name: str, tier: Optional[str], limit: int, obs_dim: Optional[int], succ
                     action_dim, f"mani_skill.examples.motionplanning.panda.run.MP_SOLUTIONS[{name!r}]", success)
 
 
-#: the 12-task suite of ``evaluation_protocol.md`` §1 (tiers are configuration values, not constants)
+#: the 12-task suite of ``docs/protocol.md`` §Tasks (tiers are configuration values, not constants)
 SUITE: dict[str, TaskSpec] = {s.task_id: s for s in [
     _mw("dial-turn-v3", "easy", 1.0),
     _mw("drawer-open-v3", "easy", 1.0),
@@ -112,14 +112,14 @@ SUITE: dict[str, TaskSpec] = {s.task_id: s for s in [
     _ms("PlugCharger-v1", "hard", 300, 46, 0.60),
 ]}
 
-# ManiSkill tasks outside the suite that have motion-planning experts (protocol §1, §7): longer limits than
-# ManiSkill's defaults so the expert fits.
+# ManiSkill tasks outside the suite that have motion-planning experts (docs/protocol.md §Other tasks): longer
+# limits than ManiSkill's defaults so the expert fits.
 _MANISKILL_EXTRA_LIMITS = {"LiftPegUpright-v1": 250, "PullCubeTool-v1": 350, "StackPyramid-v1": 300,
                            "PlaceSphere-v1": 100}
 
 
 def eval_seeds(n: int) -> list[int]:
-    """The first ``n`` evaluation episode seeds (protocol §2: 100000, 100001, ...)."""
+    """The first ``n`` evaluation episode seeds (``docs/protocol.md`` §Seeds: 100000, 100001, ...)."""
     if not 0 <= n <= VALIDATION_SEED_BASE - EVAL_SEED_BASE:
         raise ValueError(f"n must be in [0, {VALIDATION_SEED_BASE - EVAL_SEED_BASE}], got {n}")
     return list(range(EVAL_SEED_BASE, EVAL_SEED_BASE + n))

@@ -1,6 +1,6 @@
 """Expert demonstration collection: ``frmd collect --task T --num-demos 100 --out DIR``.
 
-Experts (``reference/evaluation_protocol.md`` §2-§3):
+Experts (``docs/protocol.md`` §MetaWorld, §ManiSkill):
 
 * MetaWorld: ``metaworld.policies.ENV_POLICY_MAP[name]()`` reading the raw float64 observation, actions
   clipped to [-1, 1]; recorded until the first success (plus ``extra_steps``).
@@ -308,7 +308,7 @@ def collect_demos(task: str | TaskSpec, num_demos: int, out_dir: str | Path, *, 
                          f"PullCubeTool, LiftPegUpright, StackPyramid, DrawTriangle, DrawSVG)")
     if spec.simulator == "maniskill" and spec.control_mode != "pd_joint_pos":
         raise ValueError(f"ManiSkill's motion planner commands pd_joint_pos; collecting in {spec.control_mode!r} is "
-                         f"not supported (converting demos is lossy on insertion tasks, evaluation_protocol.md §3)")
+                         f"not supported (converting demos is lossy on insertion tasks, docs/protocol.md §ManiSkill)")
     if num_demos < 1:
         raise ValueError(f"num_demos must be >= 1, got {num_demos}")
     if workers < 1:

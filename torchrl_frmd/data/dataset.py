@@ -1,6 +1,6 @@
 """``DemoDataset``: a collected demo directory as a TorchRL replay buffer of training windows.
 
-Windows (``reference/torchrl_notes.md`` §7 option B: precomputed once, then single steps sampled uniformly).
+Windows (``docs/data.md`` §Demo windows: precomputed once, then single steps sampled uniformly).
 For step t of an episode with steps 0..T-1:
 
 * ``"observation"`` (m, S): normalised ``o_{t-m+1..t}``, frames before 0 repeat ``o_0`` (what the env's

@@ -10,7 +10,7 @@
       -> PreviousActions                               ("mp","prev_action") (2, D), ("mp","num_prev") (1,)
 
 Episodes stop at the first success when ``terminate_on_success=True`` (the default; success is any-step,
-``reference/evaluation_protocol.md`` §2-§3), otherwise they run to ``max_steps``.
+``docs/protocol.md`` §Success and stopping), otherwise they run to ``max_steps``.
 Seeding: the k-th reset uses episode seed ``seed + k * seed_stride``; ``env.set_seed(s)`` restarts the sequence
 at ``s``. The seed of the running episode is in ``"episode_seed"``.
 

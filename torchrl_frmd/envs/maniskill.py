@@ -1,11 +1,11 @@
 """ManiSkill 3 as a TorchRL ``EnvBase`` (CPU backend, one env, batch size ``[]``).
 
 TorchRL has no ManiSkill wrapper, and ``GymWrapper`` fails on ManiSkill's batched-tensor outputs with an
-unbatched action space (``reference/torchrl_notes.md`` §6.2; the ``HideNumEnvs`` trick works around it).
+unbatched action space (``docs/data.md`` §ManiSkill and ``GymWrapper``; the ``HideNumEnvs`` trick works around it).
 This ``EnvBase`` does the same thing explicitly: it drops the ``num_envs=1`` batch dim of every output,
 reads ``info["success"]`` (a tensor, a python bool at reset) itself, ignores ManiSkill's own
 terminate-on-success in favour of ``terminate_on_success`` and truncates at ``max_steps`` (the protocol's
-limits, longer than ManiSkill's defaults, ``reference/evaluation_protocol.md`` §3).
+limits, longer than ManiSkill's defaults, ``docs/protocol.md`` §ManiSkill).
 
 Keys: ``"observation"`` (S,) float32 (flat ``obs_mode="state"``), ``"pixels"`` (3, h, w) uint8 (the
 ``base_camera`` sensor), ``"success"`` (1,) bool, ``"ee_pos"`` (3,) = ``agent.tcp.pose.p`` after the step,

@@ -2,7 +2,7 @@
 
 Why not ``GymWrapper``: MetaWorld's ``info`` holds python floats (TorchRL's info readers crash on them), its
 declared observation Box is wrong on the goal dims, and the evaluation protocol needs a *fresh* task
-configuration per episode (``reference/evaluation_protocol.md`` §2). A ~100-line ``EnvBase`` does all three
+configuration per episode (``docs/protocol.md`` §Seeds). A ~100-line ``EnvBase`` does all three
 directly: the goal-observable env class with ``_freeze_rand_vec=False, seeded_rand_vec=True`` and
 ``env.seed(s)`` before each ``reset()``, so every configuration is a pure function of its episode seed.
 
