@@ -196,7 +196,7 @@ class ScriptedMetaWorld(TensorDictModuleBase):
 def test_scripted_expert_succeeds_and_random_fails_on_metaworld():
     expert = evaluate(ScriptedMetaWorld("drawer-open-v3"), "metaworld/drawer-open-v3", 3, n_exec=1, progress=False)
     assert expert.success_rate == 1.0 and expert.seeds == [100000, 100001, 100002]
-    assert all(70 < L < 120 for L in expert.lengths)  # protocol §1: 90 [86, 93] on demo seeds
+    assert all(70 < L < 120 for L in expert.lengths)  # docs/protocol.md §Tasks: 90 [86, 93] on demo seeds
     assert expert.paths[0].shape == (expert.lengths[0] + 1, 3)
     rand = evaluate(RandomChunk(4), "metaworld/drawer-open-v3", 2, max_steps=100, progress=False)
     assert rand.success_rate == 0.0 and rand.lengths == [100, 100]

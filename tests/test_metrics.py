@@ -1,4 +1,4 @@
-"""Sanity checks of the smoothness metrics (``reference/evaluation_protocol.md`` §5.4)."""
+"""Sanity checks of the smoothness metrics (``docs/protocol.md`` §Sanity checks)."""
 
 import math
 
@@ -121,7 +121,8 @@ def test_robust_count_monotone_in_jitter_and_chunk_jumps_raise_it():
 
 
 def test_literal_count_saturates_on_sampled_paths():
-    # documented behaviour (§5.2): a 3 mm-per-step smooth path already exceeds 1 m^-1 at its bends
+    # documented behaviour (docs/protocol.md §Calibration on expert paths): a 3 mm-per-step smooth path
+    # already exceeds 1 m^-1 at its bends
     path = _expert_like_path()
     assert M.nonsmooth_count_literal(path) > 0.3 * (path.shape[0] - 2)
 

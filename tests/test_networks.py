@@ -71,7 +71,7 @@ def test_encoder_backbone_attends_everywhere_and_reads_out_the_sigma_token():
 
 
 def test_paper_size_parameter_count():
-    # prodmp_and_mpd.md §4: ~7.41 M parameters for S = 20, D = 7, N = 12 (ours adds the init token)
+    # docs/prodmp.md §Denoiser tokens: ~7.41 M parameters for S = 20, D = 7, N = 12 (ours adds the init token)
     n = sum(p.numel() for p in MPDDenoiser(20, 7, dt=0.1).parameters())
     assert 7.38e6 < n < 7.45e6, n
 
@@ -110,7 +110,7 @@ def test_network_sees_noise_level_observation_and_init_conditions():
     _, p = net(x, 1.0, obs, y0, dy0)
     assert not torch.allclose(net(x, 2.0, obs, y0, dy0)[1], p)
     assert not torch.allclose(net(x, 1.0, obs + 1, y0, dy0)[1], p)
-    # calibration trap 5: the *parameters* (not only the decoder) depend on y0 and dy0
+    # docs/calibration.md §Trap 5: the *parameters* (not only the decoder) depend on y0 and dy0
     assert not torch.allclose(net(x, 1.0, obs, y0 + 0.5, dy0)[1], p)
     assert not torch.allclose(net(x, 1.0, obs, y0, dy0 + 10)[1], p)
     # causal readout: the last token has seen the first noisy action

@@ -21,7 +21,7 @@ PRESETS = {
 def _random_inputs(dec, batch=(5,), seed=0, weight_scale=None):
     gen = torch.Generator().manual_seed(seed)
     params = torch.randn(*batch, dec.num_dof, dec.num_basis + 1, generator=gen, dtype=torch.float64)
-    if weight_scale is None:  # raw bases need weights in the hundreds to move (prodmp_and_mpd.md §2.1)
+    if weight_scale is None:  # raw weights are in the hundreds (docs/prodmp.md §Weight magnitudes and auto-scaling)
         weight_scale = 1.0 if dec.auto_scale_basis else 300.0
     params[..., :-1] *= weight_scale
     y0 = torch.randn(*batch, dec.num_dof, generator=gen, dtype=torch.float64)
@@ -131,8 +131,8 @@ def test_fit_of_decoded_chunk_round_trips(dec):
     params, y0, dy0 = _random_inputs(dec)
     pos = dec(params, y0, dy0)
     refit = dec.fit(pos, y0, dy0, reg=1e-14)
-    # Unscaled bases have columns ~1e-3 (prodmp_and_mpd.md §2.1), so the ridge term still biases the
-    # solution slightly: 1e-4 relative (auto-scaled presets reach ~1e-9).
+    # Unscaled bases have columns ~1e-3 (docs/prodmp.md §Weight magnitudes and auto-scaling), so the ridge
+    # term still biases the solution slightly: 1e-4 relative (auto-scaled presets reach ~1e-9).
     assert (dec(refit, y0, dy0) - pos).abs().max() < 1e-4 * (1 + pos.abs().max())
 
 
@@ -176,8 +176,8 @@ def test_bad_constructor_args_raise():
 
 
 def test_auto_scale_factors_match_mp_pytorch_magnitudes():
-    """Parity with MP_PyTorch's auto-scale factors (prodmp_and_mpd.md §2.1, dt=0.1, T=12, tau=1.2), which
-    used a 0.01 s trapezoid; our finer quadrature agrees to within 1.5 %."""
+    """Parity with MP_PyTorch's auto-scale factors (docs/prodmp.md §Weight magnitudes and auto-scaling, dt=0.1,
+    T=12, tau=1.2), which used a 0.01 s trapezoid; our finer quadrature agrees to within 1.5 %."""
     dec = ProDMPDecoder(num_dof=1, num_basis=12, dt=0.1, auto_scale_basis=True, dtype=torch.float64)
     expected = torch.tensor([772, 538, 647, 776, 931, 1116, 1339, 1606, 1927, 2312, 2763, 1720], dtype=torch.float64)
     assert ((dec.weight_scale - expected).abs() / expected).max() < 0.015
@@ -185,7 +185,7 @@ def test_auto_scale_factors_match_mp_pytorch_magnitudes():
                              basis_bandwidth_factor=9.0, auto_scale_basis=True, dtype=torch.float64)
     expected = torch.tensor([61.7, 60.7, 92.5], dtype=torch.float64)
     assert ((surgical.weight_scale - expected).abs() / expected).max() < 0.015
-    # goal column at the output times: 0.28, 0.62, 0.82, 0.92, 0.97, 0.99 (§2.1)
+    # goal column at the output times: 0.28, 0.62, 0.82, 0.92, 0.97, 0.99 (docs/prodmp.md, same section)
     torch.testing.assert_close(dec.pos_g[:6], torch.tensor([0.28, 0.62, 0.82, 0.92, 0.97, 0.99], dtype=torch.float64),
                                atol=6e-3, rtol=0)
 
