@@ -7,7 +7,7 @@ env construction and worker start-up) and the mean time per episode inside a wor
     python benchmarks/bench_collect.py --tasks metaworld/drawer-open-v3 metaworld/dial-turn-v3 \
         maniskill/PushCube-v1 --num-demos 20
 
-Run it alone: concurrent jobs on 2 vCPUs inflate timings 2-4x (``reference/evaluation_protocol.md``).
+Run it alone: concurrent jobs on 2 vCPUs inflate timings 2-4x (``docs/protocol.md`` §Timing procedure).
 """
 
 from __future__ import annotations

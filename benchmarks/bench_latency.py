@@ -1,6 +1,6 @@
 """Latency of FRMD's one-step student vs the MPD teacher at 3/10/35 steps, with the bare network as the floor.
 
-Protocol (``torchrl_frmd.bench``, ``reference/evaluation_protocol.md`` §6): batch 1, fp32,
+Protocol (``torchrl_frmd.bench``, ``docs/protocol.md`` §Latency): batch 1, fp32,
 ``torch.inference_mode()``, DETERMINISTIC exploration, inputs built before the clock, >= 30 warm-up calls and
 >= 300 timed calls per policy, p50/p90/p99 per call and per env step (n_exec = 12 actions per call).
 

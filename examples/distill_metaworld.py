@@ -62,7 +62,7 @@ class Config:
 
 # Training budgets of this example per preset: (teacher steps, distillation steps, in-training eval episodes).
 # cpu-small is sized so that the whole script fits a shared 2-core CPU; the calibration prototype reached
-# 100 % on drawer-open after ~1.5k teacher steps and kept it through distillation.
+# 100 % on drawer-open after ~1.5k teacher steps and kept it through distillation (docs/calibration.md §Results).
 BUDGETS = {"micro": (20, 10, 0), "cpu-small": (1500, 600, 10), "paper": (30_000, 30_000, 20)}
 
 

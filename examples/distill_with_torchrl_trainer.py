@@ -6,7 +6,7 @@
 
 TorchRL's ``Trainer`` is built around a collector: every iteration it takes a batch from the collector, then runs
 ``optim_steps_per_batch`` optimisation steps, each fed by its ``"process_optim_batch"`` hook. Offline
-distillation has no environment data to collect, so (``reference/torchrl_notes.md`` §9):
+distillation has no environment data to collect, so (``docs/data.md`` §Trainer without a collector):
 
 * a **stand-in collector** yields empty TensorDicts (their ``numel`` counts as frames, so ``total_frames`` sets
   the number of iterations);
