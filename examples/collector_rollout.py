@@ -13,7 +13,7 @@ conditions, so each new chunk starts where the previous one ended::
     actor call  x        | x         |      (x = one FRMD network evaluation)
     "counter"   1 ... 12 | 1  ... 12 |
 
-The collector runs under DETERMINISTIC exploration here (zero initial latent: repeatable rollouts); under
+The collector runs under DETERMINISTIC exploration here (the fixed initial latent: repeatable rollouts); under
 ``RANDOM`` the latent is drawn from N(0, sigma_max^2 I).
 
 With ``--num-collectors W`` > 1 TorchRL's ``Collector(..., num_collectors=W, sync=True)`` (a

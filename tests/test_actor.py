@@ -12,6 +12,7 @@ from torchrl_frmd.actor import ConsistencyModel, FRMDActor, multistep_sigmas
 from torchrl_frmd.checkpoint import save_checkpoint
 from torchrl_frmd.networks import MPDDenoiser
 from torchrl_frmd.normalize import Normalizer
+from torchrl_frmd.policy import fixed_latent
 
 S_OBS, D, H, DT = 5, 2, 12, 0.1
 
@@ -87,12 +88,21 @@ def test_actor_one_network_evaluation_and_env_scale():
     chunk = out["action_chunk"]
     assert chunk.shape == (3, H, D) and out["mp", "params"].shape == (3, D, 13)
     assert bool((chunk >= norm.action_min - 1e-6).all() and (chunk <= norm.action_max + 1e-6).all())
-    # the chunk is the consistency map of a zero latent at σ_max, un-normalised (design.md: env scale out)
+    # the chunk is the consistency map of the fixed latent at σ_max, un-normalised (design.md: env scale out)
     obs_n, _, y0, dy0, _ = actor.normalized_inputs(td)
     with torch.no_grad():
-        f, _ = actor.consistency_model(torch.zeros(3, H, D), torch.full((3, 1, 1), 10.0), obs_n, y0, dy0)
+        f, _ = actor.consistency_model(10.0 * fixed_latent((3, H, D)), torch.full((3, 1, 1), 10.0), obs_n, y0, dy0)
     expected = norm.unnormalize_action(f).clamp(norm.action_min, norm.action_max)
     torch.testing.assert_close(chunk, expected)
+    # ... and of the zero latent when asked for (the behaviour before 2026-12-15)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        zero_chunk = actor.set_deterministic_latent("zero")(_env_td())["action_chunk"]
+        f0, _ = actor.consistency_model(torch.zeros(3, H, D), torch.full((3, 1, 1), 10.0), obs_n, y0, dy0)
+    torch.testing.assert_close(zero_chunk, norm.unnormalize_action(f0).clamp(norm.action_min, norm.action_max))
+    assert not torch.allclose(zero_chunk, chunk)
+    actor.set_deterministic_latent("fixed")
+    with pytest.raises(ValueError, match="deterministic_latent"):
+        actor.set_deterministic_latent("mode")
     # multistep consistency sampling: one evaluation per level
     counting.calls = 0
     two = FRMDActor(ConsistencyModel(counting), norm, DT, num_steps=3).eval()

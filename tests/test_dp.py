@@ -62,7 +62,7 @@ def test_network_and_policy_shapes_ranges_and_nfe():
         again = pol(td.clone())["action_chunk"]
     chunk = td["action_chunk"]
     assert chunk.shape == (3, 12, 2)
-    assert torch.equal(chunk, again)  # zero latent: repeatable
+    assert torch.equal(chunk, again)  # fixed latent: repeatable
     assert bool((chunk >= norm.action_min).all() and (chunk <= norm.action_max).all())
     assert pol.nfe == 10 and DiffusionPolicy(net, norm, 0.1, sampler="ddpm").nfe == 100
     with pytest.raises(ValueError, match="sampler"):

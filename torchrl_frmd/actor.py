@@ -9,7 +9,7 @@ with the boundary scalings of :func:`torchrl_frmd.edm.consistency_scalings`, whi
 ``σ_min`` (t = σ − σ_min) so that ``f_θ(τ, σ_min) == τ`` holds *exactly*
 (``docs/frmd.md`` §The boundary condition). Inference is one network evaluation at σ_max::
 
-    τ_T ~ N(0, σ_max² I)  (zero under DETERMINISTIC)  ->  f_θ(τ_T, o, σ_max)  ->  action_chunk (B, H, D)
+    τ_T ~ N(0, σ_max² I)  (fixed under DETERMINISTIC) ->  f_θ(τ_T, o, σ_max)  ->  action_chunk (B, H, D)
 
 Chunk execution under :class:`torchrl.modules.MultiStepActorWrapper` (receding horizon, n_exec = H = 12)::
 
@@ -163,8 +163,9 @@ class FRMDActor(ChunkPolicy):
 
     One consistency evaluation at σ_max per chunk (or ``num_steps`` ∈ {2, 3} with multistep consistency
     sampling: denoise, re-noise to the next level with std √(σ_i² − σ_min²), denoise again). The initial
-    latent and the re-noising follow :func:`torchrl_frmd.policy.initial_noise` (zero under ``DETERMINISTIC``,
-    so deterministic multistep sampling re-applies f at the lower levels; Gaussian under ``RANDOM``).
+    latent and the re-noising follow :func:`torchrl_frmd.policy.initial_noise` (the fixed latent
+    :func:`~torchrl_frmd.policy.fixed_latent` under ``DETERMINISTIC``, also for each re-noising; Gaussian under
+    ``RANDOM``).
 
     Args:
         consistency_model: the student :class:`ConsistencyModel` (normalised space).

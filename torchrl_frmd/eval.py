@@ -417,7 +417,7 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
             More than one uses a ``ParallelEnv`` unless ``parallel=False`` (then an in-process ``SerialEnv``).
         n_exec: actions executed per policy call (``MultiStepActorWrapper(replan_interval=n_exec)``).
         progress: show a tqdm bar. ``record``: keep paths/actions (metrics are computed either way).
-        exploration_type: TorchRL interaction type of the rollout (zero initial latent under DETERMINISTIC).
+        exploration_type: TorchRL interaction type of the rollout (the fixed initial latent under DETERMINISTIC).
         env_factory: ``(seed=..., seed_stride=...) -> unbatched EnvBase`` replacing ``make_env``; the k-th
             reset of the env must play episode ``seed + k * seed_stride`` (tests, custom envs).
         dt: control period for the LDLJ; defaults to the task's.
@@ -558,7 +558,7 @@ def cli(argv: list[str] | None = None) -> int:
                    help="episode seeds: test (100000+, for reported numbers) or validation (200000+, the seeds "
                         "that select best.pt and hyper-parameters)")
     p.add_argument("--exploration", choices=["deterministic", "random"], default="deterministic",
-                   help="TorchRL exploration type: deterministic (zero initial latent) or random (sampled noise)")
+                   help="TorchRL exploration type: deterministic (the fixed initial latent) or random (sampled noise)")
     p.add_argument("--num-steps", type=int, default=None, help="sampler steps for teacher/dp")
     p.add_argument("--n-exec", type=int, default=12, help="actions executed per policy call")
     p.add_argument("--num-envs", type=int, default=1, help="episodes in parallel (ParallelEnv workers)")

@@ -11,17 +11,21 @@ subclass for a normalised chunk, and writes the env-scale ``"action_chunk"`` (B,
     mp/num_prev (1)                                                     un-normalise, clip -> action_chunk
 
 Initial noise and the exploration type: under ``DETERMINISTIC``/``MODE``/``MEAN`` the initial latent is
-**zero** (the prior's mode, mapped through a deterministic ODE/consistency map), so evaluation is
-repeatable without a seed; under ``RANDOM`` it is drawn from N(0, sigma_max^2 I), from ``generator`` when
-one is set. Outside any context (``interaction_type() is None``) the policy uses
-``default_interaction_type`` (``RANDOM`` by default: a policy called bare samples, like a diffusion model).
+one **fixed typical draw** ``sigma_max * z*`` (:func:`fixed_latent`: a unit normal drawn once from seed 0, the
+same for every call and batch element), so evaluation is repeatable without a seed; under ``RANDOM`` it is
+drawn from N(0, sigma_max^2 I), from ``generator`` when one is set. Outside any context
+(``interaction_type() is None``) the policy uses ``default_interaction_type`` (``RANDOM`` by default: a policy
+called bare samples, like a diffusion model). ``deterministic_latent="zero"`` restores the old zero latent
+(the prior's mode), which is *not* a typical point of the prior: a chunk of 48 unit normals has norm ~7, and a
+denoiser at sigma_max fed exactly zero returns the average of the demo modes. On PushCube that cost the 10-step
+teacher 65 vs 82.5 % and its 1-step output 0 vs 67.5 % (``docs/teacher.md`` §Initial latent).
 
 Deployment fast path (:meth:`ChunkPolicy.compile`): the *whole* tensor path from the raw inputs to the
 clipped env-scale chunk -- normalisation, init conditions, every network evaluation and sampler update,
 un-normalisation -- is traced (``"jit"``) or compiled (``torch.compile`` backends) as one graph, for every
 policy alike (FRMD, the MPD teacher and Diffusion Policy), so a latency comparison never compiles only one
 side. Random draws stay outside the graph: the graph takes unit-variance latents as inputs (zeros under
-``DETERMINISTIC``), drawn eagerly by :func:`initial_noise`, so exploration types and :meth:`set_seed`
+``DETERMINISTIC``: the fixed latent), drawn eagerly by :func:`initial_noise`, so exploration types and :meth:`set_seed`
 behave exactly as in eager mode. What stays eager is the TensorDict wiring (a few ``get``/``set``).
 """
 
@@ -40,22 +44,47 @@ from tensordict.nn.probabilistic import interaction_type
 from torchrl_frmd import keys as K
 from torchrl_frmd.normalize import Normalizer, init_conditions
 
-__all__ = ["ChunkPolicy", "initial_noise"]
+__all__ = ["ChunkPolicy", "initial_noise", "fixed_latent", "DETERMINISTIC_LATENTS"]
 
 _ZERO_NOISE_TYPES = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN,
                      InteractionType.MEDIAN)
+#: what the initial latent is under DETERMINISTIC/MODE/MEAN/MEDIAN (module docstring)
+DETERMINISTIC_LATENTS = ("fixed", "zero")
+_FIXED_LATENT_SEED = 0
+
+
+def fixed_latent(shape: Sequence[int], *, device=None, dtype=torch.float32) -> torch.Tensor:
+    """The deterministic unit latent: ``z* ~ N(0, I)`` of the per-sample shape ``shape[1:]``, drawn on the CPU from
+    a generator seeded with 0 (the same on every machine and device), repeated over the batch ``shape[0]``.
+
+    Examples:
+        >>> import torch
+        >>> z = fixed_latent((3, 12, 4))
+        >>> torch.equal(z[0], z[2]), torch.equal(z, fixed_latent((3, 12, 4))), 4 < float(z[0].norm()) < 10
+        (True, True, True)
+    """
+    shape = tuple(int(n) for n in shape)
+    g = torch.Generator().manual_seed(_FIXED_LATENT_SEED)
+    z = torch.randn(shape[1:], generator=g, dtype=dtype)
+    return z.expand(shape).contiguous().to(device)
 
 
 def initial_noise(shape: Sequence[int], sigma_max: float, *, device=None, dtype=torch.float32,
                   generator: torch.Generator | None = None,
-                  default: InteractionType = InteractionType.RANDOM) -> torch.Tensor:
+                  default: InteractionType = InteractionType.RANDOM, deterministic: str = "fixed") -> torch.Tensor:
     """The sampler's starting latent, gated on TorchRL's interaction type (see module docstring).
+
+    ``deterministic``: the latent under ``DETERMINISTIC``/``MODE``/``MEAN``/``MEDIAN``, ``"fixed"``
+    (``sigma_max`` times :func:`fixed_latent`) or ``"zero"``.
 
     Examples:
         >>> import torch
         >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
         >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
-        ...     bool((initial_noise((2, 12, 4), 10.0) == 0).all())
+        ...     torch.equal(initial_noise((2, 12, 4), 10.0), 10.0 * fixed_latent((2, 12, 4)))
+        True
+        >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
+        ...     bool((initial_noise((2, 12, 4), 10.0, deterministic="zero") == 0).all())
         True
         >>> with set_exploration_type(ExplorationType.RANDOM):
         ...     float(initial_noise((4096,), 10.0).std()) > 9
@@ -64,7 +93,9 @@ def initial_noise(shape: Sequence[int], sigma_max: float, *, device=None, dtype=
     mode = interaction_type()
     mode = default if mode is None else mode
     if mode in _ZERO_NOISE_TYPES:
-        return torch.zeros(shape, device=device, dtype=dtype)
+        if deterministic == "zero":
+            return torch.zeros(shape, device=device, dtype=dtype)
+        return fixed_latent(shape, device=device, dtype=dtype) * sigma_max
     if generator is not None and generator.device != torch.device(device or "cpu"):
         noise = torch.randn(shape, generator=generator, dtype=dtype).to(device)
     else:
@@ -85,7 +116,14 @@ class ChunkPolicy(TensorDictModuleBase):
         use_state: read ``"observation"``.
         clip: clip the emitted chunk to the demo action range (``normalizer.action_min/max``).
         default_interaction_type: what ``interaction_type() is None`` means for the initial noise.
+
+    Attributes:
+        deterministic_latent: the initial latent under ``DETERMINISTIC``: ``"fixed"`` (default, a typical draw,
+            :func:`fixed_latent`) or ``"zero"`` (the prior's mode; the behaviour before 2026-12-15). Set it with
+            :meth:`set_deterministic_latent`.
     """
+
+    deterministic_latent: str = "fixed"
 
     def __init__(self, normalizer: Normalizer, dt: float, *, use_state: bool = True, use_pixels: bool = False,
                  clip: bool = True, default_interaction_type: InteractionType = InteractionType.RANDOM,
@@ -105,6 +143,13 @@ class ChunkPolicy(TensorDictModuleBase):
         """Return ``chunk_n`` (B, H, D) in normalised action space, or ``(chunk_n, params)``."""
         raise NotImplementedError
 
+    def set_deterministic_latent(self, kind: str) -> "ChunkPolicy":
+        """``"fixed"`` or ``"zero"``: the initial latent under ``DETERMINISTIC`` (class docstring)."""
+        if kind not in DETERMINISTIC_LATENTS:
+            raise ValueError(f"deterministic_latent must be one of {DETERMINISTIC_LATENTS}, got {kind!r}")
+        self.deterministic_latent = kind
+        return self
+
     def set_seed(self, seed: int) -> "ChunkPolicy":
         """Draw RANDOM-mode initial noise from a dedicated generator seeded with ``seed``."""
         self.generator = torch.Generator().manual_seed(int(seed))
@@ -116,7 +161,7 @@ class ChunkPolicy(TensorDictModuleBase):
         if feed is not None:  # inside the whole-call graph (see compile()): the latents are graph inputs
             return feed.take(shape) * sigma_max
         return initial_noise(shape, sigma_max, device=like.device, dtype=like.dtype, generator=self.generator,
-                             default=self.default_interaction_type)
+                             default=self.default_interaction_type, deterministic=self.deterministic_latent)
 
     # -- wiring --------------------------------------------------------------------------------------
     def raw_inputs(self, tensordict: TensorDictBase):
@@ -307,16 +352,19 @@ class _CompiledCall:
         # the key is built from shapes/dtypes directly: this runs on every call, so it stays a few microseconds
         key = (None if obs is None else (obs.shape, obs.dtype), None if pix is None else (pix.shape, pix.dtype),
                prev.shape, prev.dtype, prev.device, num_prev.shape, num_prev.dtype,
-               None if is_init is None else is_init.shape, zero)
+               None if is_init is None else is_init.shape, zero, zero and policy.deterministic_latent)
         entry = self._cache.get(key)
         if entry is None:
             fn, shapes = self._build(policy, obs, pix, prev, num_prev, is_init)
-            zeros = tuple(torch.zeros(s, device=prev.device) for s in shapes) if zero else None  # reused: the
-            entry = self._cache[key] = (fn, shapes, zeros)  # graph never writes into its inputs
+            fixed = tuple(initial_noise(s, 1.0, device=prev.device, default=policy.default_interaction_type,
+                                        deterministic=policy.deterministic_latent)
+                          for s in shapes) if zero else None  # reused: the graph never writes into its inputs
+            entry = self._cache[key] = (fn, shapes, fixed)
         fn, shapes, latents = entry
         if latents is None:
             latents = tuple(initial_noise(s, 1.0, device=prev.device, generator=policy.generator,
-                                          default=policy.default_interaction_type) for s in shapes)
+                                          default=policy.default_interaction_type,
+                                          deterministic=policy.deterministic_latent) for s in shapes)
         out = fn(*_present(obs, pix, prev, num_prev, is_init), *latents)
         return (out[0], out[1]) if len(out) == 2 else (out[0], None)
 

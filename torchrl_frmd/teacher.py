@@ -3,7 +3,7 @@
 Inference (MPD's ``DiffusionAgent.predict``; FRMD Sec. III-D uses DPM-Solver with ~10 steps)::
 
     raw env td --ChunkPolicy--> obs_n (B, m, S), [pixels], y0, dy0 (B, D)        (normalised)
-    x_0 ~ N(0, sigma_max^2 I) (B, H, D)      (zero under DETERMINISTIC, see below)
+    x_0 ~ N(0, sigma_max^2 I) (B, H, D)      (a fixed draw under DETERMINISTIC, see below)
     sigmas = schedule(num_steps, sigma_min, sigma_max) + [0]                     (exponential | karras)
     x = edm.sample(D(., .| obs, y0, dy0), x_0, sigmas, sampler)                  (euler | heun | ddim | dpmpp_2m)
     -> action_chunk = unnormalise(x) (B, H, D) env scale, ("mp","params") (B, D, N+1)
@@ -12,13 +12,14 @@ Because the last sigma is 0, every sampler ends exactly on a denoiser output, i.
 that meets the initial conditions; the written params are those of that last call.
 
 **What DETERMINISTIC means.** Following :func:`torchrl_frmd.policy.initial_noise`, the initial latent is
-*zero* under ``DETERMINISTIC``/``MODE``/``MEAN``/``MEDIAN`` (the prior's mode pushed through the
-deterministic ODE) and N(0, sigma_max^2 I) under ``RANDOM`` (from ``set_seed``'s generator if set). Zero noise
-rather than fixed-seed noise: it needs no seed bookkeeping, is the same for every batch element and every
-call, and is what TorchRL's own ``DiffusionActor`` does. On a multimodal task it returns one fixed
-chunk: on the bimodal toy of ``tests/test_teacher.py`` that chunk lay on one of the two modes for every seed
-tried (nothing guarantees it for an exactly symmetric posterior, where the ODE from 0 could end between
-modes). Use ``RANDOM`` with ``set_seed`` for reproducible *samples* of the whole distribution.
+one fixed typical draw ``sigma_max * z*`` under ``DETERMINISTIC``/``MODE``/``MEAN``/``MEDIAN``
+(:func:`~torchrl_frmd.policy.fixed_latent`, the same for every call and batch element) and N(0, sigma_max^2 I)
+under ``RANDOM`` (from ``set_seed``'s generator if set). Not the zero latent (``set_deterministic_latent("zero")``,
+the behaviour before 2026-12-15, and what TorchRL's ``DiffusionActor`` does): zero is the prior's mode but not
+a typical point of it, and a denoiser at sigma_max fed exactly zero returns the average of the demo modes;
+on PushCube the zero latent cost this teacher 17.5 points at 10 steps and 67.5 at 1 step
+(``docs/teacher.md`` §Initial latent). Use ``RANDOM`` with ``set_seed`` for reproducible *samples* of the
+whole distribution.
 
 Sampling always runs the denoiser in eval mode (no attention dropout) and without gradients.
 """

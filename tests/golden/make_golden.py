@@ -139,11 +139,12 @@ def compute_golden(include_student: bool = True) -> dict[str, torch.Tensor]:
             torch.manual_seed(7)
             out.update(_loss_values("mpd_loss", loss(batch.clone())))
 
-            # MPDTeacher, DETERMINISTIC (zero initial latent)
+            # MPDTeacher, DETERMINISTIC with the zero initial latent (pinned: the numbers predate the fixed latent)
             norm = build_normalizer()
             td = env_td()
             with set_exploration_type(ExplorationType.DETERMINISTIC):
-                teacher = MPDTeacher(net, norm, dt=DT, num_steps=10, sampler="dpmpp_2m", clip=False)
+                teacher = MPDTeacher(net, norm, dt=DT, num_steps=10, sampler="dpmpp_2m",
+                                     clip=False).set_deterministic_latent("zero")
                 res = teacher(td.clone())
                 out["teacher_chunk"], out["teacher_params"] = res["action_chunk"], res["mp", "params"]
                 teacher.configure(sampler="heun", schedule="karras", num_steps=5)
@@ -168,8 +169,9 @@ def _student_golden(net, norm, batch, td, x, sigma) -> dict[str, torch.Tensor]:
     with torch.no_grad():
         out["cm_out"], _ = cm(x, sigma, batch["observation"], y0, dy0)  # (B, H, D)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
-        out["actor_chunk_1"] = FRMDActor(cm, norm, DT, num_steps=1, clip=False)(td.clone())["action_chunk"]
-        out["actor_chunk_2"] = FRMDActor(cm, norm, DT, num_steps=2, clip=False)(td.clone())["action_chunk"]
+        for k in (1, 2):
+            actor = FRMDActor(cm, norm, DT, num_steps=k, clip=False).set_deterministic_latent("zero")
+            out[f"actor_chunk_{k}"] = actor(td.clone())["action_chunk"]
     for name, kwargs in (("cd_loss", {}),
                          ("cd_loss_heun_k", dict(solver="heun", teacher_steps="k", metric="pseudo_huber",
                                                  weighting="ict"))):
