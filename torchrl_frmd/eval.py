@@ -1,13 +1,14 @@
 """Evaluation harness: deterministic TorchRL rollouts of a chunk policy, success, paths and in-loop timings.
 
 One call to :func:`evaluate` runs ``episodes`` episodes of a task on fixed, per-episode seeds
-(``tasks.eval_seeds``, disjoint from the demo seeds; ``reference/evaluation_protocol.md`` §2-§4) and
+(``tasks.eval_seeds``, disjoint from the demo seeds; ``docs/protocol.md`` §Seeds, §Success and stopping) and
 returns an :class:`EvalResult` holding, per episode: the seed, any-step success, the episode length, the
 first-success step, the recorded end-effector path ``ee_pos`` (T+1, 3) (reset position, then one sample
 after every control step), the executed actions (T, D) and the smoothness metrics of
-:mod:`torchrl_frmd.metrics` computed on that same path (§4: smoothness and latency come from the same
-rollouts). The wall time of every policy call made inside the rollout loop is logged too, as the
-cross-check of the isolated latency protocol in :mod:`torchrl_frmd.bench` (§6.1.6).
+:mod:`torchrl_frmd.metrics` computed on that same path (``docs/protocol.md`` §Reporting: smoothness and latency
+come from the same rollouts). The wall time of every policy call made inside the rollout loop is logged too, as the
+cross-check of the isolated latency protocol in :mod:`torchrl_frmd.bench` (``docs/protocol.md`` §In-loop
+cross-check).
 
 Execution (``n_exec`` actions per policy call; the policy writes a chunk of H actions)::
 
@@ -146,7 +147,7 @@ class EvalResult:
         return wilson_interval(self.num_successes, self.num_episodes)
 
     def call_time_quantiles(self, qs: Sequence[float] = (0.5, 0.9, 0.99)) -> dict:
-        """In-loop policy call time quantiles in milliseconds (the §6.1.6 cross-check)."""
+        """In-loop policy call time quantiles in milliseconds (``docs/protocol.md`` §In-loop cross-check)."""
         if not self.call_times:
             return {f"p{round(q * 100)}": float("nan") for q in qs}
         t = torch.tensor(self.call_times, dtype=torch.float64) * 1e3
@@ -404,7 +405,7 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
             More than one uses a ``ParallelEnv`` unless ``parallel=False`` (then an in-process ``SerialEnv``).
         n_exec: actions executed per policy call (``MultiStepActorWrapper(replan_interval=n_exec)``).
         progress: show a tqdm bar. ``record``: keep paths/actions (metrics are computed either way).
-        exploration_type: TorchRL interaction type of the rollout (zero initial latent under DETERMINISTIC).
+        exploration_type: TorchRL interaction type of the rollout (the fixed initial latent under DETERMINISTIC).
         env_factory: ``(seed=..., seed_stride=...) -> unbatched EnvBase`` replacing ``make_env``; the k-th
             reset of the env must play episode ``seed + k * seed_stride`` (tests, custom envs).
         dt: control period for the LDLJ; defaults to the task's.
@@ -536,7 +537,7 @@ def cli(argv: list[str] | None = None) -> int:
                    help="episode seeds: test (100000+, for reported numbers) or validation (200000+, the seeds "
                         "that select best.pt and hyper-parameters)")
     p.add_argument("--exploration", choices=["deterministic", "random"], default="deterministic",
-                   help="TorchRL exploration type: deterministic (zero initial latent) or random (sampled noise)")
+                   help="TorchRL exploration type: deterministic (the fixed initial latent) or random (sampled noise)")
     p.add_argument("--num-steps", type=int, default=None,
                    help="sampler steps (teacher, dp; the student's multistep consistency steps); default: the run's")
     p.add_argument("--n-exec", type=int, default=12, help="actions executed per policy call")

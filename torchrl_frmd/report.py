@@ -56,7 +56,7 @@ def _task_rate(res: dict, method: str) -> tuple[float, float, int, int]:
 
 
 def aggregate_success(results: Sequence[dict], method: str) -> dict:
-    """Per-tier and overall success of ``method`` with both aggregations (``reference/...`` §4, §6.1).
+    """Per-tier and overall success of ``method`` with both aggregations (``docs/protocol.md`` §Reporting).
 
     * ``tier_means[t]``: mean over the tier's tasks.
     * ``mean_of_tier_means`` (FRMD's convention) with a Wilson 95 % interval at the Kish effective sample
@@ -214,7 +214,7 @@ def smoothness_table(results: Sequence[dict]) -> str:
     lines += ["", "Mean per evaluation episode. Robust N: path resampled every 5 mm of arc length, Menger curvature "
               "in cm⁻¹, k > 1 (turn > 29° between 5 mm chords); literal N: raw control-rate samples, metres, "
               "k > 1 m⁻¹, chords < 0.1 mm masked (saturates on real paths); LDLJ: log dimensionless jerk of the "
-              "speed profile (higher = smoother). Definitions: torchrl_frmd/metrics.py, evaluation_protocol.md §5."]
+              "speed profile (higher = smoother). Definitions: torchrl_frmd/metrics.py, docs/protocol.md §Smoothness."]
     return "\n".join(lines)
 
 

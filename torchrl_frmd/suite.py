@@ -8,8 +8,8 @@ For every task (default: the 12-task suite of :data:`torchrl_frmd.tasks.SUITE`) 
       frmd_s<seed>/               FRMD student run     (frmd distill from teacher_s<seed>/checkpoints/best.pt)
       dp_s<seed>/                 Diffusion Policy run (frmd train-dp)
       eval/<method>_s<seed>.json  EvalResult of the selected checkpoint (best.pt) on the held-out test seeds
-      latency.json                §6 latency of every method (seed-0 checkpoints), one isolated process,
-                                  methods interleaved in rounds
+      latency.json                latency of every method (seed-0 checkpoints; docs/protocol.md §Latency),
+                                  one isolated process, methods interleaved in rounds
       task_result.json            written last: the task is done
 
 Stages and rows come from the stage registry (:mod:`torchrl_frmd.registry`), so a registered plugin stage is
@@ -92,7 +92,8 @@ class SuitePreset:
         num_demos: demos collected per task. episodes: final evaluation episodes per method and seed.
         seeds: training seeds. eval_max_steps: episode limit of every evaluation (``None``: the task's).
         threads: ``torch.set_num_threads`` for training and evaluation.
-        latency_warmup, latency_iters, latency_rounds: §6 protocol sizes; latency_isolated: fresh process.
+        latency_warmup, latency_iters, latency_rounds: latency protocol sizes (``docs/protocol.md`` §Timing
+        procedure); latency_isolated: fresh process.
         stage_overrides: ``{"teacher"|"distill"|"dp": {field: value}}`` on top of the stage presets.
     """
 
@@ -329,7 +330,8 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
 
 
 def measure_latency(specs: dict, preset: SuitePreset, *, log=_log, task: str | None = None) -> dict:
-    """§6 latency of every method, interleaved in one (isolated, for real presets) process."""
+    """Latency (``docs/protocol.md`` §Latency) of every method, interleaved in one (isolated, for real presets)
+    process."""
     kw = dict(warmup=preset.latency_warmup, iters=preset.latency_iters, rounds=preset.latency_rounds)
     threads = preset.threads or 1
     log(f"latency: {', '.join(specs)} ({'isolated process, ' if preset.latency_isolated else ''}{threads} thread(s))")
