@@ -1,7 +1,7 @@
 """Training throughput / peak memory of the engine, and teacher inference latency, per preset.
 
 Every training configuration runs in its own subprocess (so that peak RSS is that configuration's), through
-the real :class:`torchrl_frmd.train.Engine` (AdamW, schedule, EMA, grad clipping included) on synthetic
+the real :class:`torchrl_frmd.engine.Engine` (AdamW, schedule, EMA, grad clipping included) on synthetic
 in-memory batches shaped like the demo windows (MetaWorld: S = 39, D = 4, m = 3, H = 12). Warm-up steps are
 excluded from the timing.
 
@@ -69,7 +69,7 @@ def run_one(preset: str, obs: str, batch: int, steps: int, warmup: int, image_si
 
     from torchrl_frmd.losses import MPDLoss
     from torchrl_frmd.presets import get_preset
-    from torchrl_frmd.train import Engine
+    from torchrl_frmd.engine import Engine
 
     cfg = get_preset("teacher", preset, steps=warmup + steps, batch_size=batch, eval_episodes=0, ckpt_every=0,
                      logger="none", progress=False, device=device)

@@ -16,7 +16,7 @@ distillation has no environment data to collect, so (``docs/data.md`` §Trainer 
   **"post_optim"**, i.e. after every optimiser step (``TargetNetUpdaterHook.register`` would use
   ``"post_steps"``, once per collector batch, and ``Trainer(target_net_updater=...)`` only serialises it).
 
-The project's own engine (``torchrl_frmd.train.Engine``, used by ``frmd distill``) runs the same loss and the same
+The project's own engine (``torchrl_frmd.engine.Engine``, used by ``frmd distill``) runs the same loss and the same
 ``SoftUpdate`` in a plain offline loop -- the shape of TorchRL's offline examples -- and adds what long runs need:
 warm-up + cosine schedule, an evaluation EMA of the weights, periodic rollouts that keep ``best.pt`` by success
 (the CD loss does not track policy quality), exact resume and DDP.
