@@ -46,6 +46,7 @@ from torchrl_frmd import keys as K
 from torchrl_frmd.envs import make_env
 from torchrl_frmd.eval import load_policy
 from torchrl_frmd.policy import present_inputs, trace_frozen
+from torchrl_frmd.registry import register_stage, stage_names
 
 __all__ = ["TracedNetwork", "LatencyStats", "time_policy", "time_interleaved", "count_flops", "set_threads",
            "example_input",
@@ -318,12 +319,17 @@ def policy_from_checkpoint(path: str, *, num_steps: int | None = None, task: str
     return policy, example_input(policy, task=task, frame_stack=fs)
 
 
-def policies_from_checkpoints(checkpoints: dict, *, task: str | None = None, frame_stack: int | None = None):
+def policies_from_checkpoints(checkpoints: dict, *, task: str | None = None, frame_stack: int | None = None,
+                              stages: dict | None = None):
     """``({name: policy}, example_input)`` for ``{name: {"path": ..., "kind": ..., **policy overrides}}``.
 
     The builder of interleaved isolated timing (``time_isolated(..., interleaved=True)``); the example input
-    is built from the first policy's normaliser (all must share the task).
+    is built from the first policy's normaliser (all must share the task). ``stages``: ``{name: "module:attr"}``
+    registered first where unknown here (the plugin stages of the parent process, for an isolated worker).
     """
+    for name, target in (stages or {}).items():
+        if name not in stage_names():
+            register_stage(name, target)
     pols, fs = {}, frame_stack
     for name, spec in checkpoints.items():
         overrides = {k: v for k, v in spec.items() if k not in ("path", "kind")}  # num_steps, ...

@@ -65,7 +65,7 @@ from torchrl_frmd.checkpoint import FORMAT_VERSION, load_checkpoint, resolve_che
 from torchrl_frmd.data.collect import collect_demos
 from torchrl_frmd.engine.history import learning_curve
 from torchrl_frmd.eval import EVAL_FORMAT_VERSION, EvalResult, evaluate, load_policy
-from torchrl_frmd.registry import get_stage, stage_names
+from torchrl_frmd.registry import STAGE_TARGETS, get_stage, stage_names
 from torchrl_frmd.report import (METHODS, aggregate_success, latency_table, smoothness_table, success_table,
                                  write_json, write_report)
 from torchrl_frmd.stages import run_stage
@@ -204,8 +204,7 @@ def _stage_config(stage, preset: SuitePreset, seed: int, extra: dict | None):
         over.setdefault("num_threads", preset.threads)
     if preset.eval_max_steps and "eval_max_steps" not in over:
         over["eval_max_steps"] = preset.eval_max_steps
-    fields = {f.name for f in dataclasses.fields(stage.config)}
-    return stage.preset(preset.stage_preset, **{k: v for k, v in over.items() if k in fields})
+    return stage.preset(preset.stage_preset, **over)
 
 
 def _train_stage(stage, data_dir: pathlib.Path, run_dir: pathlib.Path, cfg, inputs: dict) -> pathlib.Path:
@@ -336,8 +335,9 @@ def measure_latency(specs: dict, preset: SuitePreset, *, log=_log, task: str | N
     threads = preset.threads or 1
     log(f"latency: {', '.join(specs)} ({'isolated process, ' if preset.latency_isolated else ''}{threads} thread(s))")
     if preset.latency_isolated:
-        return bench.time_isolated("torchrl_frmd.bench:policies_from_checkpoints", {"checkpoints": specs},
-                                   threads=threads, interleaved=True, **kw)
+        plugins = {n: t for n, t in STAGE_TARGETS.items() if isinstance(t, str)}  # importable by the worker
+        return bench.time_isolated("torchrl_frmd.bench:policies_from_checkpoints",
+                                   {"checkpoints": specs, "stages": plugins}, threads=threads, interleaved=True, **kw)
     pols, example = bench.policies_from_checkpoints(specs)
     return bench.time_interleaved(pols, example, threads=threads, **kw)
 
