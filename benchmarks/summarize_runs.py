@@ -51,6 +51,10 @@ def _tail_mean(series: dict[int, float], last: int = 250) -> float:
     return sum(vals) / len(vals)
 
 
+def _fmt(x: float) -> str:
+    return f"{x:.4f}" if abs(x) >= 1e-3 or x == 0 else f"{x:.1e}"
+
+
 def summarize(run: pathlib.Path) -> dict:
     cfg = json.loads((run / "config.json").read_text())
     succ = _series(run, "eval/success_rate")
@@ -84,7 +88,7 @@ def main(argv: list[str] | None = None) -> None:
             lo, hi = r["best_ci"]
             cells.append(f"{100 * r['success'][r['best_step']]:.1f} @ {r['best_step']} ({100 * lo:.0f}-{100 * hi:.0f}, "
                          f"n={r['episodes']})")
-        cells += [f"{r['loss']:.4f}", f"{r['mse_low']:.4f}", f"{r['mse_high']:.4f}"]
+        cells += [_fmt(r["loss"]), _fmt(r["mse_low"]), _fmt(r["mse_high"])]
         print("| " + " | ".join(cells) + " |")
 
 
