@@ -6,11 +6,13 @@ A training run ``RUN_DIR`` keeps its checkpoints in ``RUN_DIR/checkpoints/``::
     last.pt           the newest periodic checkpoint (what ``--resume`` continues from)
     best.pt           the checkpoint with the best rollout success so far (the one to export/evaluate)
 
-Every file is written by :func:`save_checkpoint` to a temporary file in the same directory, flushed and
-fsync'ed, then moved over the destination with ``os.replace`` (atomic on POSIX): a crash mid-write leaves
-the previous file intact. :func:`load_checkpoint` turns every way a file can be wrong (missing, truncated,
-not a checkpoint, wrong ``kind``, unsupported ``format_version``) into a :class:`CheckpointError` that names
-the file and the problem; it never returns a half-read payload.
+Every file is written by :func:`save_checkpoint` to a temporary file in the same directory
+(``.<name>.<writer>.tmp``, the writer tag of :mod:`torchrl_frmd.files`), flushed and fsync'ed, then moved over
+the destination with ``os.replace`` (atomic on POSIX): a crash mid-write leaves the previous file intact, and
+the next run in that directory removes the orphaned temporary. :func:`load_checkpoint` turns every way a file
+can be wrong (missing, truncated, not a checkpoint, refused by weights-only loading, wrong ``kind``,
+unsupported ``format_version``) into a :class:`CheckpointError` that names the file and the problem; it never
+returns a half-read payload, and never unpickles arbitrary objects.
 
 Payload written by the training engine (:mod:`torchrl_frmd.train`); policies' ``from_checkpoint`` read the
 inference part (``kind``, ``model_config``, ``ema``, ``normalizer``, ``metadata``, ``config``):
@@ -57,13 +59,17 @@ from __future__ import annotations
 
 import os
 import pathlib
-import tempfile
+import pickle
+import re
+import warnings
 from typing import Any, Mapping
 
 import torch
 
+from torchrl_frmd.files import writer_tag
+
 __all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "resolve_checkpoint",
-           "atomic_torch_save", "to_plain", "CHECKPOINT_DIR"]
+           "atomic_torch_save", "to_plain", "CHECKPOINT_DIR", "is_run_dir"]
 
 #: bumped whenever the payload layout changes incompatibly
 FORMAT_VERSION = 1
@@ -111,23 +117,17 @@ def to_plain(obj: Any) -> Any:
     raise TypeError(f"cannot store an object of type {type(obj).__name__} in a checkpoint: {obj!r:.80}")
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> pathlib.Path:
-    """``torch.save(obj, path)`` through a temp file in the same directory and ``os.replace``."""
+    """``torch.save(obj, path)`` through a temp file ``.<name>.<writer>.tmp`` beside it and ``os.replace``."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    tmp = path.parent / f".{path.name}.{writer_tag()}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the usual permissions (umask applies)
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(obj, f)
             f.flush()
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the usual permissions
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -158,6 +158,19 @@ def save_checkpoint(path: str | os.PathLike, payload: Mapping[str, Any]) -> path
     data = to_plain(dict(payload))
     data["format_version"] = FORMAT_VERSION
     return atomic_torch_save(data, path)
+
+
+def is_run_dir(path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a training run directory: it has ``checkpoints/``, or a ``config.json`` naming a kind."""
+    p = pathlib.Path(path)
+    if (p / CHECKPOINT_DIR).is_dir():
+        return True
+    try:
+        import json
+
+        return "kind" in json.loads((p / "config.json").read_text())
+    except (OSError, ValueError, TypeError):
+        return False
 
 
 def resolve_checkpoint(path: str | os.PathLike, which: str = "best") -> pathlib.Path:
@@ -206,8 +219,16 @@ def load_checkpoint(path: str | os.PathLike, expected_kind: str | None = None, *
     if file.stat().st_size == 0:
         raise CheckpointError(f"checkpoint {str(file)!r} is empty (0 bytes): truncated or corrupt write")
     try:
-        data = torch.load(file, map_location=map_location, weights_only=True)
-    except Exception as e:  # torch raises RuntimeError / UnpicklingError / EOFError / zipfile errors
+        with warnings.catch_warnings():  # e.g. "Detected pickle protocol 4": the refusal below says it all
+            warnings.simplefilter("ignore", UserWarning)
+            data = torch.load(file, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as e:  # the weights-only unpickler refused an object (or random bytes)
+        raise CheckpointError(
+            f"checkpoint {str(file)!r}: this file is not a torchrl_frmd checkpoint or contains objects that "
+            f"weights-only loading refuses; it is not loaded for your safety ({_refusal_detail(e)}). A checkpoint "
+            f"written by torchrl_frmd never holds such objects: if this was one, it is truncated or corrupt (load an "
+            f"older step_N.pt of the run)") from None
+    except Exception as e:  # torch raises RuntimeError / EOFError / zipfile errors
         raise CheckpointError(
             f"checkpoint {str(file)!r} could not be read: the file is truncated or corrupt "
             f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from e
@@ -220,3 +241,11 @@ def load_checkpoint(path: str | os.PathLike, expected_kind: str | None = None, *
         raise CheckpointError(f"checkpoint {str(file)!r} holds a {data['kind']!r}, expected a {expected_kind!r}")
     data["path"] = str(file)
     return data
+
+
+def _refusal_detail(err: Exception) -> str:
+    """What the weights-only unpickler refused, without torch's advice to turn the protection off."""
+    found = re.search(r"WeightsUnpickler error:\s*(.+?)(?: was not an allowed global|\.? Please use|\n\n|$)",
+                      str(err), re.S)
+    detail = " ".join(found.group(1).split()) if found else type(err).__name__
+    return detail[:200]
