@@ -20,14 +20,24 @@ successful episodes are kept; with several workers the kept set is still the fir
 seeds in seed order for deterministic experts (MetaWorld). ManiSkill's planner carries RNG state across
 episodes in one process, so its results can depend on the worker split; the seeds used are recorded.
 
-On-disk format (``format_version`` :data:`FORMAT_VERSION`), written atomically (``DIR.tmp-*`` then
-``os.replace``)::
+On-disk format (``format_version`` :data:`FORMAT_VERSION`), written atomically (``DIR.tmp-<writer>`` then
+``os.replace``; the writer tag names this host and process, see :mod:`torchrl_frmd.files`)::
 
     DIR/metadata.json      task, tier, seeds, control mode, obs keys/shapes, dt, versions, checksum, norm stats
     DIR/data/              TensorDict.memmap of the flat TED-style trajectory table, T = total steps:
         observation (T, S) f32 raw, action (T, D) f32 env scale, ee_pos (T, 3), pixels (T, 3, h, w) u8,
         episode (T,) i64, step (T,) i64, episode_seed (T,) i64, is_init (T, 1), env_state (T, E) (ManiSkill),
         next/{observation, ee_pos, success, done, terminated, truncated}
+
+What may be replaced (``overwrite=True`` / ``--overwrite``): only a dataset this project wrote (its
+``metadata.json`` says ``"written_by": "torchrl_frmd"``, or has the full layout of an older one) or a partial one
+(a ``*.tmp-*`` directory), holding nothing but ``data/`` and ``metadata.json``. Anything else is refused with a
+message naming what is there; a training run directory gets its own message. Orphaned temporaries of this
+``DIR`` (``DIR.tmp-*``/``DIR.old-*`` of a writer that is gone) are removed, and reported, before a new write.
+
+Ctrl-C: the current episode is finished (a second press abandons it), then the demos collected so far are
+written as a valid dataset with ``"interrupted": true`` when ``keep_on_interrupt`` is set (``frmd collect``
+sets it), and :class:`CollectionInterrupted` is raised either way, saying whether anything was written.
 """
 
 from __future__ import annotations
@@ -49,13 +59,35 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from torchrl_frmd.files import describe_entries, is_orphan, writer_of, writer_tag
+from torchrl_frmd.interrupt import sigint_guard
 from torchrl_frmd.tasks import DEMO_SEED_BASE, EVAL_SEED_BASE, TaskSpec, get_task
 
 __all__ = ["collect_demos", "cli", "FORMAT_VERSION", "content_checksum", "file_checksums", "write_dataset",
-           "run_expert_episode",
-           "CollectionShortfall"]
+           "run_expert_episode", "CollectionShortfall", "CollectionInterrupted", "is_project_dataset",
+           "check_out_dir", "WRITTEN_BY"]
 
 FORMAT_VERSION = 1
+#: the ``"written_by"`` entry of every ``metadata.json`` this project writes: what ``--overwrite`` may replace
+WRITTEN_BY = "torchrl_frmd"
+#: the only entries of a dataset directory
+DATASET_ENTRIES = frozenset({"data", "metadata.json"})
+
+
+class CollectionInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`collect_demos`; ``path`` is the dataset written from the demos so far, or ``None``.
+
+    Attributes:
+        path: the dataset directory written (``metadata["interrupted"] = True``), or ``None`` when nothing was.
+        kept: successful demos collected before the interruption. attempts: episodes tried.
+    """
+
+    def __init__(self, message: str, path: Path | None, kept: int, attempts: int):
+        super().__init__(message)
+        self.path, self.kept, self.attempts = path, kept, attempts
+
+    def __str__(self) -> str:
+        return str(self.args[0])
 
 
 class CollectionShortfall(RuntimeWarning):
@@ -220,16 +252,20 @@ def _versions() -> dict:
 def write_dataset(out_dir: str | Path, data: TensorDict, metadata: dict, *, overwrite: bool = False) -> Path:
     """Write ``data`` (memmap) + ``metadata.json`` into ``out_dir`` atomically.
 
-    Everything goes into a sibling ``<out_dir>.tmp-<id>`` first; ``metadata.json`` (with the content checksum
+    Everything goes into a sibling ``<out_dir>.tmp-<writer>`` first; ``metadata.json`` (with the content checksum
     and normalisation statistics) is written last, then the directory is renamed into place. On any error the
-    temp dir is removed and ``out_dir`` is untouched.
+    temp dir is removed and ``out_dir`` is untouched. ``overwrite`` replaces only what :func:`check_out_dir`
+    allows (a dataset this project wrote); the check is repeated right before the swap.
     """
     from torchrl_frmd.normalize import Normalizer
 
-    out_dir = Path(out_dir)
-    _check_out_dir(out_dir, overwrite)
+    out_dir = Path(os.path.abspath(out_dir))
+    check_out_dir(out_dir, overwrite)
+    _remove_orphans(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir.parent / f"{out_dir.name}.tmp-{uuid.uuid4().hex[:8]}"
+    tag = writer_tag()
+    tmp = out_dir.parent / f"{out_dir.name}.tmp-{tag}"
+    old = out_dir.parent / f"{out_dir.name}.old-{tag}"
     try:
         tmp.mkdir()
         data.memmap(tmp / "data")
@@ -242,14 +278,15 @@ def write_dataset(out_dir: str | Path, data: TensorDict, metadata: dict, *, over
         meta["normalizer"] = {k: v.tolist() for k, v in norm.state_dict().items()}
         meta["num_steps"] = int(data.shape[0])
         meta["format_version"] = FORMAT_VERSION
+        meta["written_by"] = WRITTEN_BY
         meta["checksum"] = {"algorithm": "sha256", "data": content_checksum(tmp / "data"),
                             "files": file_checksums(tmp / "data")}
         with open(tmp / "metadata.json", "w") as f:
             json.dump(meta, f, indent=1)
             f.flush()
             os.fsync(f.fileno())
-        if out_dir.exists():  # overwrite=True: move the old one aside, then swap
-            old = out_dir.parent / f"{out_dir.name}.old-{uuid.uuid4().hex[:8]}"
+        check_out_dir(out_dir, overwrite)  # again: a collection takes long, the directory may have changed
+        if out_dir.exists():  # an empty directory, or overwrite=True on our own dataset: move it aside, swap
             os.replace(out_dir, old)
             os.replace(tmp, out_dir)
             shutil.rmtree(old, ignore_errors=True)
@@ -257,24 +294,117 @@ def write_dataset(out_dir: str | Path, data: TensorDict, metadata: dict, *, over
             os.replace(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
+        if old.exists() and not out_dir.exists():  # interrupted between the two renames: put it back
+            os.replace(old, out_dir)
         raise
     return out_dir
 
 
-def _check_out_dir(out_dir: Path, overwrite: bool):
-    if out_dir.exists():
-        if not out_dir.is_dir():
-            raise FileExistsError(f"{out_dir} exists and is not a directory")
-        if any(out_dir.iterdir()) and not overwrite:
-            raise FileExistsError(f"{out_dir} exists and is not empty; pass overwrite=True (--overwrite) to "
-                                  f"replace it")
+def _read_metadata(path: Path) -> dict | None:
+    try:
+        with open(path / "metadata.json") as f:
+            meta = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return meta if isinstance(meta, dict) else None
+
+
+def is_project_dataset(path: str | os.PathLike) -> bool:
+    """Whether ``path`` holds a dataset this project wrote: its ``metadata.json`` says ``"written_by":
+    "torchrl_frmd"``, or has every entry an older :func:`write_dataset` wrote (format version, sha256 checksum,
+    normaliser, step count)."""
+    meta = _read_metadata(Path(path))
+    if meta is None:
+        return False
+    if meta.get("written_by") == WRITTEN_BY:
+        return True
+    checksum = meta.get("checksum")
+    return (isinstance(meta.get("format_version"), int) and isinstance(checksum, dict)
+            and checksum.get("algorithm") == "sha256" and isinstance(meta.get("normalizer"), dict)
+            and isinstance(meta.get("num_steps"), int))
+
+
+def check_out_dir(out_dir: str | os.PathLike, overwrite: bool) -> None:
+    """Raise ``FileExistsError`` unless ``out_dir`` may receive a dataset (module docstring: what may be replaced).
+
+    Free: a missing or empty directory. With ``overwrite``: also a dataset this project wrote, or a partial one
+    (``*.tmp-*``), when it holds nothing but ``data/`` and ``metadata.json``. Never: a file, a symbolic link,
+    the current directory or one above it, a training run, or anything else -- the message names what is there
+    and suggests nothing that would delete it.
+    """
+    from torchrl_frmd.checkpoint import is_run_dir
+
+    out_dir = Path(os.path.abspath(out_dir))
+    if out_dir.is_symlink():
+        raise FileExistsError(f"{out_dir} is a symbolic link; write the dataset to a real directory")
+    if not out_dir.exists():
+        return
+    if not out_dir.is_dir():
+        raise FileExistsError(f"{out_dir} exists and is not a directory")
+    entries = {e.name for e in out_dir.iterdir()}
+    if not entries:
+        return
+    cwd = Path(os.getcwd())
+    if cwd == out_dir or out_dir in cwd.parents:
+        raise FileExistsError(f"{out_dir} is the current directory (or holds it) and is not empty: choose a new "
+                              f"--out directory")
+    if is_run_dir(out_dir):
+        raise FileExistsError(f"{out_dir} is a training run directory ({describe_entries(out_dir)}), not a dataset; "
+                              f"it is never replaced: choose another --out directory")
+    ours = is_project_dataset(out_dir) or (".tmp-" in out_dir.name and entries <= DATASET_ENTRIES)
+    if not ours:
+        raise FileExistsError(f"{out_dir} is not empty and is not a dataset written by torchrl_frmd (it holds: "
+                              f"{describe_entries(out_dir)}); --overwrite only replaces such datasets, so it is left "
+                              f"untouched: choose another --out directory")
+    extra = entries - DATASET_ENTRIES
+    if extra:
+        raise FileExistsError(f"{out_dir} holds a torchrl_frmd dataset plus entries it did not write "
+                              f"({', '.join(sorted(extra))}); move them out before replacing it, or choose another "
+                              f"--out directory")
+    if not overwrite:
+        meta = _read_metadata(out_dir) or {}
+        what = (f" ({meta.get('task', '?')}, {meta.get('num_episodes', '?')} demos"
+                f"{', interrupted' if meta.get('interrupted') else ''})") if meta else ""
+        raise FileExistsError(f"{out_dir} already holds a dataset{what}; pass overwrite=True (--overwrite) to replace "
+                              f"it, or choose another --out directory")
+
+
+def _remove_orphans(out_dir: Path) -> list[Path]:
+    """Remove ``<out_dir>.tmp-*`` / ``.old-*`` siblings whose writer is gone; report them (and untagged ones)."""
+    parent, name = out_dir.parent, out_dir.name
+    if not parent.is_dir():
+        return []
+    removed = []
+    for entry in sorted(parent.iterdir()):
+        kind = "tmp" if entry.name.startswith(f"{name}.tmp-") else "old" if entry.name.startswith(f"{name}.old-") \
+            else None
+        if kind is None or not entry.is_dir() or entry.is_symlink():
+            continue
+        if writer_of(entry.name) is None:
+            print(f"note: {entry} looks like a temporary of an older torchrl_frmd without a writer tag; it is not "
+                  f"removed automatically (delete it yourself if no collection into {out_dir} is running)",
+                  file=sys.stderr)
+            continue
+        if not is_orphan(entry.name):
+            continue  # a live writer, or another host's
+        if kind == "old" and not out_dir.exists():
+            print(f"note: {entry} holds the previous dataset of {out_dir}, whose replacement was interrupted; it is "
+                  f"left for you to rename back", file=sys.stderr)
+            continue
+        shutil.rmtree(entry, ignore_errors=True)
+        what = "an interrupted collection" if kind == "tmp" else "an interrupted replacement"
+        print(f"removed {entry}: a temporary of {what} whose process (pid {writer_of(entry.name)[1]}) is gone",
+              file=sys.stderr)
+        removed.append(entry)
+    return removed
 
 
 # ----------------------------------------------------------------------------------------------- collection
 def collect_demos(task: str | TaskSpec, num_demos: int, out_dir: str | Path, *, obs: str = "state",
                   workers: int = 1, max_attempts: int | None = None, seed_base: int = DEMO_SEED_BASE,
                   progress: bool = True, max_steps: int | None = None, extra_steps: int = 0,
-                  image_size: int = 84, control_mode: str | None = None, overwrite: bool = False) -> Path:
+                  image_size: int = 84, control_mode: str | None = None, overwrite: bool = False,
+                  keep_on_interrupt: bool = False) -> Path:
     """Collect ``num_demos`` successful expert episodes of ``task`` into ``out_dir``.
 
     Args:
@@ -292,14 +422,18 @@ def collect_demos(task: str | TaskSpec, num_demos: int, out_dir: str | Path, *, 
         extra_steps: steps recorded after the first success.
         image_size: render size for pixels.
         control_mode: ManiSkill controller (default ``pd_joint_pos``).
-        overwrite: replace a non-empty ``out_dir``.
+        overwrite: replace ``out_dir`` when it holds a dataset this project wrote (:func:`check_out_dir`).
+        keep_on_interrupt: on Ctrl-C, write the demos collected so far (``metadata["interrupted"] = True``)
+            before raising :class:`CollectionInterrupted` -- unless ``out_dir`` already holds a dataset, which
+            an interrupted collection never replaces.
 
     Returns:
         ``out_dir``.
 
     Raises:
-        FileExistsError: ``out_dir`` is non-empty and ``overwrite`` is false (checked before any work).
+        FileExistsError: ``out_dir`` cannot receive the dataset (:func:`check_out_dir`; checked before any work).
         RuntimeError: no successful episode at all (nothing written).
+        CollectionInterrupted: Ctrl-C (module docstring); says whether anything was written.
     """
     spec = task if isinstance(task, TaskSpec) else get_task(task, control_mode=control_mode)
     if spec.expert is None:
@@ -313,8 +447,9 @@ def collect_demos(task: str | TaskSpec, num_demos: int, out_dir: str | Path, *, 
         raise ValueError(f"num_demos must be >= 1, got {num_demos}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    out_dir = Path(out_dir)
-    _check_out_dir(out_dir, overwrite)
+    out_dir = Path(os.path.abspath(out_dir))
+    check_out_dir(out_dir, overwrite)
+    _remove_orphans(out_dir)
     record_obs = obs
     if spec.simulator == "metaworld" and obs == "pixels":
         record_obs = "state+pixels"  # the scripted expert reads the state; keep it (it is tiny)
@@ -326,18 +461,48 @@ def collect_demos(task: str | TaskSpec, num_demos: int, out_dir: str | Path, *, 
                          f"(>= {EVAL_SEED_BASE})")
     jobs = [(spec, s, record_obs, max_steps, extra_steps, image_size) for s in seeds]
 
+    with sigint_guard() as guard:
+        episodes, failed, attempts, interrupted, t0, ep_time = _run_episodes(jobs, spec, num_demos, workers,
+                                                                             progress, guard)
+        info = dict(obs=obs, record_obs=record_obs, max_steps=max_steps, image_size=image_size,
+                    extra_steps=extra_steps, seed_base=seed_base, workers=workers, wall=time.perf_counter() - t0,
+                    ep_time=ep_time)
+        if interrupted:
+            _interrupted(spec, episodes, failed, attempts, num_demos, out_dir, overwrite, keep_on_interrupt, guard,
+                         info)  # raises CollectionInterrupted
+        if not episodes:
+            raise RuntimeError(f"{spec.task_id}: the expert succeeded in 0 of {attempts} attempts (seeds "
+                               f"{seed_base}..{seed_base + attempts - 1}); nothing written to {out_dir}")
+        if len(episodes) < num_demos:
+            warnings.warn(f"{spec.task_id}: only {len(episodes)}/{num_demos} successful demos in {attempts} attempts "
+                          f"(max_attempts={max_attempts}); keeping them in {out_dir}", CollectionShortfall)
+        data, meta = _dataset(spec, episodes, failed, attempts, num_demos, info)
+        with guard.critical():  # a Ctrl-C now cannot tear the write (the collection is complete anyway)
+            write_dataset(out_dir, data, meta, overwrite=overwrite)
+    wall = info["wall"]
+    if progress:
+        print(f"{spec.task_id}: kept {len(episodes)}/{num_demos} demos, expert success {len(episodes)}/{attempts}"
+              f" attempts, mean length {np.mean(meta['episode_lengths']):.1f}, {wall:.1f} s -> {out_dir}",
+              file=sys.stderr)
+    return out_dir
+
+
+def _run_episodes(jobs: list, spec: TaskSpec, num_demos: int, workers: int, progress: bool, guard):
+    """Run expert episodes until ``num_demos`` succeed, the budget ends, or Ctrl-C (after the current episode;
+    a second press abandons it). Returns ``(episodes, failed_seeds, attempts, interrupted, t0, episode_s)``."""
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=num_demos, desc=f"collect {spec.task_id}", unit="demo", dynamic_ncols=True)
     episodes, failed, attempts, t0, ep_time = [], [], 0, time.perf_counter(), 0.0
+    interrupted = False
     pool = None
     try:
         if workers == 1:
             results = map(_episode_job, jobs)
-        else:
-            pool = mp.get_context("spawn").Pool(workers)
+        else:  # the workers ignore SIGINT: the terminal sends it to them too, and this process decides
+            pool = mp.get_context("spawn").Pool(workers, initializer=_ignore_sigint)
             results = pool.imap(_episode_job, jobs, chunksize=1)
         for seed, ep, dt_ep in results:
             attempts += 1
@@ -349,51 +514,80 @@ def collect_demos(task: str | TaskSpec, num_demos: int, out_dir: str | Path, *, 
             if bar is not None:
                 bar.set_postfix(success=f"{len(episodes)}/{attempts}", refresh=False)
                 bar.update(0 if ep is None else 1)
-            if len(episodes) >= num_demos:
+            if len(episodes) >= num_demos or guard.requested:
+                interrupted = guard.requested and len(episodes) < num_demos
                 break
+    except BaseException:
+        if not guard.requested:
+            raise
+        interrupted = True  # a second press (or the first where SIGINT raised directly): episode abandoned
     finally:
-        if pool is not None:
-            pool.terminate()
-            pool.join()
-        if bar is not None:
-            bar.close()
-    wall = time.perf_counter() - t0
-    if not episodes:
-        raise RuntimeError(f"{spec.task_id}: the expert succeeded in 0 of {attempts} attempts (seeds "
-                           f"{seed_base}..{seed_base + attempts - 1}); nothing written to {out_dir}")
-    complete = len(episodes) >= num_demos
-    if not complete:
-        warnings.warn(f"{spec.task_id}: only {len(episodes)}/{num_demos} successful demos in {attempts} attempts "
-                      f"(max_attempts={max_attempts}); keeping them in {out_dir}", CollectionShortfall)
+        with guard.critical():
+            if pool is not None:
+                pool.terminate()
+                pool.join()
+            if bar is not None:
+                bar.close()
+    return episodes, failed, attempts, interrupted, t0, ep_time
+
+
+def _ignore_sigint() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _interrupted(spec, episodes, failed, attempts, num_demos, out_dir: Path, overwrite: bool,
+                 keep: bool, guard, info: dict):
+    """Ctrl-C: write the demos so far (``keep`` and nothing to replace) or nothing; raise CollectionInterrupted."""
+    had_dataset = out_dir.exists() and any(out_dir.iterdir())
+    reason = ("no demo was complete" if not episodes else
+              f"{out_dir} already holds a dataset, which an interrupted collection does not replace" if had_dataset
+              else None if keep else "keep_on_interrupt=False")
+    if reason is not None:
+        raise CollectionInterrupted(f"{spec.task_id}: interrupted after {len(episodes)} demo(s) in {attempts} "
+                                    f"attempt(s); nothing was written to {out_dir} ({reason})", None, len(episodes),
+                                    attempts)
+    data, meta = _dataset(spec, episodes, failed, attempts, num_demos, info)
+    meta["interrupted"] = True
+    with guard.critical():
+        write_dataset(out_dir, data, meta, overwrite=overwrite)
+    raise CollectionInterrupted(f"{spec.task_id}: interrupted; the {len(episodes)} demo(s) collected so far were "
+                                f"written to {out_dir} (metadata: interrupted=true, complete=false; "
+                                f"{len(episodes)}/{num_demos} demos)", out_dir, len(episodes), attempts)
+
+
+def _dataset(spec: TaskSpec, episodes: list, failed: list, attempts: int, num_demos: int, info: dict):
+    """The flat table and the metadata of a collection."""
     data = episodes_to_tensordict(episodes)
     shapes = {k if isinstance(k, str) else "/".join(k): list(data[k].shape[1:])
               for k in data.keys(include_nested=True, leaves_only=True)}
     lengths = [len(e["action"]) for e in episodes]
+    record_obs = info["record_obs"]
     meta = {
         "task": spec.task_id, "simulator": spec.simulator, "name": spec.name, "tier": spec.tier,
-        "dt": spec.dt, "max_steps": max_steps, "control_mode": spec.control_mode,
-        "obs_mode": obs, "recorded_obs": record_obs,
+        "dt": spec.dt, "max_steps": info["max_steps"], "control_mode": spec.control_mode,
+        "obs_mode": info["obs"], "recorded_obs": record_obs,
         "obs_keys": [k for k in ("observation", "pixels") if k in data.keys()],
         "shapes": shapes, "obs_dim": int(data["observation"].shape[-1]) if "observation" in data.keys() else None,
-        "action_dim": int(data["action"].shape[-1]), "image_size": image_size if "pixels" in record_obs else None,
-        "num_episodes": len(episodes), "num_requested": num_demos, "complete": complete,
-        "episode_lengths": lengths, "expert": spec.expert, "extra_steps": extra_steps,
-        "seeds": {"demo": [int(e["seed"]) for e in episodes], "failed": failed, "seed_base": seed_base,
+        "action_dim": int(data["action"].shape[-1]),
+        "image_size": info["image_size"] if "pixels" in record_obs else None,
+        "num_episodes": len(episodes), "num_requested": num_demos, "complete": len(episodes) >= num_demos,
+        "interrupted": False, "episode_lengths": lengths, "expert": spec.expert, "extra_steps": info["extra_steps"],
+        "seeds": {"demo": [int(e["seed"]) for e in episodes], "failed": failed, "seed_base": info["seed_base"],
                   "attempts": attempts, "eval_seed_base": EVAL_SEED_BASE},
         "expert_success_rate": len(episodes) / attempts,
-        "collection": {"workers": workers, "wall_s": round(wall, 3), "episode_s_sum": round(ep_time, 3),
+        "collection": {"workers": info["workers"], "wall_s": round(info["wall"], 3),
+                       "episode_s_sum": round(info["ep_time"], 3),
                        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")},
         "versions": _versions(),
     }
-    write_dataset(out_dir, data, meta, overwrite=overwrite)
-    if progress:
-        print(f"{spec.task_id}: kept {len(episodes)}/{num_demos} demos, expert success {len(episodes)}/{attempts}"
-              f" attempts, mean length {np.mean(lengths):.1f}, {wall:.1f} s -> {out_dir}", file=sys.stderr)
-    return out_dir
+    return data, meta
 
 
 def cli(argv: list[str] | None = None) -> int:
-    """``frmd collect``: see ``--help``. Exit code 0 on success, 3 when fewer demos than requested were kept."""
+    """``frmd collect``: see ``--help``. Exit code 0 on success, 3 when fewer demos than requested were kept,
+    130 on Ctrl-C (the demos so far are kept as a dataset marked ``interrupted``, or nothing is written)."""
     p = argparse.ArgumentParser(prog="frmd collect", description="Collect expert demonstrations into a dataset.")
     p.add_argument("--task", required=True, help="task id, e.g. metaworld/drawer-open-v3 or maniskill/PlugCharger-v1")
     p.add_argument("--num-demos", type=int, default=100)
@@ -406,17 +600,24 @@ def cli(argv: list[str] | None = None) -> int:
     p.add_argument("--extra-steps", type=int, default=0, help="steps recorded after the first success")
     p.add_argument("--image-size", type=int, default=84)
     p.add_argument("--control-mode", default=None, help="ManiSkill controller (default pd_joint_pos)")
-    p.add_argument("--overwrite", action="store_true", help="replace a non-empty --out directory")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace --out when it holds a dataset written by frmd collect (nothing else is replaced)")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
     try:
         out = collect_demos(a.task, a.num_demos, a.out, obs=a.obs, workers=a.workers, max_attempts=a.max_attempts,
                             seed_base=a.seed_base, progress=not a.no_progress, max_steps=a.max_steps,
                             extra_steps=a.extra_steps, image_size=a.image_size, control_mode=a.control_mode,
-                            overwrite=a.overwrite)
+                            overwrite=a.overwrite, keep_on_interrupt=True)
     except (ValueError, ImportError, FileExistsError, RuntimeError) as err:
         print(f"frmd collect: error: {err}", file=sys.stderr)
         return 2
+    except CollectionInterrupted as err:
+        print(f"frmd collect: {err}", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:  # before the collection started
+        print(f"frmd collect: interrupted; nothing was written to {a.out}", file=sys.stderr)
+        return 130
     with open(Path(out) / "metadata.json") as f:
         meta = json.load(f)
     return 0 if meta["complete"] else 3

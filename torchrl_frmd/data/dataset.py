@@ -47,18 +47,30 @@ def load_demos(path: str | Path, *, verify: bool = True) -> tuple[TensorDict, di
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        DatasetError: partial (no ``metadata.json``: an interrupted collection), unreadable metadata, other
+        DatasetError: a training run directory (its own message), partial (a ``*.tmp-*`` directory of an
+            interrupted collection), not a dataset at all (no ``metadata.json``), unreadable metadata, other
             ``format_version``, checksum mismatch (naming the changed files), or NaN/inf values (naming the file).
     """
+    from torchrl_frmd.checkpoint import is_run_dir
     from torchrl_frmd.data.collect import FORMAT_VERSION, content_checksum, file_checksums
+    from torchrl_frmd.files import describe_entries
 
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"dataset directory {path} does not exist")
+    if not path.is_dir():
+        raise DatasetError(f"{path} is a file, not a dataset directory (written by `frmd collect --out DIR`)")
     meta_file = path / "metadata.json"
-    if ".tmp-" in path.name or not meta_file.exists():
-        raise DatasetError(f"{path} is a partial dataset: {meta_file.name} is missing (interrupted collection?); "
-                           f"collect again with `frmd collect ... --out {path} --overwrite`")
+    if is_run_dir(path):
+        raise DatasetError(f"{path}: this is a training run, not a dataset (it holds {describe_entries(path)}); pass "
+                           f"the dataset directory instead (the --out of `frmd collect`)")
+    if ".tmp-" in path.name:
+        raise DatasetError(f"{path} is a partial dataset: the temporary directory of an interrupted collection "
+                           f"(the next `frmd collect` into {path.name.split('.tmp-')[0]} removes it once its writer "
+                           f"is gone); collect again")
+    if not meta_file.exists():
+        raise DatasetError(f"{path} is not a dataset: it has no {meta_file.name} (it holds "
+                           f"{describe_entries(path)}); pass a directory written by `frmd collect --out DIR`")
     try:
         with open(meta_file) as f:
             meta = json.load(f)
