@@ -180,6 +180,8 @@ class FRMDActor(ChunkPolicy):
         use_state: read ``"observation"``.
         clip: clip the chunk to the demo action range.
         default_interaction_type: what ``interaction_type() is None`` means for the initial noise.
+        on_nonfinite: ``"raise"`` (default) or ``"hold"`` the last commanded action when an input or the chunk
+            is NaN/inf (:class:`~torchrl_frmd.policy.ChunkPolicy`).
 
     Examples:
         >>> import torch
@@ -204,9 +206,9 @@ class FRMDActor(ChunkPolicy):
     def __init__(self, consistency_model: ConsistencyModel, normalizer: Normalizer, dt: float, *,
                  num_steps: int = 1, sigma_max: float | None = None, sigmas: Sequence[float] | None = None,
                  horizon: int | None = None, use_pixels: bool = False, use_state: bool = True, clip: bool = True,
-                 default_interaction_type: InteractionType = InteractionType.RANDOM):
+                 default_interaction_type: InteractionType = InteractionType.RANDOM, on_nonfinite: str = "raise"):
         super().__init__(normalizer, dt, use_state=use_state, use_pixels=use_pixels, clip=clip,
-                         default_interaction_type=default_interaction_type)
+                         default_interaction_type=default_interaction_type, on_nonfinite=on_nonfinite)
         if not isinstance(consistency_model, ConsistencyModel):
             raise TypeError(f"consistency_model must be a ConsistencyModel, got {type(consistency_model).__name__}")
         self.consistency_model = consistency_model

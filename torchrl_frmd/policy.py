@@ -23,12 +23,23 @@ policy alike (FRMD, the MPD teacher and Diffusion Policy), so a latency comparis
 side. Random draws stay outside the graph: the graph takes unit-variance latents as inputs (zeros under
 ``DETERMINISTIC``), drawn eagerly by :func:`initial_noise`, so exploration types and :meth:`set_seed`
 behave exactly as in eager mode. What stays eager is the TensorDict wiring (a few ``get``/``set``).
+
+Input and output checks (never a NaN action): a missing key or a wrong width raises a ``KeyError`` /
+``ValueError`` naming the key and the expected shape; a NaN or inf in ``"observation"`` or
+``("mp","prev_action")``, a ``("mp","num_prev")`` outside [0, 2], or a non-finite chunk (e.g. from a finite but
+absurd observation such as 1e30) raises a ``ValueError`` naming the key and the batch elements. With
+``on_nonfinite="hold"`` (deployment) the affected elements instead repeat their last commanded action
+``prev_action[..., -1, :]`` over the chunk, with a :class:`NonFiniteActionWarning`. The check is one cheap
+screen per call (one sum over every input and the chunk, and the range of the counts) -- inside the compiled
+graph too, which returns the screen's values beside the chunk, since a data-dependent ``raise`` cannot live in a
+traced graph -- and only a failed screen pays for the per-element diagnosis (``docs/benchmarks.md``: its cost).
 """
 
 from __future__ import annotations
 
 from typing import Sequence
 
+import math
 import warnings
 
 import torch
@@ -40,7 +51,15 @@ from tensordict.nn.probabilistic import interaction_type
 from torchrl_frmd import keys as K
 from torchrl_frmd.normalize import Normalizer, init_conditions
 
-__all__ = ["ChunkPolicy", "initial_noise"]
+__all__ = ["ChunkPolicy", "initial_noise", "NonFiniteActionWarning", "ON_NONFINITE"]
+
+#: what a policy does when an input or its output chunk is not finite: raise a ValueError, or hold the last
+#: commanded action (with a NonFiniteActionWarning)
+ON_NONFINITE = ("raise", "hold")
+
+
+class NonFiniteActionWarning(RuntimeWarning):
+    """A policy held the last commanded action because an input or its chunk was NaN or inf."""
 
 _ZERO_NOISE_TYPES = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN,
                      InteractionType.MEDIAN)
@@ -85,12 +104,21 @@ class ChunkPolicy(TensorDictModuleBase):
         use_state: read ``"observation"``.
         clip: clip the emitted chunk to the demo action range (``normalizer.action_min/max``).
         default_interaction_type: what ``interaction_type() is None`` means for the initial noise.
+        on_nonfinite: ``"raise"`` (default) a ``ValueError`` for a NaN/inf input or chunk, or ``"hold"``: repeat
+            the last commanded action for the affected batch elements and warn (module docstring).
+
+    Attributes:
+        check_finite: screen every call's inputs and chunk (default True). Turning it off exists only to measure
+            what the screen costs (``benchmarks/bench_latency.py --check-cost``); a policy without it can emit NaN.
     """
+
+    check_finite: bool = True
 
     def __init__(self, normalizer: Normalizer, dt: float, *, use_state: bool = True, use_pixels: bool = False,
                  clip: bool = True, default_interaction_type: InteractionType = InteractionType.RANDOM,
-                 writes_params: bool = True):
+                 writes_params: bool = True, on_nonfinite: str = "raise"):
         super().__init__()
+        self.on_nonfinite = on_nonfinite
         self.normalizer = normalizer
         self.dt = float(dt)
         self.use_state, self.use_pixels, self.clip = use_state, use_pixels, clip
@@ -99,6 +127,17 @@ class ChunkPolicy(TensorDictModuleBase):
         self.in_keys = ([K.OBSERVATION] if use_state else []) + ([K.PIXELS] if use_pixels else []) + [
             K.PREV_ACTION, K.NUM_PREV]
         self.out_keys = [K.ACTION_CHUNK] + ([K.MP_PARAMS] if writes_params else [])
+
+    @property
+    def on_nonfinite(self) -> str:
+        """``"raise"`` or ``"hold"``: what a NaN/inf input or chunk leads to (read outside any compiled graph)."""
+        return self._on_nonfinite
+
+    @on_nonfinite.setter
+    def on_nonfinite(self, value: str) -> None:
+        if value not in ON_NONFINITE:
+            raise ValueError(f"on_nonfinite must be one of {ON_NONFINITE}, got {value!r}")
+        self._on_nonfinite = value
 
     # -- hooks ---------------------------------------------------------------------------------------
     def _generate(self, observation, pixels, init_pos, init_vel):  # pragma: no cover - abstract
@@ -121,24 +160,36 @@ class ChunkPolicy(TensorDictModuleBase):
     # -- wiring --------------------------------------------------------------------------------------
     def raw_inputs(self, tensordict: TensorDictBase):
         """Raw ``(observation (B, m, S), pixels, prev_action (B, 2, D), num_prev (B, 1), is_init (B, 1) or None,
-        batch)``, batch dims flattened to one; validates the keys and the observation width (no arithmetic)."""
+        batch)``, batch dims flattened to one.
+
+        Validates what needs no arithmetic: every key is present, and every width is the trained one (a
+        ``KeyError`` / ``ValueError`` naming the key and the expected shape). Values are screened later.
+        """
         batch = tensordict.batch_size
         flat = tensordict.reshape(-1) if len(batch) != 1 else tensordict
+        S, D = self.normalizer.obs_dim, self.normalizer.action_dim
         obs = pix = None
         if self.use_state:
-            obs = flat.get(K.OBSERVATION)
-            if obs.shape[-1] != self.normalizer.obs_dim:
-                raise ValueError(f"observation has {obs.shape[-1]} features, the policy was trained on "
-                                 f"{self.normalizer.obs_dim}")
+            obs = _require(flat, K.OBSERVATION, f"(*B, m, {S}) raw state observations (the env's CatFrames "
+                                                "history)")
+            if obs.ndim not in (2, 3) or obs.shape[-1] != S:
+                raise ValueError(f"{K.OBSERVATION!r} has shape {tuple(obs.shape)} (batch dims flattened), expected "
+                                 f"(B, m, {S}) or (B, {S}): the policy was trained on {S} observation features")
             if obs.ndim == 2:  # (B, S) -> a single frame
                 obs = obs.unsqueeze(1)
         if self.use_pixels:
-            pix = flat.get(K.PIXELS)
-        prev = flat.get(K.PREV_ACTION, None)
-        if prev is None:
-            raise KeyError(f"missing {K.PREV_ACTION!r}: build the env with torchrl_frmd.envs.make_env (its "
-                           "PreviousActions transform records the commanded actions)")
-        return obs, pix, prev, flat.get(K.NUM_PREV), flat.get(K.IS_INIT, None), batch
+            pix = _require(flat, K.PIXELS, "(*B, m, 3, h, w) uint8 images")
+        prev = _require(flat, K.PREV_ACTION, f"(*B, 2, {D}) env-scale [a_(t-2), a_(t-1)]: build the env with "
+                                             "torchrl_frmd.envs.make_env (its PreviousActions transform records "
+                                             "the commanded actions)")
+        if prev.ndim != 3 or prev.shape[1:] != (2, D):
+            raise ValueError(f"{K.PREV_ACTION!r} has shape {tuple(prev.shape)} (batch dims flattened), expected "
+                             f"(B, 2, {D}): the last two commanded actions of the {D}-dim action space")
+        num_prev = _require(flat, K.NUM_PREV, "(*B, 1) int64 count of valid previous actions in [0, 2]")
+        if num_prev.numel() != prev.shape[0] or num_prev.is_complex() or num_prev.dtype == torch.bool:
+            raise ValueError(f"{K.NUM_PREV!r} has shape {tuple(num_prev.shape)} and dtype {num_prev.dtype}, expected "
+                             f"({prev.shape[0]}, 1) integer counts in [0, 2]")
+        return obs, pix, prev, num_prev, flat.get(K.IS_INIT, None), batch
 
     def _normalize(self, obs, pix, prev, num_prev, is_init=None):
         """Raw tensors -> normalised ``(observation, pixels, init_pos, init_vel)`` (pure tensor code)."""
@@ -172,9 +223,13 @@ class ChunkPolicy(TensorDictModuleBase):
         obs, pix, prev, num_prev, is_init, batch = self.raw_inputs(tensordict)
         fast = self._fast
         if fast is not None:
-            chunk, params = fast(self, obs, pix, prev, num_prev, is_init)
+            chunk, params, screen = fast(self, obs, pix, prev, num_prev, is_init)  # screen: None when not checked
         else:
             chunk, params = self.chunk_from_raw(obs, pix, prev, num_prev, is_init)
+            screen = _screen(obs, prev, num_prev, chunk) if self.check_finite else None
+        ok = screen is None or _screen_passes(*screen)
+        if not ok:  # something is NaN/inf or out of range: name it, then raise or hold
+            chunk = self._refuse_or_hold(obs, prev, num_prev, is_init, chunk, batch)
         if len(batch) != 1:  # the batch dims were flattened to one
             chunk = chunk.reshape(*batch, *chunk.shape[1:])
             params = None if params is None else params.reshape(*batch, *params.shape[1:])
@@ -182,6 +237,43 @@ class ChunkPolicy(TensorDictModuleBase):
         if params is not None and K.MP_PARAMS in self.out_keys:
             tensordict.set(K.MP_PARAMS, params)
         return tensordict
+
+    def _refuse_or_hold(self, obs, prev, num_prev, is_init, chunk, batch) -> torch.Tensor:
+        """The slow path of a failed screen: find the bad batch elements exactly, then raise or hold."""
+        n = prev.shape[0]
+        count = num_prev.reshape(n)
+        bad_count = ~((count >= 0) & (count <= 2))  # NaN counts included
+        if bad_count.any():  # a bug upstream, not a sensor glitch: never held
+            raise ValueError(f"{K.NUM_PREV!r} must count the valid previous actions, an integer in [0, 2] "
+                             f"(PreviousActions caps it at 2); got {count[bad_count].tolist()} at batch elements "
+                             f"{_where(bad_count, batch)}")
+        bad = {K.OBSERVATION: _nonfinite_rows(obs), K.PREV_ACTION: _nonfinite_rows(prev)}
+        bad_in = bad[K.PREV_ACTION] if obs is None else bad[K.OBSERVATION] | bad[K.PREV_ACTION]
+        bad_out = _nonfinite_rows(chunk) & ~bad_in
+        rows = bad_in | bad_out
+        if not rows.any():  # the screen's sum overflowed on huge but finite values: nothing is wrong
+            return chunk
+        parts = [f"{key!r} is NaN or inf at batch elements {_where(mask, batch)}"
+                 for key, mask in bad.items() if mask is not None and mask.any()]
+        if bad_out.any():
+            big = "" if obs is None else f": its largest |observation| is {obs[bad_out].abs().max().item():.3g}"
+            parts.append(f"the chunk it computed from finite inputs is NaN or inf at batch elements "
+                         f"{_where(bad_out, batch)} (an input far outside the training data{big})")
+        what = "; ".join(parts)
+        if self.on_nonfinite == "raise":
+            raise ValueError(f"{type(self).__name__} refuses to emit an action: {what}. Fix the input, or build the "
+                             "policy with on_nonfinite='hold' to hold the last commanded action instead")
+        held = prev[:, -1]  # (B, D) env scale: the last commanded action
+        fresh = count < 1 if is_init is None else (count < 1) | is_init.reshape(n).bool()
+        cannot = rows & (fresh | _nonfinite_rows(held))
+        if cannot.any():
+            raise ValueError(f"{type(self).__name__} cannot hold: {what}, and batch elements {_where(cannot, batch)} "
+                             "have no finite previous action (episode start) to hold")
+        warnings.warn(f"{what}; holding the last commanded action for batch elements {_where(rows, batch)} "
+                      "(on_nonfinite='hold')", NonFiniteActionWarning, stacklevel=3)
+        chunk = chunk.clone()
+        chunk[rows] = held[rows].to(chunk.dtype).unsqueeze(1).expand(-1, chunk.shape[1], -1)
+        return chunk
 
     # -- deployment fast path ------------------------------------------------------------------------
     _fast = None  # the compiled whole call (_CompiledCall), or None (eager); never a submodule/state_dict entry
@@ -250,13 +342,18 @@ class _LatentFeed:
 
 
 class _WholeCall(nn.Module):
-    """``chunk_from_raw`` with positional tensor inputs and the latents as explicit inputs (traceable)."""
+    """``chunk_from_raw`` with positional tensor inputs and the latents as explicit inputs (traceable).
 
-    def __init__(self, policy: ChunkPolicy, layout: tuple[bool, bool, bool]):
+    Returns ``(chunk, total, lo, hi, params)``, leaving out the screen's values (:func:`_screen`) when the
+    policy's ``check_finite`` is off and ``params`` when the policy has none: a graph cannot raise on data, so
+    the values come out and the caller raises or holds.
+    """
+
+    def __init__(self, policy: ChunkPolicy, layout: tuple[bool, bool, bool], check: bool):
         super().__init__()
         self.policy = policy  # a submodule here (the tracer needs the weights as parameters); this wrapper
         # itself lives outside the policy's module tree (ChunkPolicy._fast), so state_dict() is unchanged
-        self.layout = layout
+        self.layout, self.check = layout, check
 
     def forward(self, *flat):
         it = iter(flat)
@@ -271,7 +368,8 @@ class _WholeCall(nn.Module):
             chunk, params = policy.chunk_from_raw(obs, pix, prev, num_prev, is_init)
         finally:
             object.__setattr__(policy, "_latent_feed", None)
-        return (chunk, params) if params is not None else (chunk,)
+        out = (chunk, *_screen(obs, prev, num_prev, chunk)) if self.check else (chunk,)
+        return out + ((params,) if params is not None else ())
 
 
 class _CompiledCall:
@@ -281,7 +379,7 @@ class _CompiledCall:
         self.backend, self.compile_kwargs = backend, dict(compile_kwargs)
         self._cache: dict = {}
 
-    def _build(self, policy: ChunkPolicy, obs, pix, prev, num_prev, is_init):
+    def _build(self, policy: ChunkPolicy, obs, pix, prev, num_prev, is_init, check: bool):
         feed = _LatentFeed(device=prev.device)  # recording pass: which random draws does one call make?
         object.__setattr__(policy, "_latent_feed", feed)
         try:
@@ -290,7 +388,7 @@ class _CompiledCall:
         finally:
             object.__setattr__(policy, "_latent_feed", None)
         shapes = feed.shapes
-        module = _WholeCall(policy, (obs is not None, pix is not None, is_init is not None)).eval()
+        module = _WholeCall(policy, (obs is not None, pix is not None, is_init is not None), check).eval()
         example = _present(obs, pix, prev, num_prev, is_init) + tuple(torch.zeros(s, device=prev.device)
                                                                       for s in shapes)
         if self.backend == "jit":
@@ -301,16 +399,18 @@ class _CompiledCall:
         return fn, shapes
 
     def __call__(self, policy: ChunkPolicy, obs, pix, prev, num_prev, is_init=None):
+        """``(chunk, params or None, the screen's values or None)`` of one call."""
         mode = interaction_type()
         zero = (policy.default_interaction_type if mode is None else mode) in _ZERO_NOISE_TYPES
+        check = bool(policy.check_finite)
         # the number of draws may depend on the exploration type (e.g. DDPM injects noise only when random);
         # the key is built from shapes/dtypes directly: this runs on every call, so it stays a few microseconds
         key = (None if obs is None else (obs.shape, obs.dtype), None if pix is None else (pix.shape, pix.dtype),
                prev.shape, prev.dtype, prev.device, num_prev.shape, num_prev.dtype,
-               None if is_init is None else is_init.shape, zero)
+               None if is_init is None else is_init.shape, zero, check)
         entry = self._cache.get(key)
         if entry is None:
-            fn, shapes = self._build(policy, obs, pix, prev, num_prev, is_init)
+            fn, shapes = self._build(policy, obs, pix, prev, num_prev, is_init, check)
             zeros = tuple(torch.zeros(s, device=prev.device) for s in shapes) if zero else None  # reused: the
             entry = self._cache[key] = (fn, shapes, zeros)  # graph never writes into its inputs
         fn, shapes, latents = entry
@@ -318,7 +418,9 @@ class _CompiledCall:
             latents = tuple(initial_noise(s, 1.0, device=prev.device, generator=policy.generator,
                                           default=policy.default_interaction_type) for s in shapes)
         out = fn(*_present(obs, pix, prev, num_prev, is_init), *latents)
-        return (out[0], out[1]) if len(out) == 2 else (out[0], None)
+        screen = tuple(out[1:4]) if check else None  # (total, lo, hi)
+        rest = out[4:] if check else out[1:]
+        return out[0], (rest[0] if rest else None), screen
 
 
 def _trace_frozen(module: nn.Module, example: tuple):
@@ -337,3 +439,53 @@ def _like(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
 def _present(*tensors) -> tuple:
     """The given inputs in order, without the absent (``None``) ones: the positional layout of the graph."""
     return tuple(t for t in tensors if t is not None)
+
+
+class _MissingKeyError(KeyError):
+    """A ``KeyError`` whose message prints as written (``KeyError`` quotes it)."""
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+def _require(flat: TensorDictBase, key, expected: str) -> torch.Tensor:
+    """``flat.get(key)``, or a ``KeyError`` naming the key and what the policy expects there."""
+    value = flat.get(key, None)
+    if value is None:
+        have = ", ".join(sorted(repr(k) for k in flat.keys(include_nested=True, leaves_only=True))) or "no entries"
+        raise _MissingKeyError(f"the policy needs {key!r}: {expected}; the tensordict has {have}")
+    return value
+
+
+def _screen(obs, prev, num_prev, chunk) -> tuple:
+    """The screen's values ``(total, lo, hi)``: one sum over the chunk and every input, and the range of the counts.
+
+    A NaN or inf anywhere makes the sum non-finite; the sum can also overflow on huge finite values, which only
+    sends the call down the exact slow path (a false alarm, never a miss). Six ops: this runs inside the compiled
+    graph too, which returns the three values beside the chunk (a graph cannot raise on data).
+    """
+    total = chunk.sum() + prev.sum()
+    if obs is not None:
+        total = total + obs.sum()
+    if num_prev.numel() == 0:  # an empty batch (shapes are static in a graph)
+        return total, total.new_zeros(()), total.new_zeros(())
+    lo, hi = torch.aminmax(num_prev)
+    return total, lo, hi
+
+
+def _screen_passes(total: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> bool:
+    """Whether the values of :func:`_screen` show a finite chunk and inputs, and counts in [0, 2] (NaN fails)."""
+    return math.isfinite(total.item()) and lo.item() >= 0 and hi.item() <= 2
+
+
+def _nonfinite_rows(x: torch.Tensor | None) -> torch.Tensor | None:
+    """(B,) True where batch row ``x[b]`` holds a NaN or inf (``None`` for an absent input)."""
+    return None if x is None else ~torch.isfinite(x).reshape(x.shape[0], -1).all(1)
+
+
+def _where(mask: torch.Tensor, batch) -> list:
+    """The batch elements where ``mask`` (flattened batch) is True, as indices of the caller's batch shape."""
+    idx = mask.nonzero().squeeze(-1)
+    if len(batch) <= 1:
+        return idx.tolist()
+    return [tuple(int(i) for i in t) for t in zip(*torch.unravel_index(idx, tuple(batch)))]

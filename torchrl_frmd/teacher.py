@@ -71,6 +71,8 @@ class MPDTeacher(ChunkPolicy):
         use_pixels, use_state: which observations to read; ``None`` follows the denoiser.
         clip: clip the chunk to the demo action range.
         default_interaction_type: what ``interaction_type() is None`` means for the initial noise.
+        on_nonfinite: ``"raise"`` (default) or ``"hold"`` the last commanded action when an input or the chunk
+            is NaN/inf (:class:`~torchrl_frmd.policy.ChunkPolicy`).
 
     Examples:
         >>> import torch
@@ -93,11 +95,11 @@ class MPDTeacher(ChunkPolicy):
                  sampler: str = "dpmpp_2m", schedule: str = "exponential", sigma_min: float = 0.05,
                  sigma_max: float = 10.0, rho: float = 7.0, use_pixels: bool | None = None,
                  use_state: bool | None = None, clip: bool = True,
-                 default_interaction_type: InteractionType = InteractionType.RANDOM):
+                 default_interaction_type: InteractionType = InteractionType.RANDOM, on_nonfinite: str = "raise"):
         use_state = getattr(denoiser, "uses_state", True) if use_state is None else bool(use_state)
         use_pixels = getattr(denoiser, "uses_pixels", False) if use_pixels is None else bool(use_pixels)
         super().__init__(normalizer, dt, use_state=use_state, use_pixels=use_pixels, clip=clip,
-                         default_interaction_type=default_interaction_type)
+                         default_interaction_type=default_interaction_type, on_nonfinite=on_nonfinite)
         if getattr(denoiser, "uses_pixels", use_pixels) != use_pixels:
             raise ValueError(f"use_pixels={use_pixels} but the denoiser "
                              f"{'reads' if denoiser.uses_pixels else 'has no'} image input")

@@ -360,6 +360,7 @@ class DiffusionPolicy(ChunkPolicy):
         num_steps: DDIM steps (default 10; ignored by ``"ddpm"``, which runs all training timesteps).
         sampler: ``"ddim"`` (default, eta = 0) or ``"ddpm"``.
         num_train_timesteps: T of the training schedule. clip: clip chunks to the demo action range.
+        on_nonfinite: ``"raise"`` (default) or ``"hold"`` the last commanded action on a NaN/inf input or chunk.
 
     Examples:
         >>> import torch
@@ -373,9 +374,10 @@ class DiffusionPolicy(ChunkPolicy):
     """
 
     def __init__(self, model: DiffusionUnet, normalizer: Normalizer, dt: float, *, num_steps: int = 10,
-                 sampler: str = "ddim", num_train_timesteps: int = 100, clip: bool = True):
+                 sampler: str = "ddim", num_train_timesteps: int = 100, clip: bool = True,
+                 on_nonfinite: str = "raise"):
         super().__init__(normalizer, dt, use_state=model.uses_state, use_pixels=model.uses_pixels, clip=clip,
-                         writes_params=False)
+                         writes_params=False, on_nonfinite=on_nonfinite)
         if sampler not in ("ddim", "ddpm"):
             raise ValueError(f"sampler must be 'ddim' or 'ddpm', got {sampler!r}")
         self.model = model
