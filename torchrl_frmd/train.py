@@ -16,6 +16,10 @@ backward -> ``optimizer.step()`` -> ``updater.step()``), with what a long run ne
 * TorchRL loggers (``CSVLogger`` by default; ``train/*`` and ``eval/*`` scalars), a tqdm bar.
 * Atomic checkpoints (:mod:`torchrl_frmd.checkpoint`) every ``ckpt_every`` steps holding everything needed
   for an **exact resume**: the following losses are bit-identical to an uninterrupted run.
+* Ctrl-C is an expected event (:mod:`torchrl_frmd.interrupt`): the run stops at the next step boundary (an
+  evaluation in progress is abandoned, a checkpoint write is finished), writes ``last.pt`` unless it holds that
+  step already, and raises :class:`TrainingInterrupted`; ``frmd train-*`` then prints the ``--resume`` command
+  and exits 130. Orphaned temporaries of a killed run (``.<name>.<writer>.tmp``) are removed at the next start.
 * Failure modes: a NaN/inf loss or gradient stops the run with :class:`NonFiniteLossError` (the step, and a
   dump of the offending batch in ``RUN_DIR/nonfinite_step_N.pt``), leaving the last good checkpoint untouched;
   ``resume=True`` without a checkpoint, with a corrupt one, with another ``kind``, world size or an
@@ -105,6 +109,7 @@ import math
 import os
 import pathlib
 import random
+import shlex
 import sys
 import time
 from typing import Any, Callable, Mapping, NamedTuple, Sequence
@@ -116,10 +121,13 @@ from torch import nn
 
 from torchrl_frmd.checkpoint import (CHECKPOINT_DIR, CheckpointError, atomic_torch_save, load_checkpoint,
                                      save_checkpoint)
+from torchrl_frmd.files import remove_orphans, writer_of, writer_tag
+from torchrl_frmd.interrupt import sigint_guard
 from torchrl_frmd.presets import (DistillConfig, DPConfig, TeacherConfig, TrainConfig, add_config_args,
                                   config_from_args, get_preset, resume_mismatches, PRESETS)
 
-__all__ = ["Engine", "TrainResult", "TrainingSetup", "NonFiniteLossError", "ResumeError", "DistContext",
+__all__ = ["Engine", "TrainResult", "TrainingSetup", "NonFiniteLossError", "ResumeError", "TrainingInterrupted",
+           "DistContext",
            "init_distributed", "warmup_cosine_schedule", "make_ema", "rollout_evaluator",
            "build_teacher_training", "cli_train_teacher", "cli_distill", "cli_train_dp"]
 
@@ -128,12 +136,40 @@ __all__ = ["Engine", "TrainResult", "TrainingSetup", "NonFiniteLossError", "Resu
 # Errors and small records
 # ---------------------------------------------------------------------------------------------------
 class NonFiniteLossError(RuntimeError):
-    """The loss (or gradient norm) became NaN/inf at ``step``; ``batch_path`` holds the offending batch."""
+    """The loss (or gradient norm) became NaN/inf at ``step``; ``batch_path`` holds the offending batch.
 
-    def __init__(self, step: int, what: str, batch_path: str | None):
-        self.step, self.what, self.batch_path = step, what, batch_path
+    ``checkpoint`` is the newest checkpoint on disk (kept untouched), ``None`` when the run had written none yet,
+    or ``""`` when unknown (then the message says nothing about it).
+    """
+
+    def __init__(self, step: int, what: str, batch_path: str | None, checkpoint: str | None = ""):
+        self.step, self.what, self.batch_path, self.checkpoint = step, what, batch_path, checkpoint
         where = f"; batch dumped to {batch_path}" if batch_path else ""
-        super().__init__(f"non-finite {what} at step {step}{where}. The last good checkpoint is kept.")
+        kept = ("" if checkpoint == "" else f" The last good checkpoint is kept: {checkpoint}." if checkpoint else
+                " No checkpoint had been written yet: there is nothing to resume from.")
+        super().__init__(f"non-finite {what} at step {step}{where}.{kept}")
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped :meth:`Engine.run` at a step boundary.
+
+    Attributes:
+        step: optimizer steps completed.
+        checkpoint: ``RUN_DIR/checkpoints/last.pt`` when it exists, else ``None``.
+        checkpoint_step: the step ``checkpoint`` holds (``step`` unless the run was cut short mid-step by a second
+            Ctrl-C, when the step's half-applied update is not saved), or ``None``.
+    """
+
+    def __init__(self, step: int, checkpoint: pathlib.Path | None, checkpoint_step: int | None):
+        self.step, self.checkpoint, self.checkpoint_step = step, checkpoint, checkpoint_step
+        if checkpoint is None:
+            where = "no checkpoint had been written yet"
+        else:
+            where = f"{checkpoint} holds step {checkpoint_step}"
+        super().__init__(f"interrupted at step {step}; {where}")
+
+    def __str__(self) -> str:
+        return str(self.args[0])
 
 
 class ResumeError(ValueError):
@@ -388,6 +424,7 @@ class Engine:
                  callbacks: Sequence[Callable] = ()):
         if not isinstance(cfg, TrainConfig):
             raise TypeError(f"cfg must be a TrainConfig (or stage subclass), got {type(cfg).__name__}")
+        check_finite_config(cfg)
         self.cfg, self.kind = cfg, kind
         self.dist = _current_dist()
         self.device = _resolve_device(cfg.device, self.dist.local_rank)
@@ -435,6 +472,10 @@ class Engine:
         self.last_eval: dict | None = None
         self._logger = logger
         self._logger_given = logger is not None
+        self._guard = None  # the SIGINT guard while run() runs
+        self._in_step = False  # True while a step's updates are half applied
+        self._saved_step: int | None = None  # the step last.pt holds, when this engine wrote or resumed it
+        self._dist_stop = False  # DDP: some rank saw Ctrl-C (reduced with the gradients)
 
     # -- public helpers ------------------------------------------------------------------------------
     @property
@@ -474,6 +515,7 @@ class Engine:
             torch.set_num_threads(cfg.num_threads)
         if resume:
             self._resume()
+            self._saved_step = self.step
         else:
             if (self.ckpt_dir / "last.pt").exists():
                 raise ResumeError(f"{self.ckpt_dir} already holds checkpoints: pass resume=True (--resume) to "
@@ -483,43 +525,60 @@ class Engine:
         self.model.train()
         if self.dist.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            (self.run_dir / "config.json").write_text(json.dumps(
+            self._remove_orphans()
+            _atomic_write_text(self.run_dir / "config.json", json.dumps(
                 {"kind": self.kind, "config_class": type(cfg).__name__, **dataclasses.asdict(cfg)}, indent=2))
         logger = self._make_logger(resumed_from=self.step if resume else None)
         bar = self._make_bar()
         losses: list[float] = []
         window: list[float] = []
         last_ckpt = best_ckpt = None
-        try:
-            if cfg.eval_at_start and self.step == 0 and self._eval_enabled():
-                self._do_eval(logger, bar)
-                best_ckpt = self._write_checkpoint(periodic=False, best=True) or best_ckpt
-            while self.step < cfg.steps:
-                loss_td, loss_value, grad_norm = self._train_step()
-                self.step += 1
-                losses.append(loss_value)
-                window.append(loss_value)
-                for cb in self.callbacks:
-                    cb(self, self.step, loss_td)
-                final = self.step == cfg.steps
-                if self.dist.is_main and (self.step % cfg.log_every == 0 or final):
-                    self._log_train(logger, bar, window, loss_td, grad_norm)
-                    window = []
-                improved = False
-                if self._eval_enabled() and ((cfg.eval_every and self.step % cfg.eval_every == 0) or final):
-                    improved = self._do_eval(logger, bar)
-                periodic = (cfg.ckpt_every and self.step % cfg.ckpt_every == 0) or final
-                if periodic or improved:
-                    written = self._write_checkpoint(periodic=bool(periodic), best=improved)
-                    if periodic and written:
-                        last_ckpt = self.ckpt_dir / "last.pt"
-                    if improved and written:
-                        best_ckpt = self.ckpt_dir / "best.pt"
+        with sigint_guard() as guard:
+            self._guard = guard
+            try:
+                if cfg.eval_at_start and self.step == 0 and self._eval_enabled() and not self._stop_requested():
+                    self._do_eval(logger, bar)
+                    best_ckpt = self._write_checkpoint(periodic=False, best=True) or best_ckpt
+                while self.step < cfg.steps:
+                    if self._stop_requested():  # Ctrl-C before this step (e.g. during start-up or an evaluation)
+                        self._interrupt()
+                    self._in_step = True
+                    loss_td, loss_value, grad_norm = self._train_step()
+                    self.step += 1
+                    self._in_step = False
+                    losses.append(loss_value)
+                    window.append(loss_value)
+                    for cb in self.callbacks:
+                        cb(self, self.step, loss_td)
+                    final = self.step == cfg.steps
+                    if self.dist.is_main and (self.step % cfg.log_every == 0 or final):
+                        self._log_train(logger, bar, window, loss_td, grad_norm)
+                        window = []
+                    improved = False
+                    if self._eval_enabled() and ((cfg.eval_every and self.step % cfg.eval_every == 0) or final) \
+                            and not self._stop_requested():
+                        improved = self._do_eval(logger, bar)
+                    periodic = (cfg.ckpt_every and self.step % cfg.ckpt_every == 0) or final
+                    if periodic or improved:
+                        written = self._write_checkpoint(periodic=bool(periodic), best=improved)
+                        if periodic and written:
+                            last_ckpt = self.ckpt_dir / "last.pt"
+                        if improved and written:
+                            best_ckpt = self.ckpt_dir / "best.pt"
+                    if bar is not None:
+                        bar.update(1)
+                    if not final and self._stop_requested():  # the step boundary
+                        self._interrupt()
+            except (TrainingInterrupted, NonFiniteLossError, ResumeError):
+                raise
+            except BaseException:
+                if not self._stop_requested(local=True):
+                    raise
+                self._interrupt()  # Ctrl-C surfaced as an exception (an evaluation cut short, a second press)
+            finally:
+                self._guard = None
                 if bar is not None:
-                    bar.update(1)
-        finally:
-            if bar is not None:
-                bar.close()
+                    bar.close()
         if last_ckpt is None and (self.ckpt_dir / "last.pt").exists():
             last_ckpt = self.ckpt_dir / "last.pt"
         if best_ckpt is None and (self.ckpt_dir / "best.pt").exists():
@@ -527,6 +586,35 @@ class Engine:
         return TrainResult(self.step, losses, self.best and self.best["success_rate"],
                            self.best and self.best["step"], self.last_eval, self.run_dir, last_ckpt, best_ckpt,
                            time.time() - t0)
+
+    # -- Ctrl-C ----------------------------------------------------------------------------------------
+    def _stop_requested(self, local: bool = False) -> bool:
+        """Whether to stop at this boundary: this process saw Ctrl-C, or (DDP) some rank did as of the last
+        gradient reduction -- every rank decides alike, so the collective checkpoint write stays in step."""
+        guard = self._guard
+        if not self.dist.enabled or local:
+            return guard is not None and guard.requested
+        return self._dist_stop
+
+    def _interrupt(self):
+        """Write ``last.pt`` for the current step (unless it holds it, nothing was trained yet, or the step is
+        half applied), then raise :class:`TrainingInterrupted`."""
+        if not self._in_step and self._saved_step != self.step and self.step > 0:
+            self._write_checkpoint(periodic=True, best=False)
+        last = self.ckpt_dir / "last.pt"
+        raise TrainingInterrupted(self.step, last if last.exists() else None,
+                                  self._saved_step if last.exists() else None) from None
+
+    def _critical(self):
+        return self._guard.critical() if self._guard is not None else contextlib.nullcontext()
+
+    def _remove_orphans(self):
+        """Remove the temporaries of killed writers in this run directory (and say so)."""
+        dirs = [self.run_dir, self.ckpt_dir] + sorted(p for p in (self.run_dir / "logs").rglob("*") if p.is_dir())
+        for d in dirs:
+            for p in remove_orphans(d):
+                print(f"removed {p}: a temporary of an interrupted write whose process (pid {writer_of(p.name)[1]}) "
+                      "is gone", file=sys.stderr)
 
     # -- one step ------------------------------------------------------------------------------------
     def _train_step(self):
@@ -549,7 +637,7 @@ class Engine:
         loss.backward()
         loss_value = loss.detach()
         if self.dist.enabled:
-            loss_value = self._allreduce_grads(loss_value)
+            loss_value = self._allreduce_grads(loss_value)  # also reduces the Ctrl-C flag (self._dist_stop)
             if not torch.isfinite(loss_value):
                 self._nonfinite(step, "loss (on some rank)", batch, loss_td)
         grad_norm = None
@@ -576,7 +664,9 @@ class Engine:
             dump = {"step": step, "what": what, "batch": batch.detach().cpu().to_dict(),
                     "loss": {k: v.detach().cpu() for k, v in loss_td.items() if isinstance(v, torch.Tensor)}}
             atomic_torch_save(dump, path)
-        raise NonFiniteLossError(step, what, None if path is None else str(path))
+        last = self.ckpt_dir / "last.pt"
+        raise NonFiniteLossError(step, what, None if path is None else str(path),
+                                 str(last) if last.exists() else None)
 
     # -- evaluation ----------------------------------------------------------------------------------
     def _eval_enabled(self) -> bool:
@@ -589,8 +679,12 @@ class Engine:
             model = self.eval_model
             was_training = model.training
             model.eval()
+            # a Ctrl-C abandons the evaluation at once (its result is disposable); in DDP the other ranks wait
+            # in the broadcast below, so there it is only recorded
+            cut_short = self._guard.interruptible() if self._guard is not None and not self.dist.enabled \
+                else contextlib.nullcontext()
             try:
-                with _isolated_rng(self.device), torch.no_grad():
+                with cut_short, _isolated_rng(self.device), torch.no_grad():
                     metrics = dict(self.evaluate_fn(model, self.step))
             finally:
                 model.train(was_training)
@@ -627,22 +721,25 @@ class Engine:
         return out
 
     def _write_checkpoint(self, periodic: bool, best: bool):
-        payload = self.state_payload()  # collective in DDP (RNG gather): every rank calls it
-        if not self.dist.is_main:
-            return None
-        written = None
-        if periodic:
-            step_path = save_checkpoint(self.ckpt_dir / f"step_{self.step:07d}.pt", payload)
-            _link_or_copy(step_path, self.ckpt_dir / "last.pt")
-            self._prune()
-            written = self.ckpt_dir / "last.pt"
-        if best:
+        with self._critical():  # a Ctrl-C during the write is honoured after it
+            payload = self.state_payload()  # collective in DDP (RNG gather): every rank calls it
             if periodic:
-                _link_or_copy(self.ckpt_dir / f"step_{self.step:07d}.pt", self.ckpt_dir / "best.pt")
-            else:
-                save_checkpoint(self.ckpt_dir / "best.pt", payload)
-            written = self.ckpt_dir / "best.pt"
-        return written
+                self._saved_step = self.step
+            if not self.dist.is_main:
+                return None
+            written = None
+            if periodic:
+                step_path = save_checkpoint(self.ckpt_dir / f"step_{self.step:07d}.pt", payload)
+                _link_or_copy(step_path, self.ckpt_dir / "last.pt")
+                self._prune()
+                written = self.ckpt_dir / "last.pt"
+            if best:
+                if periodic:
+                    _link_or_copy(self.ckpt_dir / f"step_{self.step:07d}.pt", self.ckpt_dir / "best.pt")
+                else:
+                    save_checkpoint(self.ckpt_dir / "best.pt", payload)
+                written = self.ckpt_dir / "best.pt"
+            return written
 
     def _prune(self):
         keep = self.cfg.keep_checkpoints
@@ -704,9 +801,12 @@ class Engine:
         import torch.distributed as dist
 
         grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in self.params]
-        flat = torch.cat([g.reshape(-1) for g in grads] + [loss_value.reshape(1).to(grads[0].dtype)])
+        stop = torch.tensor([1.0 if self._stop_requested(local=True) else 0.0], dtype=grads[0].dtype,
+                            device=grads[0].device)  # rides along: no extra collective per step
+        flat = torch.cat([g.reshape(-1) for g in grads] + [loss_value.reshape(1).to(grads[0].dtype), stop])
         dist.all_reduce(flat, op=dist.ReduceOp.SUM)
-        flat /= self.dist.world_size
+        self._dist_stop = bool(flat[-1] > 0)
+        flat = flat[:-1] / self.dist.world_size
         offset = 0
         for p, g in zip(self.params, grads):
             n = g.numel()
@@ -771,8 +871,7 @@ class Engine:
 
 def _link_or_copy(src: pathlib.Path, dst: pathlib.Path):
     """Make ``dst`` a hard link of ``src`` atomically (copy when links are unsupported)."""
-    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
-    tmp.unlink(missing_ok=True)
+    tmp = dst.with_name(f".{dst.name}.{writer_tag()}.tmp")
     try:
         os.link(src, tmp)
     except OSError:
@@ -789,9 +888,27 @@ def _truncate_csv_logs(log_root: pathlib.Path, step: int):
         return
     for f in scalars.rglob("*.csv"):
         rows = [r for r in f.read_text().splitlines() if r and int(float(r.split(",")[0])) <= step]
-        tmp = f.with_name(f".{f.name}.tmp")
-        tmp.write_text("".join(r + "\n" for r in rows))
-        os.replace(tmp, f)
+        _atomic_write_text(f, "".join(r + "\n" for r in rows))
+
+
+def _atomic_write_text(path: pathlib.Path, text: str) -> None:
+    """Write ``text`` to ``path`` through ``.<name>.<writer>.tmp`` and ``os.replace``."""
+    tmp = path.with_name(f".{path.name}.{writer_tag()}.tmp")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def check_finite_config(cfg: TrainConfig) -> None:
+    """Raise ``ValueError`` for a NaN/inf float field (``--lr inf`` would only fail after the first step)."""
+    for f in dataclasses.fields(cfg):
+        value = getattr(cfg, f.name)
+        values = value if isinstance(value, tuple) else (value,)
+        if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+            raise ValueError(f"invalid config: {f.name} must be finite, got {value}")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -920,6 +1037,8 @@ def _parser(stage: str, prog: str, description: str) -> argparse.ArgumentParser:
                    help="field values to start from (see torchrl_frmd.presets); flags below override them")
     p.add_argument("--resume", action="store_true",
                    help="continue RUN_DIR/checkpoints/last.pt exactly (the config must match)")
+    p.add_argument("--allow-large-batch", action="store_true",
+                   help="accept a --batch-size larger than the dataset's windows (each batch then repeats windows)")
     if stage == "distill":
         p.add_argument("--teacher", required=True, help="teacher run directory or checkpoint file")
     add_config_args(p, cls)
@@ -928,46 +1047,70 @@ def _parser(stage: str, prog: str, description: str) -> argparse.ArgumentParser:
 
 def _run_stage(stage: str, kind: str, argv: Sequence[str], prog: str, description: str,
                build: Callable[[Any, TrainConfig, argparse.Namespace], TrainingSetup]) -> int:
-    args = _parser(stage, prog, description).parse_args(list(argv))
+    argv = list(argv)
+    args = _parser(stage, prog, description).parse_args(argv)
     try:
         cfg = config_from_args(get_preset(stage, args.preset), args)
+        check_finite_config(cfg)
     except ValueError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 2
+    resume_cmd = " ".join([prog] + [shlex.quote(a) for a in argv] + ([] if args.resume else ["--resume"]))
     ctx = init_distributed(cfg.device)
-    try:
-        if cfg.num_threads > 0:
-            torch.set_num_threads(cfg.num_threads)
-        torch.manual_seed(cfg.seed)  # identical model init on every rank
-        from torchrl_frmd.data.dataset import DemoDataset
+    with sigint_guard() as guard:
+        try:
+            if cfg.num_threads > 0:
+                torch.set_num_threads(cfg.num_threads)
+            torch.manual_seed(cfg.seed)  # identical model init on every rank
+            from torchrl_frmd.data.dataset import DemoDataset
 
-        dataset = DemoDataset(args.data, batch_size=cfg.batch_size, horizon=getattr(cfg, "horizon", 12),
-                              frame_stack=getattr(cfg, "frame_stack", 3), rank=ctx.rank, world_size=ctx.world_size,
-                              seed=cfg.seed)
-        setup = TrainingSetup(*build(dataset, cfg, args))
-        evaluate = None
-        task = _meta(dataset, "task")
-        if setup.policy_factory is not None and cfg.eval_episodes > 0 and task:
-            evaluate = rollout_evaluator(setup.policy_factory, task, episodes=cfg.eval_episodes,
-                                         obs_mode=_meta(dataset, "obs_mode") or "state",
-                                         frame_stack=getattr(cfg, "frame_stack", 3),
-                                         image_size=_meta(dataset, "image_size"),
-                                         max_steps=cfg.eval_max_steps or None)
-        engine = Engine(setup.loss_module, dataset, cfg, model=setup.model, run_dir=args.out, kind=kind,
-                        target_updater=setup.target_updater, evaluate=evaluate, normalizer=dataset.normalizer,
-                        metadata=_plain_metadata(dataset), checkpoint_extra=setup.checkpoint_extra)
-        res = engine.run(resume=args.resume)
-    except (ValueError, CheckpointError, NonFiniteLossError, FileNotFoundError, ImportError) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted; continue with the same command plus --resume", file=sys.stderr)
-        return 130
-    finally:
-        if ctx.enabled:
-            import torch.distributed as dist
+            with guard.interruptible():  # nothing to save yet: Ctrl-C stops here at once
+                dataset = DemoDataset(args.data, batch_size=cfg.batch_size, horizon=getattr(cfg, "horizon", 12),
+                                      frame_stack=getattr(cfg, "frame_stack", 3), rank=ctx.rank,
+                                      world_size=ctx.world_size, seed=cfg.seed)
+                windows = (len(dataset) - ctx.rank + ctx.world_size - 1) // ctx.world_size  # this rank's shard
+                if cfg.batch_size > windows and not args.allow_large_batch:
+                    shard = " in this process's shard" if ctx.enabled else ""
+                    print(f"{prog}: error: --batch-size {cfg.batch_size} is larger than the {windows} training windows"
+                          f"{shard} of {args.data}: each batch would repeat every window about "
+                          f"{cfg.batch_size / max(windows, 1):.0f} times, for memory and time but no new data. Use "
+                          f"--batch-size {windows} or less, or pass --allow-large-batch", file=sys.stderr)
+                    return 2
+                setup = TrainingSetup(*build(dataset, cfg, args))
+            evaluate = None
+            task = _meta(dataset, "task")
+            if setup.policy_factory is not None and cfg.eval_episodes > 0 and task:
+                evaluate = rollout_evaluator(setup.policy_factory, task, episodes=cfg.eval_episodes,
+                                             obs_mode=_meta(dataset, "obs_mode") or "state",
+                                             frame_stack=getattr(cfg, "frame_stack", 3),
+                                             image_size=_meta(dataset, "image_size"),
+                                             max_steps=cfg.eval_max_steps or None)
+            engine = Engine(setup.loss_module, dataset, cfg, model=setup.model, run_dir=args.out, kind=kind,
+                            target_updater=setup.target_updater, evaluate=evaluate, normalizer=dataset.normalizer,
+                            metadata=_plain_metadata(dataset), checkpoint_extra=setup.checkpoint_extra)
+            res = engine.run(resume=args.resume)
+        except TrainingInterrupted as e:
+            if ctx.is_main:
+                nxt = (f"continue with:\n  {resume_cmd}" if e.checkpoint is not None else
+                       "start again with the same command")
+                print(f"{prog}: {e}; {nxt}", file=sys.stderr)
+            return 130
+        except (ValueError, CheckpointError, NonFiniteLossError, FileNotFoundError, ImportError) as e:
+            if not guard.requested:
+                print(f"{prog}: error: {e}", file=sys.stderr)
+                return 1
+            print(f"{prog}: interrupted before training started; nothing was written", file=sys.stderr)
+            return 130
+        except BaseException as e:
+            if not (guard.requested or isinstance(e, KeyboardInterrupt)):
+                raise
+            print(f"{prog}: interrupted before training started; nothing was written", file=sys.stderr)
+            return 130
+        finally:
+            if ctx.enabled:
+                import torch.distributed as dist
 
-            dist.destroy_process_group()
+                dist.destroy_process_group()
     if ctx.is_main:
         best = "n/a" if res.best_success_rate is None else f"{res.best_success_rate:.2f} at step {res.best_step}"
         print(f"{prog}: {res.step} steps in {res.seconds:.0f} s; final loss {res.losses[-1] if res.losses else 'n/a'}; "
