@@ -28,9 +28,17 @@ policy compiles its whole call as one graph (``ChunkPolicy.compile``: normalisat
 and sampler update, un-normalisation); the bare floor compiles the network alone. ``jit-net`` traces only the
 network inside every policy, for comparison (the sampler loop and the wiring stay eager).
 
+Cost of the finite check (``--check-cost``): every policy also gets a twin with ``check_finite = False``
+(``ChunkPolicy``'s screen of the inputs and the chunk for NaN/inf and a valid ``num_prev``), compiled the same way.
+After the rounds, each policy and its twin are called alternately, call by call, ``--iters`` times each in the
+same process, and a second table gives the per-pair difference (median and IQR) relative to the eager call
+without the check and to the same mode's call. The difference is a few microseconds: only adjacent calls
+resolve it on a shared CPU, where blocks of calls drift by more than that.
+
 Usage::
 
     python benchmarks/bench_latency.py                      # random weights, cpu-small architecture
+    python benchmarks/bench_latency.py --check-cost --steps 10 --threads 1   # what the finite check costs
     python benchmarks/bench_latency.py --teacher /work/runs/teacher_drawer-open --student RUN_DIR
     python benchmarks/bench_latency.py --threads 1 2 --modes eager jit --inductor --json out.json
 """
@@ -46,8 +54,11 @@ import time
 
 
 def build_policies(teacher: str | None, student: str | None, arch: dict, steps: list[int], sampler: str,
-                   device: str = "cpu"):
-    """``{name: (policy, nfe)}`` plus the example input on ``device``; the bare network is a TensorDict module too."""
+                   device: str = "cpu", check_cost: bool = False):
+    """``{name: (policy, nfe)}`` plus the example input on ``device``; the bare network is a TensorDict module too.
+
+    With ``check_cost`` every policy gets a twin ``"<name>/nocheck"`` (a copy with ``check_finite = False``).
+    """
     import copy
 
     import torch
@@ -93,6 +104,11 @@ def build_policies(teacher: str | None, student: str | None, arch: dict, steps: 
             self.net(*self.args)
             return td
 
+    if check_cost:
+        for name in list(policies):
+            twin = copy.deepcopy(policies[name][0])
+            twin.check_finite = False
+            policies[f"{name}/nocheck"] = (twin, policies[name][1])
     td = example_input(frmd).to(device)  # built on the CPU (seeded generator), then moved
     for policy, _ in policies.values():
         policy.to(device)
@@ -144,7 +160,7 @@ def worker(spec: dict) -> dict:
     out = {"threads": spec["threads"], "hardware": hardware_string(), "modes": {}}
     for mode in spec["modes"]:
         policies, td = build_policies(spec["teacher"], spec["student"], spec["arch"], spec["steps"], spec["sampler"],
-                                      spec.get("device", "cpu"))
+                                      spec.get("device", "cpu"), spec.get("check_cost", False))
         if mode != "eager":
             t0 = time.perf_counter()
             apply_fast_path(policies, mode)
@@ -152,6 +168,7 @@ def worker(spec: dict) -> dict:
                 with torch.inference_mode():
                     policy(td.clone())
             out.setdefault("compile_s", {})[mode] = time.perf_counter() - t0
+        twins = {name: policies.pop(name)[0] for name in list(policies) if name.endswith("/nocheck")}
         times = {name: [] for name in policies}
         round_p50 = {name: [] for name in policies}  # per-round medians, for the paired ratios
         rounds = spec["rounds"]
@@ -169,7 +186,37 @@ def worker(spec: dict) -> dict:
             res[name] = {"nfe": nfe, "calls": len(times[name]), **q,
                          "per_step_p50": q["p50"] / spec["n_exec"], "round_p50": round_p50[name]}
         out["modes"][mode] = res
+        if twins:
+            out.setdefault("check_cost", {})[mode] = {
+                name: check_cost(policies[name][0], twins[f"{name}/nocheck"], td, spec["iters"], spec["warmup"])
+                for name in policies if f"{name}/nocheck" in twins}
     return out
+
+
+def check_cost(checked, unchecked, td, pairs: int, warmup: int) -> dict:
+    """Time ``checked`` and its ``check_finite = False`` twin call by call, alternating which goes first, for
+    ``pairs`` pairs: adjacent calls share the machine's state, so their difference resolves a few microseconds
+    that block-wise timing on a shared CPU cannot. Times in ms; ``diff_*`` are quantiles of the per-pair
+    differences (with - without)."""
+    import torch
+
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    with torch.inference_mode(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(warmup):
+            checked(td.clone()), unchecked(td.clone())
+        a, b = [], []
+        for i in range(pairs):
+            for policy, times in ((checked, a), (unchecked, b)) if i % 2 else ((unchecked, b), (checked, a)):
+                x = td.clone()
+                t0 = time.perf_counter()
+                policy(x)
+                times.append((time.perf_counter() - t0) * 1e3)
+    ta, tb = torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64)
+    diff = ta - tb
+    q = lambda t, p: float(torch.quantile(t, p / 100))  # noqa: E731
+    return {"pairs": pairs, "with_p10": q(ta, 10), "with_p50": q(ta, 50), "without_p10": q(tb, 10),
+            "without_p50": q(tb, 50), "diff_p25": q(diff, 25), "diff_p50": q(diff, 50), "diff_p75": q(diff, 75)}
 
 
 def _paired(teacher: dict, frmd: dict, ceiling: float):
@@ -216,7 +263,31 @@ def table(results: list[dict], n_exec: int) -> str:
                 lines.append(f"| {mode} | {name} | {r['nfe']} | {r['p50']:.3f} | {r['p90']:.3f} | {r['p99']:.3f} | "
                              f"{r['per_step_p50']:.4f} | {ratio} | {ceil} | {rc} | {vs} | {r['p10']:.3f} | {rc10} | {rb} | "
                              f"{rp} |")
+        lines += check_cost_table(res)
     return "\n".join(lines)
+
+
+def check_cost_table(res: dict) -> list[str]:
+    """The finite check's cost per mode and policy (empty when the run had no ``--check-cost``).
+
+    The cost is relative to the policy's **eager** call without the check (what the ≤ 3 % target refers to) and
+    to the same mode's call."""
+    costs = res.get("check_cost")
+    if not costs:
+        return []
+    lines = ["", "finite check: each call with and without ChunkPolicy's NaN/inf screen, alternated call by call", "",
+             "| mode | policy | pairs | p50 ms with | p50 ms without | p10 ms with | p10 ms without | "
+             "per-pair difference, median (IQR) us | / eager call | / this mode's call |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    eager = costs.get("eager", {})
+    for mode, rows in costs.items():
+        for name, c in rows.items():
+            base = eager.get(name, c)["without_p50"]
+            d = c["diff_p50"]
+            lines.append(f"| {mode} | {name} | {c['pairs']} | {c['with_p50']:.3f} | {c['without_p50']:.3f} | "
+                         f"{c['with_p10']:.3f} | {c['without_p10']:.3f} | {d * 1e3:+.1f} ({c['diff_p25'] * 1e3:+.1f} to "
+                         f"{c['diff_p75'] * 1e3:+.1f}) | {d / base * 100:+.2f}% | {d / c['without_p50'] * 100:+.2f}% |")
+    return lines
 
 
 def main(argv=None) -> int:
@@ -237,6 +308,8 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu", help="cpu or cuda (GPU timings synchronise before each clock read)")
     p.add_argument("--arch", default="obs_dim=39,action_dim=4,dt=0.0125,n_layers=4,d_model=128,n_heads=4",
                    help="random-network architecture when no --teacher is given (cpu-small preset, MetaWorld)")
+    p.add_argument("--check-cost", action="store_true",
+                   help="also time every policy without its finite check (check_finite=False), side by side")
     p.add_argument("--json", default=None, help="also write the raw results here")
     p.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     a = p.parse_args(argv)
@@ -254,7 +327,7 @@ def main(argv=None) -> int:
     for threads in a.threads:
         spec = dict(threads=threads, modes=modes, teacher=a.teacher, student=a.student, arch=arch, steps=a.steps,
                     sampler=a.sampler, warmup=a.warmup, iters=a.iters, rounds=a.rounds, n_exec=a.n_exec,
-                    device=a.device)
+                    device=a.device, check_cost=a.check_cost)
         env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
         proc = subprocess.run([sys.executable, __file__, "--worker", json.dumps(spec)], capture_output=True,
                               text=True, env=env)

@@ -34,3 +34,17 @@ def test_tiny_run_writes_rounds_and_the_paired_column(tmp_path, capsys):
     printed = capsys.readouterr().out
     row = next(line for line in printed.splitlines() if line.startswith("| eager | teacher_2 |"))
     assert row.count("|") == 16 and "(" in row.split("|")[-2]  # the paired "median (min-max)" cell is filled
+
+
+def test_check_cost_times_each_policy_beside_its_unchecked_twin(tmp_path, capsys):
+    out = tmp_path / "lat.json"
+    rc = bl.main(["--threads", "1", "--modes", "eager", "--steps", "2", "--warmup", "1", "--iters", "4",
+                  "--rounds", "2", "--arch", "obs_dim=5,action_dim=2,dt=0.1,n_layers=1,d_model=16,n_heads=2",
+                  "--check-cost", "--json", str(out)])
+    assert rc == 0
+    res = json.loads(out.read_text())[0]
+    assert set(res["modes"]["eager"]) == {"frmd_1", "teacher_2", "bare_forward"}  # twins stay out of the rounds
+    cost = res["check_cost"]["eager"]
+    assert set(cost) == {"frmd_1", "teacher_2"} and cost["frmd_1"]["pairs"] == 4
+    printed = capsys.readouterr().out
+    assert any(line.startswith("| eager | frmd_1 | 4 |") for line in printed.splitlines())
