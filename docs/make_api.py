@@ -16,7 +16,8 @@ MODULES = [
     "torchrl_frmd.encoders", "torchrl_frmd.networks", "torchrl_frmd.policy", "torchrl_frmd.teacher",
     "torchrl_frmd.actor", "torchrl_frmd.losses", "torchrl_frmd.baselines.diffusion_policy",
     "torchrl_frmd.tasks", "torchrl_frmd.envs", "torchrl_frmd.data.collect", "torchrl_frmd.data.dataset",
-    "torchrl_frmd.train", "torchrl_frmd.presets", "torchrl_frmd.checkpoint", "torchrl_frmd.eval",
+    "torchrl_frmd.train", "torchrl_frmd.presets", "torchrl_frmd.checkpoint", "torchrl_frmd.files",
+    "torchrl_frmd.interrupt", "torchrl_frmd.eval",
     "torchrl_frmd.metrics", "torchrl_frmd.bench", "torchrl_frmd.suite", "torchrl_frmd.cli",
 ]
 OUT = Path(__file__).parent / "api.md"
