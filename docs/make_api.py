@@ -13,7 +13,8 @@ from pathlib import Path
 
 MODULES = [  # by floor, bottom first (docs/design.md, Module graph)
     "torchrl_frmd.keys", "torchrl_frmd.prodmp", "torchrl_frmd.edm", "torchrl_frmd.normalize", "torchrl_frmd.metrics",
-    "torchrl_frmd.tasks", "torchrl_frmd.checkpoint", "torchrl_frmd.presets", "torchrl_frmd.registry",
+    "torchrl_frmd.tasks", "torchrl_frmd.files", "torchrl_frmd.interrupt", "torchrl_frmd.checkpoint",
+    "torchrl_frmd.presets", "torchrl_frmd.registry",
     "torchrl_frmd.encoders", "torchrl_frmd.networks", "torchrl_frmd.policy", "torchrl_frmd.teacher",
     "torchrl_frmd.actor", "torchrl_frmd.baselines.diffusion_policy", "torchrl_frmd.losses", "torchrl_frmd.envs",
     "torchrl_frmd.data.info", "torchrl_frmd.data.collect", "torchrl_frmd.data.dataset", "torchrl_frmd.eval",

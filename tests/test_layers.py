@@ -15,7 +15,8 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "torchrl_frmd"
 
 #: floors, bottom first; a module may import from its own floor or a lower one, never from a higher one
 FLOORS = [
-    ("foundations", ["keys", "prodmp", "edm", "normalize", "metrics", "tasks", "checkpoint", "presets", "registry"]),
+    ("foundations", ["keys", "prodmp", "edm", "normalize", "metrics", "tasks", "files", "interrupt", "screen",
+                     "checkpoint", "presets", "registry"]),
     ("models", ["encoders", "networks", "policy", "teacher", "actor", "baselines"]),
     ("losses", ["losses"]),
     ("envs", ["envs"]),

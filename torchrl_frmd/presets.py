@@ -49,12 +49,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field, fields
 from typing import Any
 
 __all__ = ["TrainConfig", "TeacherConfig", "DistillConfig", "DPConfig", "PRESETS", "STAGES", "get_preset",
-           "add_config_args", "config_from_args", "resume_mismatches", "config_from_dict"]
+           "add_config_args", "config_from_args", "resume_mismatches", "config_from_dict", "check_finite_config"]
 
 
 def _f(default, help: str, *, choices=None, resume_ok: bool = False):
@@ -280,6 +281,15 @@ PRESETS: dict[str, dict[str, dict[str, Any]]] = {
            "cpu-small": {**_CPU, "d_model": 128},
            "paper": {**_PAPER, "d_model": 256}},
 }
+
+
+def check_finite_config(cfg: TrainConfig) -> None:
+    """Raise ``ValueError`` for a NaN/inf float field (``--lr inf`` would only fail after the first step)."""
+    for f in fields(cfg):
+        value = getattr(cfg, f.name)
+        values = value if isinstance(value, tuple) else (value,)
+        if any(isinstance(v, float) and not math.isfinite(v) for v in values):
+            raise ValueError(f"invalid config: {f.name} must be finite, got {value}")
 
 
 def get_preset(stage: str, name: str, **overrides) -> TrainConfig:

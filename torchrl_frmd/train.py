@@ -24,8 +24,9 @@ from torchrl_frmd.data.info import DatasetInfo
 
 #: public name -> the module that defines it now
 _MOVED = {
-    **dict.fromkeys(["Engine", "TrainResult", "NonFiniteLossError", "ResumeError", "DistContext", "init_distributed",
-                     "warmup_cosine_schedule", "make_ema"], "torchrl_frmd.engine"),
+    **dict.fromkeys(["Engine", "TrainResult", "NonFiniteLossError", "TrainingInterrupted", "ResumeError", "DistContext",
+                     "init_distributed", "warmup_cosine_schedule", "make_ema"], "torchrl_frmd.engine"),
+    "check_finite_config": "torchrl_frmd.presets",
     **dict.fromkeys(["TrainingSetup", "rollout_evaluator", "run_stage"], "torchrl_frmd.stages"),
     "build_teacher_training": "torchrl_frmd.stages.teacher",
     **dict.fromkeys(["cli_train", "cli_train_teacher", "cli_distill", "cli_train_dp"], "torchrl_frmd.stages.cli"),

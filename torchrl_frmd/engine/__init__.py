@@ -17,9 +17,9 @@ the engine (:func:`torchrl_frmd.stages.run_stage`).
 """
 
 from torchrl_frmd.engine.distributed import DistContext, init_distributed
-from torchrl_frmd.engine.loop import Engine, NonFiniteLossError, TrainResult
+from torchrl_frmd.engine.loop import Engine, NonFiniteLossError, TrainingInterrupted, TrainResult
 from torchrl_frmd.engine.optim import make_ema, warmup_cosine_schedule
 from torchrl_frmd.engine.state import ResumeError
 
-__all__ = ["Engine", "TrainResult", "NonFiniteLossError", "ResumeError", "DistContext", "init_distributed",
-           "warmup_cosine_schedule", "make_ema"]
+__all__ = ["Engine", "TrainResult", "NonFiniteLossError", "TrainingInterrupted", "ResumeError", "DistContext",
+           "init_distributed", "warmup_cosine_schedule", "make_ema"]

@@ -92,21 +92,25 @@ def broadcast_from_rank0(tensors: Iterable[torch.Tensor]) -> None:
         dist.broadcast(t.data, src=0)
 
 
-def allreduce_grads(params: list[torch.nn.Parameter], loss_value: torch.Tensor, world_size: int) -> torch.Tensor:
+def allreduce_grads(params: list[torch.nn.Parameter], loss_value: torch.Tensor, world_size: int,
+                    stop: bool = False) -> tuple[torch.Tensor, bool]:
     """Average the gradients of ``params`` (and the loss) across ranks in one coalesced all_reduce.
 
-    Returns the mean loss over ranks (the loss of the combined batch).
+    Returns the mean loss over ranks (the loss of the combined batch) and whether any rank asked to ``stop``
+    (Ctrl-C; the flag rides along, so it costs no extra collective per step).
     """
     grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
-    flat = torch.cat([g.reshape(-1) for g in grads] + [loss_value.reshape(1).to(grads[0].dtype)])
+    flag = torch.tensor([1.0 if stop else 0.0], dtype=grads[0].dtype, device=grads[0].device)
+    flat = torch.cat([g.reshape(-1) for g in grads] + [loss_value.reshape(1).to(grads[0].dtype), flag])
     dist.all_reduce(flat, op=dist.ReduceOp.SUM)
-    flat /= world_size
+    stop_any = bool(flat[-1] > 0)
+    flat = flat[:-1] / world_size
     offset = 0
     for p, g in zip(params, grads):
         n = g.numel()
         p.grad = flat[offset:offset + n].view_as(p).clone()
         offset += n
-    return flat[-1]
+    return flat[-1], stop_any
 
 
 def broadcast_object(obj, src: int = 0):

@@ -4,11 +4,11 @@
   by the engine itself (rank 0) the moment the evaluation ends. :func:`read_eval_history` and
   :func:`learning_curve` read it back (the suite's learning curves), so nothing parses a logger's files.
   A resumed run first drops the records after its checkpoint (they are evaluated again).
-* Logger scalars (``train/*``, ``eval/*``) go through :class:`ScalarBuffer`: they are handed to the TorchRL
-  logger when the checkpoint that covers their step is written (:meth:`ScalarBuffer.commit`), so a run
-  killed between two checkpoints and resumed never logs a step twice, whatever the logger backend (CSV rows,
-  tensorboard events, wandb points). The cost: a logger sees a step at most ``ckpt_every`` steps late (the
-  progress bar and ``eval_history.jsonl`` are live).
+* Logger scalars (``train/*``, ``eval/*``) go to the TorchRL logger at once (:class:`ScalarLog`), and the engine
+  records in ``RUN_DIR/logged_steps.json`` the last step it logged. A run killed between two checkpoints and
+  resumed from the earlier one skips logging the steps up to that mark: they are logged already, with the
+  values the resumed run would give them (resume is exact), so no step is logged twice, whatever the logger
+  backend (CSV rows, tensorboard events, wandb points) -- and no logger file is read or rewritten.
 
 Examples:
     >>> import tempfile, pathlib
@@ -31,10 +31,13 @@ from typing import Any
 
 from torchrl_frmd.checkpoint import atomic_write_text
 
-__all__ = ["EVAL_HISTORY", "EvalHistory", "read_eval_history", "learning_curve", "ScalarBuffer", "make_logger"]
+__all__ = ["EVAL_HISTORY", "LOG_MARK", "EvalHistory", "read_eval_history", "learning_curve", "ScalarLog",
+           "make_logger"]
 
 #: file name of the evaluation history inside a run directory
 EVAL_HISTORY = "eval_history.jsonl"
+#: file name of the last logged step per scalar group inside a run directory (:class:`ScalarLog`)
+LOG_MARK = "logged_steps.json"
 
 
 class EvalHistory:
@@ -72,22 +75,36 @@ def learning_curve(run_dir: str | os.PathLike, metric: str = "success_rate") -> 
     return steps, [points[s] for s in steps]
 
 
-class ScalarBuffer:
-    """Scalars waiting for the checkpoint that covers their step (module docstring)."""
+class ScalarLog:
+    """Scalars to the logger at once, skipping what an interrupted run had logged past its checkpoint.
 
-    def __init__(self, logger: Any = None):
+    ``log(group, scalars, step)`` writes ``scalars`` at ``step`` unless ``step`` is at most the last step of
+    ``group`` (``"train"`` or ``"eval"``) that the interrupted run had logged (read from :data:`LOG_MARK` when
+    ``resumed``); after writing it records ``step`` there. A fresh run starts a new mark.
+    """
+
+    def __init__(self, logger: Any = None, run_dir: str | os.PathLike | None = None, *, resumed: bool = False):
         self.logger = logger
-        self.pending: list[tuple[str, float, int]] = []
+        self.path = None if run_dir is None else pathlib.Path(run_dir) / LOG_MARK
+        self.skip = {"train": -1, "eval": -1}
+        if logger is not None and self.path is not None and self.path.exists():
+            if resumed:
+                try:
+                    self.skip.update({k: int(v) for k, v in json.loads(self.path.read_text()).items()})
+                except (ValueError, TypeError, AttributeError):
+                    pass  # an unreadable mark: log everything again (a duplicate row at worst)
+            else:
+                self.path.unlink()
+        self.marks = dict(self.skip)
 
-    def add(self, name: str, value: float, step: int) -> None:
-        if self.logger is not None:
-            self.pending.append((name, float(value), int(step)))
-
-    def commit(self) -> None:
-        """Hand every pending scalar to the logger, in the order logged."""
-        for name, value, step in self.pending:
-            self.logger.log_scalar(name, value, step=step)
-        self.pending = []
+    def log(self, group: str, scalars: dict, step: int) -> None:
+        if self.logger is None or step <= self.skip[group]:
+            return
+        for name, value in scalars.items():
+            self.logger.log_scalar(name, float(value), step=int(step))
+        self.marks[group] = int(step)
+        if self.path is not None:
+            atomic_write_text(self.path, json.dumps(self.marks))
 
 
 def make_logger(cfg, run_dir: pathlib.Path, *, log_hparams: bool):

@@ -17,6 +17,10 @@ backward -> ``optimizer.step()`` -> ``updater.step()``), with what a long run ne
 * TorchRL loggers (``CSVLogger`` by default; ``train/*`` and ``eval/*`` scalars), a tqdm bar.
 * Atomic checkpoints every ``ckpt_every`` steps holding everything needed for an **exact resume**
   (:mod:`torchrl_frmd.engine.state`): the following losses are bit-identical to an uninterrupted run.
+* Ctrl-C is an expected event (:mod:`torchrl_frmd.interrupt`): the run stops at the next step boundary (an
+  evaluation in progress is abandoned, a checkpoint write is finished), writes ``last.pt`` unless it holds that
+  step already, and raises :class:`TrainingInterrupted`; ``frmd train-*`` then prints the ``--resume`` command
+  and exits 130. Orphaned temporaries of a killed run (``.<name>.<writer>.tmp``) are removed at the next start.
 * Failure modes: a NaN/inf loss or gradient stops the run with :class:`NonFiniteLossError` (the step, and a
   dump of the offending batch in ``RUN_DIR/nonfinite_step_N.pt``), leaving the last good checkpoint untouched;
   ``resume=True`` without a checkpoint, with a corrupt one, with another ``kind``, world size or an
@@ -66,6 +70,7 @@ Examples:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -81,24 +86,54 @@ from tensordict import TensorDictBase
 from torch import nn
 from tqdm.auto import tqdm
 
-from torchrl_frmd.checkpoint import CHECKPOINT_DIR, atomic_torch_save
+from torchrl_frmd.checkpoint import CHECKPOINT_DIR, atomic_torch_save, atomic_write_text
 from torchrl_frmd.engine import state
 from torchrl_frmd.engine.distributed import (allreduce_grads, broadcast_from_rank0, broadcast_object, current_dist,
                                              resolve_device)
-from torchrl_frmd.engine.history import EvalHistory, ScalarBuffer, make_logger
+from torchrl_frmd.engine.history import EvalHistory, ScalarLog, make_logger
 from torchrl_frmd.engine.optim import make_ema, optimizer_groups, update_ema, warmup_cosine_schedule
-from torchrl_frmd.presets import TrainConfig
+from torchrl_frmd.files import remove_orphans, writer_of
+from torchrl_frmd.interrupt import sigint_guard
+from torchrl_frmd.presets import TrainConfig, check_finite_config
 
-__all__ = ["Engine", "TrainResult", "NonFiniteLossError"]
+__all__ = ["Engine", "TrainResult", "NonFiniteLossError", "TrainingInterrupted"]
 
 
 class NonFiniteLossError(RuntimeError):
-    """The loss (or gradient norm) became NaN/inf at ``step``; ``batch_path`` holds the offending batch."""
+    """The loss (or gradient norm) became NaN/inf at ``step``; ``batch_path`` holds the offending batch.
 
-    def __init__(self, step: int, what: str, batch_path: str | None):
-        self.step, self.what, self.batch_path = step, what, batch_path
+    ``checkpoint`` is the newest checkpoint on disk (kept untouched), ``None`` when the run had written none yet,
+    or ``""`` when unknown (then the message says nothing about it).
+    """
+
+    def __init__(self, step: int, what: str, batch_path: str | None, checkpoint: str | None = ""):
+        self.step, self.what, self.batch_path, self.checkpoint = step, what, batch_path, checkpoint
         where = f"; batch dumped to {batch_path}" if batch_path else ""
-        super().__init__(f"non-finite {what} at step {step}{where}. The last good checkpoint is kept.")
+        kept = ("" if checkpoint == "" else f" The last good checkpoint is kept: {checkpoint}." if checkpoint else
+                " No checkpoint had been written yet: there is nothing to resume from.")
+        super().__init__(f"non-finite {what} at step {step}{where}.{kept}")
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C stopped :meth:`Engine.run` at a step boundary.
+
+    Attributes:
+        step: optimizer steps completed.
+        checkpoint: ``RUN_DIR/checkpoints/last.pt`` when it exists, else ``None``.
+        checkpoint_step: the step ``checkpoint`` holds (``step`` unless the run was cut short mid-step by a second
+            Ctrl-C, when the step's half-applied update is not saved), or ``None``.
+    """
+
+    def __init__(self, step: int, checkpoint: pathlib.Path | None, checkpoint_step: int | None):
+        self.step, self.checkpoint, self.checkpoint_step = step, checkpoint, checkpoint_step
+        if checkpoint is None:
+            where = "no checkpoint had been written yet"
+        else:
+            where = f"{checkpoint} holds step {checkpoint_step}"
+        super().__init__(f"interrupted at step {step}; {where}")
+
+    def __str__(self) -> str:
+        return str(self.args[0])
 
 
 @dataclasses.dataclass
@@ -157,6 +192,7 @@ class Engine:
                  callbacks: Sequence[Callable] = ()):
         if not isinstance(cfg, TrainConfig):
             raise TypeError(f"cfg must be a TrainConfig (or stage subclass), got {type(cfg).__name__}")
+        check_finite_config(cfg)
         self.cfg, self.kind = cfg, kind
         self.dist = current_dist()
         self.device = resolve_device(cfg.device, self.dist.local_rank)
@@ -201,8 +237,12 @@ class Engine:
         self.history = EvalHistory(self.run_dir)
         self._logger = logger
         self._logger_given = logger is not None
-        self._scalars = ScalarBuffer()
+        self._scalars = ScalarLog()
         self._last_loss: float | None = None
+        self._guard = None  # the SIGINT guard while run() runs
+        self._in_step = False  # True while a step's updates are half applied
+        self._saved_step: int | None = None  # the step last.pt holds, when this engine wrote or resumed it
+        self._dist_stop = False  # DDP: some rank saw Ctrl-C (reduced with the gradients)
 
     # -- public helpers ------------------------------------------------------------------------------
     @property
@@ -221,7 +261,7 @@ class Engine:
         if cfg.num_threads > 0:
             torch.set_num_threads(cfg.num_threads)
         if resume:
-            state.resume(self)
+            self._saved_step = state.resume(self)
         else:
             if (self.ckpt_dir / "last.pt").exists():
                 raise state.ResumeError(f"{self.ckpt_dir} already holds checkpoints: pass resume=True (--resume) "
@@ -231,47 +271,61 @@ class Engine:
         self.model.train()
         if self.dist.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            (self.run_dir / "config.json").write_text(json.dumps(
+            self._remove_orphans()
+            atomic_write_text(self.run_dir / "config.json", json.dumps(
                 {"kind": self.kind, "config_class": type(cfg).__name__, **dataclasses.asdict(cfg)}, indent=2))
             self.history.truncate(self.step if resume else -1)  # evaluations after the checkpoint run again
-        self._scalars = ScalarBuffer(self._make_logger(resumed=resume))
+        self._scalars = ScalarLog(self._make_logger(resumed=resume), self.run_dir, resumed=resume)
         bar = self._make_bar()
         losses: list[float] = []
         window: list[float] = []
         last_ckpt = best_ckpt = None
-        try:
-            if cfg.eval_at_start and self.step == 0 and self._eval_enabled():
-                self._do_eval(bar)
-                best_ckpt = self._write_checkpoint(periodic=False, best=True) or best_ckpt
-            while self.step < cfg.steps:
-                loss_td, loss_value, grad_norm = self._train_step()
-                self.step += 1
-                losses.append(loss_value)
-                window.append(loss_value)
-                for cb in self.callbacks:
-                    cb(self, self.step, loss_td)
-                final = self.step == cfg.steps
-                if self.dist.is_main and (self.step % cfg.log_every == 0 or final):
-                    self._log_train(bar, window, loss_td, grad_norm)
-                    window = []
-                improved = False
-                if self._eval_enabled() and ((cfg.eval_every and self.step % cfg.eval_every == 0) or final):
-                    improved = self._do_eval(bar)
-                periodic = (cfg.ckpt_every and self.step % cfg.ckpt_every == 0) or final
-                if periodic or improved:
-                    written = self._write_checkpoint(periodic=bool(periodic), best=improved)
-                    if periodic and written:
-                        last_ckpt = self.ckpt_dir / "last.pt"
-                    if improved and written:
-                        best_ckpt = self.ckpt_dir / "best.pt"
+        with sigint_guard() as guard:
+            self._guard = guard
+            try:
+                if cfg.eval_at_start and self.step == 0 and self._eval_enabled() and not self._stop_requested():
+                    self._do_eval(bar)
+                    best_ckpt = self._write_checkpoint(periodic=False, best=True) or best_ckpt
+                while self.step < cfg.steps:
+                    if self._stop_requested():  # Ctrl-C before this step (e.g. during start-up or an evaluation)
+                        self._interrupt()
+                    self._in_step = True
+                    loss_td, loss_value, grad_norm = self._train_step()
+                    self.step += 1
+                    self._in_step = False
+                    losses.append(loss_value)
+                    window.append(loss_value)
+                    for cb in self.callbacks:
+                        cb(self, self.step, loss_td)
+                    final = self.step == cfg.steps
+                    if self.dist.is_main and (self.step % cfg.log_every == 0 or final):
+                        self._log_train(bar, window, loss_td, grad_norm)
+                        window = []
+                    improved = False
+                    if self._eval_enabled() and ((cfg.eval_every and self.step % cfg.eval_every == 0) or final) \
+                            and not self._stop_requested():
+                        improved = self._do_eval(bar)
+                    periodic = (cfg.ckpt_every and self.step % cfg.ckpt_every == 0) or final
+                    if periodic or improved:
+                        written = self._write_checkpoint(periodic=bool(periodic), best=improved)
+                        if periodic and written:
+                            last_ckpt = self.ckpt_dir / "last.pt"
+                        if improved and written:
+                            best_ckpt = self.ckpt_dir / "best.pt"
+                    if bar is not None:
+                        bar.update(1)
+                    if not final and self._stop_requested():  # the step boundary
+                        self._interrupt()
+            except (TrainingInterrupted, NonFiniteLossError, state.ResumeError):
+                raise
+            except BaseException:
+                if not self._stop_requested(local=True):
+                    raise
+                self._interrupt()  # Ctrl-C surfaced as an exception (an evaluation cut short, a second press)
+            finally:
+                self._guard = None
                 if bar is not None:
-                    bar.update(1)
-        except NonFiniteLossError:
-            self._scalars.commit()  # the curve up to the divergence is what the user needs to see
-            raise
-        finally:
-            if bar is not None:
-                bar.close()
+                    bar.close()
         if last_ckpt is None and (self.ckpt_dir / "last.pt").exists():
             last_ckpt = self.ckpt_dir / "last.pt"
         if best_ckpt is None and (self.ckpt_dir / "best.pt").exists():
@@ -279,6 +333,35 @@ class Engine:
         return TrainResult(self.step, losses, self.best and self.best["success_rate"],
                            self.best and self.best["step"], self.last_eval, self.run_dir, last_ckpt, best_ckpt,
                            time.time() - t0)
+
+    # -- Ctrl-C ----------------------------------------------------------------------------------------
+    def _stop_requested(self, local: bool = False) -> bool:
+        """Whether to stop at this boundary: this process saw Ctrl-C, or (DDP) some rank did as of the last
+        gradient reduction -- every rank decides alike, so the collective checkpoint write stays in step."""
+        guard = self._guard
+        if not self.dist.enabled or local:
+            return guard is not None and guard.requested
+        return self._dist_stop
+
+    def _interrupt(self):
+        """Write ``last.pt`` for the current step (unless it holds it, nothing was trained yet, or the step is
+        half applied), then raise :class:`TrainingInterrupted`."""
+        if not self._in_step and self._saved_step != self.step and self.step > 0:
+            self._write_checkpoint(periodic=True, best=False)
+        last = self.ckpt_dir / "last.pt"
+        raise TrainingInterrupted(self.step, last if last.exists() else None,
+                                  self._saved_step if last.exists() else None) from None
+
+    def _critical(self):
+        return self._guard.critical() if self._guard is not None else contextlib.nullcontext()
+
+    def _remove_orphans(self):
+        """Remove the temporaries of killed writers in this run directory (and say so)."""
+        dirs = [self.run_dir, self.ckpt_dir] + sorted(p for p in (self.run_dir / "logs").rglob("*") if p.is_dir())
+        for d in dirs:
+            for p in remove_orphans(d):
+                print(f"removed {p}: a temporary of an interrupted write whose process (pid {writer_of(p.name)[1]}) "
+                      "is gone", file=sys.stderr)
 
     # -- one step ------------------------------------------------------------------------------------
     def _train_step(self):
@@ -301,7 +384,9 @@ class Engine:
         loss.backward()
         loss_value = loss.detach()
         if self.dist.enabled:
-            loss_value = allreduce_grads(self.params, loss_value, self.dist.world_size)
+            # the Ctrl-C flag rides along with the gradients (every rank then stops at the same boundary)
+            loss_value, self._dist_stop = allreduce_grads(self.params, loss_value, self.dist.world_size,
+                                                          stop=self._stop_requested(local=True))
             if not torch.isfinite(loss_value):
                 self._nonfinite(step, "loss (on some rank)", batch, loss_td)
         grad_norm = None
@@ -325,7 +410,8 @@ class Engine:
             dump = {"step": step, "what": what, "batch": batch.detach().cpu().to_dict(),
                     "loss": {k: v.detach().cpu() for k, v in loss_td.items() if isinstance(v, torch.Tensor)}}
             atomic_torch_save(dump, path)
-        raise NonFiniteLossError(step, what, None if path is None else str(path))
+        last = self.ckpt_dir / "last.pt"
+        raise NonFiniteLossError(step, what, None if path is None else str(path), str(last) if last.exists() else None)
 
     # -- evaluation ----------------------------------------------------------------------------------
     def _eval_enabled(self) -> bool:
@@ -338,8 +424,12 @@ class Engine:
             model = self.eval_model
             was_training = model.training
             model.eval()
+            # a Ctrl-C abandons the evaluation at once (its result is disposable); in DDP the other ranks wait
+            # in the broadcast below, so there it is only recorded
+            cut_short = self._guard.interruptible() if self._guard is not None and not self.dist.enabled \
+                else contextlib.nullcontext()
             try:
-                with state.isolated_rng(self.device), torch.no_grad():
+                with cut_short, state.isolated_rng(self.device), torch.no_grad():
                     metrics = dict(self.evaluate_fn(model, self.step))
             finally:
                 model.train(was_training)
@@ -352,8 +442,7 @@ class Engine:
             if self.best is None or sr >= self.best["success_rate"]:
                 self.best = {"step": self.step, "success_rate": sr}
                 improved = True
-            for k, v in metrics.items():
-                self._scalars.add(f"eval/{k}", v, self.step)
+            self._scalars.log("eval", {f"eval/{k}": v for k, v in metrics.items()}, self.step)
             if bar is not None:
                 bar.set_postfix(self._postfix(), refresh=False)
         if self.dist.enabled:
@@ -362,14 +451,14 @@ class Engine:
 
     # -- checkpoints ---------------------------------------------------------------------------------
     def _write_checkpoint(self, periodic: bool, best: bool):
-        data = state.payload(self)  # collective in DDP (RNG gather): every rank calls it
-        if not self.dist.is_main:
-            return None
-        written = state.write_checkpoints(self.ckpt_dir, self.step, data, periodic=periodic, best=best,
-                                          keep=self.cfg.keep_checkpoints)
-        if periodic:  # a resume starts here: the scalars up to this step are final
-            self._scalars.commit()
-        return written
+        with self._critical():  # a Ctrl-C during the write is honoured after it
+            data = state.payload(self)  # collective in DDP (RNG gather): every rank calls it
+            if periodic:
+                self._saved_step = self.step
+            if not self.dist.is_main:
+                return None
+            return state.write_checkpoints(self.ckpt_dir, self.step, data, periodic=periodic, best=best,
+                                           keep=self.cfg.keep_checkpoints)
 
     # -- logging -------------------------------------------------------------------------------------
     def _make_logger(self, resumed: bool):
@@ -401,7 +490,6 @@ class Engine:
         for k, v in loss_td.items():
             if isinstance(k, str) and isinstance(v, torch.Tensor) and v.numel() == 1:
                 scalars[f"train/{k}"] = float(v.detach())
-        for k, v in scalars.items():
-            self._scalars.add(k, v, self.step)
+        self._scalars.log("train", scalars, self.step)
         if bar is not None:
             bar.set_postfix(self._postfix(), refresh=False)

@@ -31,6 +31,7 @@ from torchrl.checkpoint import GlobalRNGState
 
 from torchrl_frmd.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_frmd.engine.distributed import all_gather_object
+from torchrl_frmd.files import writer_tag
 from torchrl_frmd.presets import resume_mismatches
 
 __all__ = ["ResumeError", "sampler_generator", "rng_state", "set_rng_state", "isolated_rng", "payload",
@@ -135,8 +136,7 @@ def payload(engine) -> dict:
 
 def link_or_copy(src: pathlib.Path, dst: pathlib.Path) -> None:
     """Make ``dst`` a hard link of ``src`` atomically (copy when links are unsupported)."""
-    tmp = dst.with_name(f".{dst.name}.{os.getpid()}.tmp")
-    tmp.unlink(missing_ok=True)
+    tmp = dst.with_name(f".{dst.name}.{writer_tag()}.tmp")
     try:
         os.link(src, tmp)
     except OSError:

@@ -3,22 +3,26 @@
 Every flag comes from the stage: ``--preset`` from ``Stage.presets``, one ``--field-name`` per field of
 ``Stage.config`` (:func:`torchrl_frmd.presets.add_config_args`), one ``--<input>`` per ``Stage.inputs``; a new
 registered stage gets its command with no edit here. Under ``torchrun`` the process group is set up here
-(:func:`torchrl_frmd.engine.init_distributed`) and torn down at the end.
+(:func:`torchrl_frmd.engine.init_distributed`) and torn down at the end. Ctrl-C (:mod:`torchrl_frmd.interrupt`):
+before training it stops at once (nothing written); during training the engine stops at the next step boundary,
+writes ``last.pt`` and the command prints the ``--resume`` command line and exits 130.
 """
 
 from __future__ import annotations
 
 import argparse
 import pathlib
+import shlex
 import sys
 from typing import Sequence
 
 from torchrl_frmd.checkpoint import CheckpointError
-from torchrl_frmd.engine import NonFiniteLossError
+from torchrl_frmd.engine import NonFiniteLossError, TrainingInterrupted
 from torchrl_frmd.engine.distributed import destroy_distributed, init_distributed
-from torchrl_frmd.presets import add_config_args, config_from_args
+from torchrl_frmd.interrupt import sigint_guard
+from torchrl_frmd.presets import add_config_args, check_finite_config, config_from_args
 from torchrl_frmd.registry import get_stage, stage_names
-from torchrl_frmd.stages.run import run_stage
+from torchrl_frmd.stages.run import BatchTooLargeError, build_engine
 
 __all__ = ["train_cli", "cli_train", "cli_train_teacher", "cli_distill", "cli_train_dp", "stage_parser"]
 
@@ -36,6 +40,8 @@ def stage_parser(name: str, prog: str | None = None) -> argparse.ArgumentParser:
                    help="field values to start from (see torchrl_frmd.presets); flags below override them")
     p.add_argument("--resume", action="store_true",
                    help="continue RUN_DIR/checkpoints/last.pt exactly (the config must match)")
+    p.add_argument("--allow-large-batch", action="store_true",
+                   help="accept a --batch-size larger than the dataset's windows (each batch then repeats windows)")
     for item in stage.inputs:
         p.add_argument(f"--{item.replace('_', '-')}", dest=f"input_{item}", required=True,
                        help=f"{item} run directory or checkpoint file (trained by the {item!r} stage)")
@@ -44,28 +50,53 @@ def stage_parser(name: str, prog: str | None = None) -> argparse.ArgumentParser:
 
 
 def train_cli(name: str, argv: Sequence[str], prog: str | None = None) -> int:
-    """Parse ``argv`` for stage ``name``, train it with :func:`run_stage`; returns the exit code."""
+    """Parse ``argv`` for stage ``name``, train it (:func:`~torchrl_frmd.stages.run.build_engine`); the exit code.
+
+    0 done, 1 an error (named), 2 a bad flag value, 130 Ctrl-C (after ``last.pt`` is written; the message gives the
+    ``--resume`` command).
+    """
     prog = prog or f"frmd train {name}"
+    argv = list(argv)
     stage = get_stage(name)
-    args = stage_parser(name, prog).parse_args(list(argv))
+    args = stage_parser(name, prog).parse_args(argv)
     try:
         base = stage.preset(args.preset) if args.preset else stage.config()
         cfg = config_from_args(base, args)
+        check_finite_config(cfg)
     except ValueError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 2
     inputs = {item: getattr(args, f"input_{item}") for item in stage.inputs}
+    resume_cmd = " ".join([prog] + [shlex.quote(a) for a in argv] + ([] if args.resume else ["--resume"]))
     ctx = init_distributed(cfg.device)
-    try:
-        res = run_stage(name, args.data, args.out, cfg, resume=args.resume, **inputs)
-    except (ValueError, CheckpointError, NonFiniteLossError, FileNotFoundError, ImportError) as e:
-        print(f"{prog}: error: {e}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print(f"{prog}: interrupted; continue with the same command plus --resume", file=sys.stderr)
-        return 130
-    finally:
-        destroy_distributed(ctx)
+    with sigint_guard() as guard:
+        try:
+            with guard.interruptible():  # nothing to save yet: Ctrl-C stops here at once
+                engine = build_engine(name, args.data, args.out, cfg, allow_large_batch=args.allow_large_batch,
+                                      **inputs)
+            res = engine.run(resume=args.resume)
+        except TrainingInterrupted as e:
+            if ctx.is_main:
+                nxt = (f"continue with:\n  {resume_cmd}" if e.checkpoint is not None else
+                       "start again with the same command")
+                print(f"{prog}: {e}; {nxt}", file=sys.stderr)
+            return 130
+        except BatchTooLargeError as e:
+            print(f"{prog}: error: {e}", file=sys.stderr)
+            return 2
+        except (ValueError, CheckpointError, NonFiniteLossError, FileNotFoundError, ImportError) as e:
+            if not guard.requested:
+                print(f"{prog}: error: {e}", file=sys.stderr)
+                return 1
+            print(f"{prog}: interrupted before training started; nothing was written", file=sys.stderr)
+            return 130
+        except BaseException as e:
+            if not (guard.requested or isinstance(e, KeyboardInterrupt)):
+                raise
+            print(f"{prog}: interrupted before training started; nothing was written", file=sys.stderr)
+            return 130
+        finally:
+            destroy_distributed(ctx)
     if ctx.is_main:
         best = "n/a" if res.best_success_rate is None else f"{res.best_success_rate:.2f} at step {res.best_step}"
         print(f"{prog}: {res.step} steps in {res.seconds:.0f} s; final loss {res.losses[-1] if res.losses else 'n/a'}; "

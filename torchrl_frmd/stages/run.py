@@ -27,12 +27,13 @@ from torchrl_frmd.data.info import DatasetInfo
 from torchrl_frmd.engine import Engine, TrainResult
 from torchrl_frmd.engine.distributed import current_dist
 from torchrl_frmd.envs import make_env
-from torchrl_frmd.presets import TrainConfig
+from torchrl_frmd.presets import TrainConfig, check_finite_config
 from torchrl_frmd.registry import get_stage
 from torchrl_frmd.stages.base import TrainingSetup
 from torchrl_frmd.tasks import validation_seeds
 
-__all__ = ["run_stage", "rollout_evaluator", "checkpoint_metadata", "build_stage"]
+__all__ = ["run_stage", "build_engine", "BatchTooLargeError", "rollout_evaluator", "checkpoint_metadata",
+           "build_stage"]
 
 
 def rollout_evaluator(policy_factory: Callable[[nn.Module], nn.Module], task: str, *, episodes: int,
@@ -93,8 +94,50 @@ def build_stage(name: str, dataset, cfg: TrainConfig, **inputs) -> TrainingSetup
     return TrainingSetup(*stage.build(dataset, cfg, **inputs))
 
 
+class BatchTooLargeError(ValueError):
+    """``batch_size`` exceeds the training windows of this rank's shard (each batch would repeat windows)."""
+
+
+def build_engine(name: str, data: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig | str | None = None, *,
+                 allow_large_batch: bool = True, **inputs) -> Engine:
+    """Everything of :func:`run_stage` before the loop: seed, dataset, builder, evaluator, ``Engine`` (not run).
+
+    Raises:
+        BatchTooLargeError: ``allow_large_batch=False`` and ``cfg.batch_size`` exceeds this rank's windows.
+    """
+    stage = get_stage(name)
+    if cfg is None or isinstance(cfg, str):
+        cfg = stage.preset(cfg or "cpu-small")
+    check_finite_config(cfg)
+    ctx = current_dist()
+    if cfg.num_threads > 0:
+        torch.set_num_threads(cfg.num_threads)
+    torch.manual_seed(cfg.seed)  # identical model init on every rank (and for every caller)
+    dataset = DemoDataset(data, batch_size=cfg.batch_size, horizon=getattr(cfg, "horizon", 12),
+                          frame_stack=getattr(cfg, "frame_stack", 3), rank=ctx.rank, world_size=ctx.world_size,
+                          seed=cfg.seed)
+    windows = (len(dataset) - ctx.rank + ctx.world_size - 1) // ctx.world_size  # this rank's shard
+    if cfg.batch_size > windows and not allow_large_batch:
+        shard = " in this process's shard" if ctx.enabled else ""
+        raise BatchTooLargeError(
+            f"--batch-size {cfg.batch_size} is larger than the {windows} training windows{shard} of {data}: each "
+            f"batch would repeat every window about {cfg.batch_size / max(windows, 1):.0f} times, for memory and "
+            f"time but no new data. Use --batch-size {windows} or less, or pass --allow-large-batch")
+    setup = build_stage(name, dataset, cfg, **inputs)
+    info = dataset.info
+    evaluate = None
+    if setup.policy_factory is not None and cfg.eval_episodes > 0 and info.task:
+        evaluate = rollout_evaluator(setup.policy_factory, info.task, episodes=cfg.eval_episodes,
+                                     obs_mode=info.obs_mode, frame_stack=getattr(cfg, "frame_stack", 3),
+                                     image_size=info.image_shape[-1] if info.image_shape else None,
+                                     max_steps=cfg.eval_max_steps or None)
+    return Engine(setup.loss_module, dataset, cfg, model=setup.model, run_dir=out, kind=stage.kind,
+                  target_updater=setup.target_updater, evaluate=evaluate, normalizer=dataset.normalizer,
+                  metadata=checkpoint_metadata(dataset), checkpoint_extra=setup.checkpoint_extra)
+
+
 def run_stage(name: str, data: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig | str | None = None, *,
-              resume: bool = False, **inputs) -> TrainResult:
+              resume: bool = False, allow_large_batch: bool = True, **inputs) -> TrainResult:
     """Train stage ``name`` on the demo dataset ``data`` into the run directory ``out``.
 
     Args:
@@ -106,32 +149,14 @@ def run_stage(name: str, data: str | os.PathLike, out: str | os.PathLike, cfg: T
 
     Keyword Args:
         resume: continue ``out/checkpoints/last.pt`` exactly (the config must match).
+        allow_large_batch: accept a ``batch_size`` above the dataset's windows (``False``: :class:`BatchTooLargeError`).
         **inputs: the checkpoints the stage trains from (``Stage.inputs``), e.g. ``teacher=RUN_DIR``.
 
     Returns:
-        The engine's :class:`~torchrl_frmd.engine.TrainResult`.
+        The engine's :class:`~torchrl_frmd.engine.TrainResult` (on Ctrl-C it writes ``last.pt`` and raises
+        :class:`~torchrl_frmd.engine.TrainingInterrupted`).
 
     Under ``torchrun`` (an initialised process group) each rank trains on its shard of the demos.
     """
-    stage = get_stage(name)
-    if cfg is None or isinstance(cfg, str):
-        cfg = stage.preset(cfg or "cpu-small")
-    ctx = current_dist()
-    if cfg.num_threads > 0:
-        torch.set_num_threads(cfg.num_threads)
-    torch.manual_seed(cfg.seed)  # identical model init on every rank (and for every caller)
-    dataset = DemoDataset(data, batch_size=cfg.batch_size, horizon=getattr(cfg, "horizon", 12),
-                          frame_stack=getattr(cfg, "frame_stack", 3), rank=ctx.rank, world_size=ctx.world_size,
-                          seed=cfg.seed)
-    setup = build_stage(name, dataset, cfg, **inputs)
-    info = dataset.info
-    evaluate = None
-    if setup.policy_factory is not None and cfg.eval_episodes > 0 and info.task:
-        evaluate = rollout_evaluator(setup.policy_factory, info.task, episodes=cfg.eval_episodes,
-                                     obs_mode=info.obs_mode, frame_stack=getattr(cfg, "frame_stack", 3),
-                                     image_size=info.image_shape[-1] if info.image_shape else None,
-                                     max_steps=cfg.eval_max_steps or None)
-    engine = Engine(setup.loss_module, dataset, cfg, model=setup.model, run_dir=out, kind=stage.kind,
-                    target_updater=setup.target_updater, evaluate=evaluate, normalizer=dataset.normalizer,
-                    metadata=checkpoint_metadata(dataset), checkpoint_extra=setup.checkpoint_extra)
+    engine = build_engine(name, data, out, cfg, allow_large_batch=allow_large_batch, **inputs)
     return engine.run(resume=resume)
