@@ -48,25 +48,22 @@ def test_light_preset_and_alias():
 
 
 def test_encoder_backbone_attends_everywhere_and_reads_out_the_sigma_token():
-    net = _net("encoder").eval()
+    torch.manual_seed(0)
+    net = _net("encoder", dropout_attn=0.0).eval()
     enc = net.backbone
     assert isinstance(enc.layers, nn.TransformerEncoder) and enc.readout == "sigma"
-    with torch.no_grad():  # away from the N(0, 0.02) init, under which attention is nearly uniform and tiny
-        for p in enc.parameters():
-            p.normal_(0.0, 0.3)
-    memory, actions = torch.randn(5, 2 + M, 32), torch.randn(5, H, 32)
+    memory, actions = torch.randn(5, 2 + M, 32), torch.randn(5, H, 32, requires_grad=True)
     out = enc(actions, memory)
-    # full attention: the sigma token's output moves with the first action token and with the last one
-    for i in (0, H - 1):
-        a2 = actions.clone()
-        a2[:, i] += 1
-        assert not torch.allclose(enc(a2, memory), out)
+    # full attention: the sigma token's output has a gradient from every action token, the first and the last
+    (grad,) = torch.autograd.grad(out.sum(), actions)
+    assert bool((grad.abs().sum(dim=(0, 2)) > 0).all())
     # the read-out is token 0 of the full sequence (the sigma token), not the last token or the mean
-    full = enc.layers(torch.cat([enc.memory_mlp(memory), actions], dim=1))
-    torch.testing.assert_close(out, full[:, 0])
-    pool = _net("encoder_pool").eval()
-    pool.load_state_dict(net.state_dict())
-    torch.testing.assert_close(pool.backbone(actions, memory), full.mean(dim=1))
+    with torch.no_grad():
+        full = enc.layers(torch.cat([enc.memory_mlp(memory), actions], dim=1))
+        torch.testing.assert_close(out, full[:, 0])
+        pool = _net("encoder_pool", dropout_attn=0.0).eval()
+        pool.load_state_dict(net.state_dict())
+        torch.testing.assert_close(pool.backbone(actions, memory), full.mean(dim=1))
     assert net.config["backbone"] == "encoder" and MPDDenoiser.from_config(net.config).backbone.readout == "sigma"
 
 
