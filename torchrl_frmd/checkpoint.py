@@ -118,15 +118,16 @@ def to_plain(obj: Any) -> Any:
     raise TypeError(f"cannot store an object of type {type(obj).__name__} in a checkpoint: {obj!r:.80}")
 
 
-def atomic_torch_save(obj: Any, path: str | os.PathLike) -> pathlib.Path:
-    """``torch.save(obj, path)`` through a temp file ``.<name>.<writer>.tmp`` beside it and ``os.replace``."""
+def _atomic_write(path: str | os.PathLike, mode: str, write) -> pathlib.Path:
+    """Open a temp file ``.<name>.<writer>.tmp`` beside ``path`` (``mode`` "wb"/"w"), ``write(f)``, fsync and
+    ``os.replace`` it onto ``path``; the temp file is removed on any failure, Ctrl-C included."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.parent / f".{path.name}.{writer_tag()}.tmp"
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the usual permissions (umask applies)
     try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
+        with os.fdopen(fd, mode) as f:
+            write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -139,23 +140,14 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> pathlib.Path:
     return path
 
 
+def atomic_torch_save(obj: Any, path: str | os.PathLike) -> pathlib.Path:
+    """``torch.save(obj, path)`` through a temp file ``.<name>.<writer>.tmp`` beside it and ``os.replace``."""
+    return _atomic_write(path, "wb", lambda f: torch.save(obj, f))
+
+
 def atomic_write_text(path: str | os.PathLike, text: str) -> pathlib.Path:
     """Write ``text`` to ``path`` through a temp file ``.<name>.<writer>.tmp`` beside it and ``os.replace``."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.parent / f".{path.name}.{writer_tag()}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the usual permissions (umask applies)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
+    return _atomic_write(path, "w", lambda f: f.write(text))
 
 
 def save_checkpoint(path: str | os.PathLike, payload: Mapping[str, Any]) -> pathlib.Path:
