@@ -88,17 +88,24 @@ def test_actor_one_network_evaluation_and_env_scale():
     chunk = out["action_chunk"]
     assert chunk.shape == (3, H, D) and out["mp", "params"].shape == (3, D, 13)
     assert bool((chunk >= norm.action_min - 1e-6).all() and (chunk <= norm.action_max + 1e-6).all())
-    # the chunk is the consistency map of the fixed latent at σ_max, un-normalised (design.md: env scale out)
+    # the chunk is the ProDMP part D_θ of the consistency map of the fixed latent at σ_max, un-normalised
+    # (design.md: env scale out), and so the trajectory of the emitted params ...
     obs_n, _, y0, dy0, _ = actor.normalized_inputs(td)
+    latent, s_max = 10.0 * fixed_latent((3, H, D)), torch.full((3, 1, 1), 10.0)
     with torch.no_grad():
-        f, _ = actor.consistency_model(10.0 * fixed_latent((3, H, D)), torch.full((3, 1, 1), 10.0), obs_n, y0, dy0)
-    expected = norm.unnormalize_action(f).clamp(norm.action_min, norm.action_max)
-    torch.testing.assert_close(chunk, expected)
+        f, _ = actor.consistency_model(latent, s_max, obs_n, y0, dy0)
+        d_theta, params = counting(latent, s_max, obs_n, y0, dy0)
+    env = lambda a: norm.unnormalize_action(a).clamp(norm.action_min, norm.action_max)  # noqa: E731
+    torch.testing.assert_close(chunk, env(d_theta))
+    torch.testing.assert_close(chunk, env(counting.net.decoder(params, y0, dy0)))
+    # ... which is Eq. 11's c_skip·x + c_out·D_θ up to c_skip(σ_max) = 2.5e-7 times the latent
+    torch.testing.assert_close(chunk, env(f), atol=5e-5, rtol=0)
+    assert not torch.allclose(chunk, env(f), atol=1e-8, rtol=0)
     # ... and of the zero latent when asked for (the behaviour before 2026-12-15)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         zero_chunk = actor.set_deterministic_latent("zero")(_env_td())["action_chunk"]
-        f0, _ = actor.consistency_model(torch.zeros(3, H, D), torch.full((3, 1, 1), 10.0), obs_n, y0, dy0)
-    torch.testing.assert_close(zero_chunk, norm.unnormalize_action(f0).clamp(norm.action_min, norm.action_max))
+        f0, _ = counting(torch.zeros(3, H, D), torch.full((3, 1, 1), 10.0), obs_n, y0, dy0)
+    torch.testing.assert_close(zero_chunk, env(f0))
     assert not torch.allclose(zero_chunk, chunk)
     actor.set_deterministic_latent("fixed")
     with pytest.raises(ValueError, match="deterministic_latent"):

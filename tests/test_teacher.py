@@ -245,7 +245,7 @@ def test_compiled_fast_path_matches_eager(backend):
     keys = set(teacher.state_dict())
     td = _env_td(3)
     calls = []
-    net.register_forward_hook(lambda *a: calls.append(1))  # counts eager denoiser evaluations
+    net.head.register_forward_hook(lambda *a: calls.append(1))  # counts eager denoiser evaluations (one head each)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         ref = teacher(td.clone())
         assert len(calls) == teacher.nfe

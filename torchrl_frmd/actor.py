@@ -33,8 +33,9 @@ from typing import Sequence
 
 import torch
 from torch import nn
-from tensordict.nn import InteractionType
+from tensordict.nn import InteractionType, TensorDictSequential
 
+from torchrl_frmd.modules import ConsistencyHead, policy_sequential
 from torchrl_frmd.networks import ConsistencyModel
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.policy import ChunkPolicy
@@ -90,6 +91,12 @@ class FRMDActor(ChunkPolicy):
     :func:`~torchrl_frmd.policy.fixed_latent` under ``DETERMINISTIC``, also for each re-noising; Gaussian under
     ``RANDOM``).
 
+    The emitted chunk is the ProDMP trajectory of the emitted ``("mp","params")``: at the last level the
+    consistency function ``c_skip·x + c_out·D_θ`` (Eq. 11) is read as its ProDMP part ``D_θ``, since
+    ``c_skip(σ_max) = 2.5e-7`` (β = 100) and the skip term would add only that fraction of the latent's white noise
+    (< 1e-5 of the action range) to a trajectory that otherwise meets the initial conditions exactly and can be
+    re-decoded at any rate (``upsample``, :mod:`torchrl_frmd.modules`).
+
     Args:
         consistency_model: the student :class:`ConsistencyModel` (normalised space).
         normalizer: the dataset's :class:`~torchrl_frmd.normalize.Normalizer`.
@@ -106,6 +113,8 @@ class FRMDActor(ChunkPolicy):
         default_interaction_type: what ``interaction_type() is None`` means for the initial noise.
         on_nonfinite: ``"raise"`` (default) or ``"hold"`` the last commanded action when an input or the chunk
             is NaN/inf (:class:`~torchrl_frmd.policy.ChunkPolicy`).
+        upsample: emit ``upsample * H`` positions at ``dt / upsample`` for an env that steps that much faster
+            (:meth:`~torchrl_frmd.policy.ChunkPolicy.set_upsample`).
 
     Examples:
         >>> import torch
@@ -131,7 +140,7 @@ class FRMDActor(ChunkPolicy):
                  num_steps: int = 1, sigma_max: float | None = None, sigmas: Sequence[float] | None = None,
                  horizon: int | None = None, use_pixels: bool | None = None, use_state: bool | None = None,
                  clip: bool = True, default_interaction_type: InteractionType = InteractionType.RANDOM,
-                 on_nonfinite: str = "raise"):
+                 on_nonfinite: str = "raise", upsample: int = 1):
         use_pixels = bool(getattr(consistency_model, "uses_pixels", False)) if use_pixels is None else bool(use_pixels)
         use_state = bool(getattr(consistency_model, "uses_state", True)) if use_state is None else bool(use_state)
         super().__init__(normalizer, dt, use_state=use_state, use_pixels=use_pixels, clip=clip,
@@ -153,6 +162,42 @@ class FRMDActor(ChunkPolicy):
         self.horizon = horizon if horizon is not None else _infer_horizon(consistency_model.denoiser)
         if self.horizon is None:
             raise ValueError("cannot infer the chunk length from the denoiser; pass horizon=")
+        self.set_upsample(upsample)
+
+    def prodmp_decoder(self):
+        """The denoiser's :class:`~torchrl_frmd.prodmp.ProDMPDecoder` (``None`` for a toy denoiser without one)."""
+        return getattr(self.consistency_model.denoiser, "decoder", None)
+
+    def sequential(self) -> TensorDictSequential:
+        """This actor as a ``TensorDictSequential`` of its parts, sharing its weights (:mod:`torchrl_frmd.modules`).
+
+        ``PolicyInputs -> ObservationEncoderModule -> InitialLatent -> ConsistencyHead -> ProDMPDecoderModule ->
+        ChunkOutput``: the same chunk as calling the actor (one-step FRMD; within float tolerance, tested), with
+        every intermediate key in the tensordict. Take it apart (``seq[1]`` is the encoder), swap a part, rebuild
+        with ``TensorDictSequential(*parts)``. Only ``num_steps = 1``.
+
+        Examples:
+            >>> import torch
+            >>> from tensordict import TensorDict
+            >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+            >>> from torchrl_frmd.networks import MPDDenoiser
+            >>> net = MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32)
+            >>> actor = FRMDActor(ConsistencyModel(net), Normalizer.identity(5, 2), dt=0.1).eval()
+            >>> seq = actor.sequential()
+            >>> td = TensorDict({"observation": torch.randn(4, 3, 5), ("mp", "prev_action"): torch.zeros(4, 2, 2),
+            ...                  ("mp", "num_prev"): torch.ones(4, 1)}, [4])
+            >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
+            ...     a, b = actor(td.clone())["action_chunk"], seq(td.clone())
+            >>> bool(torch.allclose(a, b["action_chunk"], atol=1e-5)), b["mp", "embedding"].shape
+            (True, torch.Size([4, 3, 5]))
+        """
+        if self.num_steps != 1:
+            raise ValueError(f"sequential() composes the one-step actor; this one takes {self.num_steps} steps")
+        net = self.consistency_model.denoiser
+        if self.prodmp_decoder() is None or not hasattr(net, "encode"):
+            raise ValueError("sequential() needs an MPDDenoiser-like network (encode, params_from_features, decoder)")
+        return policy_sequential(self, ConsistencyHead(self.consistency_model), net.encoder, net.decoder,
+                                 (self.horizon, self.normalizer.action_dim), self.sigma_max)
 
     @property
     def nfe(self) -> int:
@@ -163,16 +208,26 @@ class FRMDActor(ChunkPolicy):
     def _generate(self, observation, pixels, init_pos, init_vel):
         b, d = init_pos.shape  # (B, D)
         net = self.consistency_model.denoiser
-        x = self.noise((b, self.horizon, d), self.sigma_max, like=init_pos)  # (B, H, D), N(0, σ_max²) or 0
+        split = hasattr(net, "params_from_features")  # MPDDenoiser: encode the observation once per chunk
+        features = net.encode(observation, pixels) if split else None  # (B, m, E)
+        x = self.noise((b, self.horizon, d), self.sigma_max, like=init_pos)  # (B, H, D), N(0, σ_max²) or fixed
         params = None
+        last = len(self.sigmas) - 1
         for i, sigma in enumerate(self.sigmas):
             if i > 0:  # multistep: re-noise the estimate to level σ_i (Song et al. 2023, Algorithm 1)
                 std = (sigma ** 2 - self.consistency_model.sigma_min ** 2) ** 0.5
                 x = x + self.noise(x.shape, std, like=x)  # (B, H, D)
             s = torch.full((b, 1, 1), sigma, device=x.device, dtype=x.dtype)  # (B, 1, 1)
-            x0, params = net(x, s, observation, init_pos, init_vel, pixels)  # (B, H, D), (B, D, N+1)
-            c_skip, c_out = self.consistency_model.scalings(sigma)  # python floats (edm.consistency_scalings)
-            x = x0 * c_out + x * c_skip  # f_θ = c_skip·x + c_out·D_θ (Eq. 11)
+            if split:
+                params = net.params_from_features(x, s, features, init_pos, init_vel)  # (B, D, N+1)
+                x0 = net.decoder(params, init_pos, init_vel)  # (B, H, D)
+            else:
+                x0, params = net(x, s, observation, init_pos, init_vel, pixels)  # (B, H, D), (B, D, N+1)
+            if i == last and params is not None:
+                x = x0  # the chunk is the ProDMP trajectory of ("mp","params") (class docstring)
+            else:
+                c_skip, c_out = self.consistency_model.scalings(sigma)  # python floats (edm.consistency_scalings)
+                x = x0 * c_out + x * c_skip  # f_θ = c_skip·x + c_out·D_θ (Eq. 11)
         return (x, params) if params is not None else x
 
     # -- deployment: compile() / eager() come from ChunkPolicy (the whole call as one graph) -------------

@@ -347,13 +347,22 @@ class MPDDenoiser(nn.Module):
                        dict(params=enc_no_decay, weight_decay=0.0)]
         return [g for g in groups if g["params"]]
 
-    # -- forward -------------------------------------------------------------------------------------
-    def forward(self, x: torch.Tensor, sigma: torch.Tensor | float, observation: torch.Tensor | None,
-                init_pos: torch.Tensor, init_vel: torch.Tensor, pixels: torch.Tensor | None = None):
-        """Denoise ``x`` (B, H, D) at noise level ``sigma`` -> ``(traj (B, H, D), params (B, D, N+1))``.
+    # -- forward: encode (once per observation) -> params_from_features (per noise level) -> decoder -----
+    def encode(self, observation: torch.Tensor | None, pixels: torch.Tensor | None = None) -> torch.Tensor:
+        """Per-frame observation features (B, m, E) from the normalised ``observation`` (B, m, S) and/or raw
+        ``pixels``. They do not depend on the noise level, so a sampler computes them once per chunk."""
+        feats = self.encoder(observation, pixels)  # (B, m, E)
+        if feats.shape[1] != self.obs_frames:
+            raise ValueError(f"expected {self.obs_frames} observation frames, got {tuple(feats.shape[:2])}")
+        return feats
 
-        All inputs are in normalised space: ``observation`` (B, m, S), ``init_pos``/``init_vel`` (B, D);
-        ``pixels`` (B, m, [C,] 3, h, w) uint8 raw.
+    def params_from_features(self, x: torch.Tensor, sigma: torch.Tensor | float, features: torch.Tensor,
+                             init_pos: torch.Tensor, init_vel: torch.Tensor) -> torch.Tensor:
+        """ProDMP parameters (B, D, N+1) of the denoised chunk: the tokens, the backbone and the head.
+
+        ``x`` (B, H, D) is the noisy chunk at ``sigma``, ``features`` (B, m, E) comes from :meth:`encode`, and
+        ``init_pos``/``init_vel`` (B, D) are the normalised initial conditions. ``decoder(params, init_pos,
+        init_vel)`` is the denoised chunk (:meth:`forward`).
         """
         b = x.shape[0]
         if x.shape[1:] != (self.horizon, self.action_dim):
@@ -361,21 +370,29 @@ class MPDDenoiser(nn.Module):
         if init_pos.shape != (b, self.action_dim) or init_vel.shape != (b, self.action_dim):
             raise ValueError(f"init_pos/init_vel must be ({b}, {self.action_dim}), got {tuple(init_pos.shape)} "
                              f"and {tuple(init_vel.shape)}")
+        if features.shape[:2] != (b, self.obs_frames):
+            raise ValueError(f"expected {self.obs_frames} observation frames for batch {b}, "
+                             f"got {tuple(features.shape[:2])}")
         sigma = as_batch_sigma(sigma, b, x)  # (B,)
         _, _, c_in, c_noise = edm.trajectory_scalings(sigma, self.sigma_data)  # each (B,)
-        feats = self.encoder(observation, pixels)  # (B, m, E)
-        if feats.shape[:2] != (b, self.obs_frames):
-            raise ValueError(f"expected {self.obs_frames} observation frames for batch {b}, "
-                             f"got {tuple(feats.shape[:2])}")
         init = torch.cat([init_pos, init_vel * self.init_vel_scale], dim=-1)  # (B, 2D)
         memory = torch.cat([self.sigma_emb(c_noise.reshape(b))[:, None], self.init_emb(init)[:, None],
-                            self.obs_emb(feats)], dim=1)  # (B, 2 + m, d)
+                            self.obs_emb(features)], dim=1)  # (B, 2 + m, d)
         memory = self.drop(memory + self.memory_pos)
         actions = self.drop(self.action_emb(c_in.reshape(b, 1, 1) * x) + self.action_pos)  # (B, H, d)
         h = self.head_norm(self.backbone(actions, memory))  # (B, d)
-        params = self.head(h).reshape(b, self.action_dim, self.num_basis + 1)  # (B, D, N+1)
-        traj = self.decoder(params, init_pos, init_vel)  # (B, H, D)
-        return traj, params
+        return self.head(h).reshape(b, self.action_dim, self.num_basis + 1)  # (B, D, N+1)
+
+    def forward(self, x: torch.Tensor, sigma: torch.Tensor | float, observation: torch.Tensor | None,
+                init_pos: torch.Tensor, init_vel: torch.Tensor, pixels: torch.Tensor | None = None):
+        """Denoise ``x`` (B, H, D) at noise level ``sigma`` -> ``(traj (B, H, D), params (B, D, N+1))``.
+
+        All inputs are in normalised space: ``observation`` (B, m, S), ``init_pos``/``init_vel`` (B, D);
+        ``pixels`` (B, m, [C,] 3, h, w) uint8 raw. The same as :meth:`encode`, :meth:`params_from_features`
+        and ``decoder`` in turn (the three parts :mod:`torchrl_frmd.modules` wraps as TensorDictModules).
+        """
+        params = self.params_from_features(x, sigma, self.encode(observation, pixels), init_pos, init_vel)
+        return self.decoder(params, init_pos, init_vel), params  # (B, H, D), (B, D, N+1)
 
 
 class ConsistencyModel(nn.Module):

@@ -158,6 +158,7 @@ class ChunkPolicy(TensorDictModuleBase):
                  writes_params: bool = True, on_nonfinite: str = "raise"):
         super().__init__()
         self.on_nonfinite = on_nonfinite
+        self.upsample = 1
         self.normalizer = normalizer
         self.dt = float(dt)
         self.use_state, self.use_pixels, self.clip = use_state, use_pixels, clip
@@ -188,6 +189,29 @@ class ChunkPolicy(TensorDictModuleBase):
         if kind not in DETERMINISTIC_LATENTS:
             raise ValueError(f"deterministic_latent must be one of {DETERMINISTIC_LATENTS}, got {kind!r}")
         self.deterministic_latent = kind
+        return self
+
+    def prodmp_decoder(self):
+        """The :class:`~torchrl_frmd.prodmp.ProDMPDecoder` the chunks are decoded with, or ``None`` (a policy that
+        emits samples, not ProDMP parameters)."""
+        return None
+
+    def set_upsample(self, factor: int) -> "ChunkPolicy":
+        """Emit the chunk at ``dt / factor``: ``factor * H`` positions from the same ProDMP parameters.
+
+        Every ``factor``-th position is the chunk emitted at ``factor = 1``, bit for bit; the ones in between are
+        the same ProDMP trajectory at the finer times (:meth:`~torchrl_frmd.prodmp.ProDMPDecoder.decode_upsampled`).
+        The policy then expects its env to step ``factor`` times faster: ``("mp","prev_action")`` holds actions
+        ``dt / factor`` apart (the initial velocity uses that spacing) and the observation history stays at the
+        training rate (``make_env(..., control_upsample=factor)``, ``docs/design.md`` §Control-rate upsampling).
+        A policy without a ProDMP decoder (Diffusion Policy) emits samples at one fixed rate and refuses.
+        """
+        if isinstance(factor, bool) or int(factor) != factor or int(factor) < 1:
+            raise ValueError(f"upsample must be an integer >= 1, got {factor!r}")
+        if int(factor) > 1 and self.prodmp_decoder() is None:
+            raise ValueError(f"{type(self).__name__} emits samples at one fixed rate (no ProDMP parameters), so it "
+                             "cannot be upsampled; only ProDMP policies (MPDTeacher, FRMDActor) can")
+        self.upsample = int(factor)
         return self
 
     def set_seed(self, seed: int) -> "ChunkPolicy":
@@ -245,7 +269,9 @@ class ChunkPolicy(TensorDictModuleBase):
         if obs is not None:
             obs = self.normalizer.normalize_obs(obs if obs.dtype == torch.float32 else obs.float())
         prev = prev if prev.dtype == torch.float32 else prev.float()  # the network runs in float32
-        init_pos, init_vel = init_conditions(self.normalizer.normalize_action(prev), num_prev, self.dt)
+        # with upsample = k the env steps k times faster, so the two previous actions are dt / k apart
+        init_pos, init_vel = init_conditions(self.normalizer.normalize_action(prev), num_prev,
+                                             self.dt / self.upsample)
         return obs, pix, init_pos, init_vel
 
     def normalized_inputs(self, tensordict: TensorDictBase):
@@ -258,8 +284,11 @@ class ChunkPolicy(TensorDictModuleBase):
 
         This is what :meth:`compile` turns into one graph; random draws come from :meth:`noise`.
         """
-        out = self._generate(*self._normalize(obs, pix, prev, num_prev, is_init))
+        obs_n, pix, init_pos, init_vel = self._normalize(obs, pix, prev, num_prev, is_init)
+        out = self._generate(obs_n, pix, init_pos, init_vel)
         chunk_n, params = out if isinstance(out, tuple) else (out, None)
+        if self.upsample > 1:  # (B, k*H, D): the same ProDMP trajectory at dt / k (set_upsample)
+            chunk_n, _ = self.prodmp_decoder().decode_upsampled(params, init_pos, init_vel, self.upsample)
         chunk = self.normalizer.unnormalize_action(chunk_n)
         if self.clip:
             chunk = torch.clamp(chunk, self.normalizer.action_min, self.normalizer.action_max)
@@ -502,7 +531,8 @@ class _CompiledCall:
         # the key is built from shapes/dtypes directly: this runs on every call, so it stays a few microseconds
         key = (None if obs is None else (obs.shape, obs.dtype), None if pix is None else (pix.shape, pix.dtype),
                prev.shape, prev.dtype, prev.device, num_prev.shape, num_prev.dtype,
-               None if is_init is None else is_init.shape, zero, zero and policy.deterministic_latent, check)
+               None if is_init is None else is_init.shape, zero, zero and policy.deterministic_latent, check,
+               policy.upsample)
         entry = self._cache.get(key)
         if entry is None:
             fn, shapes = self._build(policy, obs, pix, prev, num_prev, is_init, check)

@@ -102,6 +102,11 @@ class ProDMPDecoder(nn.Module):
                  goal_scale: float = 1.0, precompute_dt: float = 0.01,
                  quadrature_step: float = 2e-4, dtype: torch.dtype | None = None):
         super().__init__()
+        self._args = dict(num_dof=num_dof, num_basis=num_basis, dt=dt, traj_steps=traj_steps, tau=tau, alpha=alpha,
+                          alpha_phase=alpha_phase, basis_bandwidth_factor=basis_bandwidth_factor,
+                          num_basis_outside=num_basis_outside, relative_goal=relative_goal,
+                          auto_scale_basis=auto_scale_basis, weights_scale=weights_scale, goal_scale=goal_scale,
+                          precompute_dt=precompute_dt, quadrature_step=quadrature_step, dtype=dtype)
         if num_dof < 1 or num_basis < 1 or traj_steps < 1:
             raise ValueError(f"num_dof, num_basis and traj_steps must be >= 1, got {num_dof}, {num_basis}, "
                              f"{traj_steps}")
@@ -271,6 +276,62 @@ class ProDMPDecoder(nn.Module):
             vel = self._combine(w, g, init_pos, init_vel, basis_vel, vel_g, vel_v0, vel_y0)
         return pos, vel
 
+    def upsampled(self, factor: int) -> "ProDMPDecoder":
+        """The same primitive decoded ``factor`` times as often: ``dt / factor``, ``factor * H`` output times over
+        the same ``tau`` (so the same parameters give the same motion, seen at a finer rate).
+
+        Examples:
+            >>> dec = ProDMPDecoder(num_dof=2, dt=0.05)
+            >>> fine = dec.upsampled(5)
+            >>> fine.traj_steps, round(fine.dt, 4), fine.tau == dec.tau
+            (60, 0.01, True)
+        """
+        factor = _check_factor(factor)
+        if factor == 1:
+            return self
+        args = dict(self._args, dt=self.dt / factor, traj_steps=self.traj_steps * factor, tau=self.tau)
+        return ProDMPDecoder(**args).to(self.pos_w.device)
+
+    def decode_upsampled(self, params: torch.Tensor, init_pos: torch.Tensor, init_vel: torch.Tensor,
+                         factor: int):
+        """Positions and velocities (*B, factor*H, D) at ``dt/factor, 2 dt/factor, ..., H dt``.
+
+        Every ``factor``-th sample (the times ``dt, 2dt, ...``) *is* :meth:`decode`'s output, bit for bit; the
+        samples in between come from the same closed form (Eqs. 2-3) at the finer times (:meth:`upsampled`,
+        within ~1e-6 of the exact DMP like :meth:`decode`). A controller running ``factor`` times faster than the
+        policy executes the chunk without interpolation.
+
+        Examples:
+            >>> import torch
+            >>> dec = ProDMPDecoder(num_dof=3, dt=0.05)
+            >>> p, y0, dy0 = torch.randn(4, 3, 13), torch.randn(4, 3), torch.randn(4, 3)
+            >>> pos, vel = dec.decode_upsampled(p, y0, dy0, 5)
+            >>> coarse, _ = dec.decode(p, y0, dy0)
+            >>> pos.shape, bool(torch.equal(pos[:, 4::5], coarse))
+            (torch.Size([4, 60, 3]), True)
+        """
+        factor = _check_factor(factor)
+        pos, vel = self.decode(params, init_pos, init_vel)  # (*B, H, D) each
+        if factor == 1:
+            return pos, vel
+        fine = self._fine_decoder(factor, pos)
+        fpos, fvel = fine.decode(params, init_pos, init_vel)  # (*B, k*H, D)
+
+        def interleave(f, c):  # (*B, k*H, D) with every k-th sample replaced by the coarse one
+            f = f.unflatten(-2, (self.traj_steps, factor))  # (*B, H, k, D)
+            return torch.cat([f[..., :-1, :], c.unsqueeze(-2)], dim=-2).flatten(-3, -2)
+
+        return interleave(fpos, pos), interleave(fvel, vel)
+
+    def _fine_decoder(self, factor: int, like: torch.Tensor) -> "ProDMPDecoder":
+        """:meth:`upsampled` decoders, cached per (factor, device, dtype) outside the module tree (so they are
+        not part of ``state_dict`` and cost nothing until used)."""
+        cache = self.__dict__.setdefault("_fine_cache", {})
+        key = (factor, like.device, like.dtype)
+        if key not in cache:
+            cache[key] = self.upsampled(factor).to(device=like.device, dtype=like.dtype)
+        return cache[key]
+
     def basis_matrix(self) -> torch.Tensor:
         """(H, N+1) position basis ``[Phi_w * scale, Phi_g * scale]`` at the output times."""
         return torch.cat([self.pos_w, self.pos_g[:, None]], dim=-1)
@@ -293,6 +354,12 @@ class ProDMPDecoder(nn.Module):
         rhs = torch.einsum("hn,...hd->...dn", a, residual)                      # (*B, D, N+1)
         sol = torch.linalg.solve(gram, rhs.unsqueeze(-1)).squeeze(-1)
         return sol.to(positions.dtype)
+
+
+def _check_factor(factor) -> int:
+    if isinstance(factor, bool) or int(factor) != factor or int(factor) < 1:
+        raise ValueError(f"the upsampling factor must be an integer >= 1, got {factor!r}")
+    return int(factor)
 
 
 def _cumulative_trapezoid(f: torch.Tensor, dx: float) -> torch.Tensor:

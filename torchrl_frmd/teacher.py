@@ -21,7 +21,9 @@ on PushCube the zero latent cost this teacher 17.5 points at 10 steps and 67.5 a
 (``docs/teacher.md`` §Initial latent). Use ``RANDOM`` with ``set_seed`` for reproducible *samples* of the
 whole distribution.
 
-Sampling always runs the denoiser in eval mode (no attention dropout) and without gradients.
+Sampling always runs the denoiser in eval mode (no attention dropout) and without gradients. The observation
+encoder runs once per chunk (its features do not depend on sigma); the tokens, backbone and head once per
+denoiser call.
 """
 
 from __future__ import annotations
@@ -30,9 +32,10 @@ import contextlib
 from typing import Any
 
 import torch
-from tensordict.nn import InteractionType
+from tensordict.nn import InteractionType, TensorDictSequential
 
 from torchrl_frmd import edm
+from torchrl_frmd.modules import DenoisingSampler, policy_sequential
 from torchrl_frmd.networks import MPDDenoiser
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.policy import ChunkPolicy, checkpoint_dt
@@ -73,6 +76,7 @@ class MPDTeacher(ChunkPolicy):
         default_interaction_type: what ``interaction_type() is None`` means for the initial noise.
         on_nonfinite: ``"raise"`` (default) or ``"hold"`` the last commanded action when an input or the chunk
             is NaN/inf (:class:`~torchrl_frmd.policy.ChunkPolicy`).
+        upsample: emit ``upsample * H`` positions at ``dt / upsample`` (:meth:`ChunkPolicy.set_upsample`).
 
     Examples:
         >>> import torch
@@ -95,7 +99,8 @@ class MPDTeacher(ChunkPolicy):
                  sampler: str = "dpmpp_2m", schedule: str = "exponential", sigma_min: float = 0.05,
                  sigma_max: float = 10.0, rho: float = 7.0, use_pixels: bool | None = None,
                  use_state: bool | None = None, clip: bool = True,
-                 default_interaction_type: InteractionType = InteractionType.RANDOM, on_nonfinite: str = "raise"):
+                 default_interaction_type: InteractionType = InteractionType.RANDOM, on_nonfinite: str = "raise",
+                 upsample: int = 1):
         use_state = getattr(denoiser, "uses_state", True) if use_state is None else bool(use_state)
         use_pixels = getattr(denoiser, "uses_pixels", False) if use_pixels is None else bool(use_pixels)
         super().__init__(normalizer, dt, use_state=use_state, use_pixels=use_pixels, clip=clip,
@@ -117,6 +122,23 @@ class MPDTeacher(ChunkPolicy):
         self.denoiser = denoiser
         self.configure(num_steps=num_steps, sampler=sampler, schedule=schedule, sigma_min=sigma_min,
                        sigma_max=sigma_max, rho=rho)
+        self.set_upsample(upsample)
+
+    def prodmp_decoder(self):
+        """The denoiser's :class:`~torchrl_frmd.prodmp.ProDMPDecoder`."""
+        return getattr(self.denoiser, "decoder", None)
+
+    def sequential(self) -> TensorDictSequential:
+        """This teacher as a ``TensorDictSequential`` of its parts, sharing its weights (:mod:`torchrl_frmd.modules`):
+        ``PolicyInputs -> ObservationEncoderModule -> InitialLatent -> DenoisingSampler -> ProDMPDecoderModule ->
+        ChunkOutput``. The sampler step runs the whole sampler and writes the last denoiser call's parameters,
+        which decode to the sampled chunk (exactly for ``dpmpp_2m``; to rounding for the ODE solvers)."""
+        net = self.denoiser
+        if not hasattr(net, "params_from_features"):
+            raise ValueError("sequential() needs an MPDDenoiser (encode, params_from_features, decoder)")
+        head = DenoisingSampler(net, self.sigma_values(), self.sampler)
+        return policy_sequential(self, head, net.encoder, net.decoder, (net.horizon, self.normalizer.action_dim),
+                                 self.sigma_max)
 
     def configure(self, **options) -> "MPDTeacher":
         """Change sampler options in place (``num_steps``, ``sampler``, ``schedule``, ``sigma_min``,
@@ -180,13 +202,19 @@ class MPDTeacher(ChunkPolicy):
         last: dict[str, Any] = {}
 
         net = self.denoiser
+        split = hasattr(net, "params_from_features")  # MPDDenoiser: encode the observation once per chunk
 
         def denoise(x_t: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:  # sigma (B, 1, 1)
-            traj, params = net(x_t, sigma, observation, init_pos, init_vel, pixels)
+            if split:
+                params = net.params_from_features(x_t, sigma, features, init_pos, init_vel)  # (B, D, N+1)
+                traj = net.decoder(params, init_pos, init_vel)
+            else:
+                traj, params = net(x_t, sigma, observation, init_pos, init_vel, pixels)
             last["params"] = params
             return traj  # (B, H, D)
 
         with _eval_mode(self.denoiser):
+            features = net.encode(observation, pixels) if split else None  # (B, m, E), independent of sigma
             chunk = edm.sample(denoise, x, self.sigma_values(), self.sampler)  # (B, H, D)
         return chunk, last["params"]
 

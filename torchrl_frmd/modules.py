@@ -1,0 +1,439 @@
+"""FRMD's parts as TensorDictModules: take a policy apart, inspect its keys, swap a part, put it back together.
+
+:class:`~torchrl_frmd.actor.FRMDActor` and :class:`~torchrl_frmd.teacher.MPDTeacher` are single modules with a
+compiled fast path. Their :meth:`sequential` returns the same policy, sharing its weights, as a
+``TensorDictSequential`` of the modules below (FRMD Sec. III, Eq. 6 and Eq. 11)::
+
+    observation, ("mp","prev_action"), ("mp","num_prev")
+      PolicyInputs            -> ("mp","observation") (normalised), ("mp","init_pos"), ("mp","init_vel")
+      ObservationEncoderModule -> ("mp","embedding")   (B, m, E) per-frame features
+      InitialLatent           -> ("mp","latent") (B, H, D), ("mp","sigma") (B, 1, 1)
+      ConsistencyHead         -> ("mp","params") (B, D, N+1)      (the teacher: DenoisingSampler)
+      ProDMPDecoderModule     -> ("mp","positions") (B, k*H, D)   (k = upsample; velocities on request)
+      ChunkOutput             -> "action_chunk" (B, k*H, D), env scale, clipped
+
+Each module reads and writes keys that :meth:`set_keys` renames (TorchRL's convention for losses, applied
+here to modules), and works on any leading batch shape. The ProDMP decoder module is the part most useful on
+its own: put it after any network that emits ProDMP weights (``examples/prodmp_head.py``).
+
+Names used below: B batch, m frames, E features, H chunk length, D DoF, N basis functions, k upsampling factor.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import InteractionType, TensorDictModuleBase, TensorDictSequential
+from torch import nn
+
+from torchrl_frmd import edm
+from torchrl_frmd import keys as K
+from torchrl_frmd.normalize import Normalizer, init_conditions
+from torchrl_frmd.policy import initial_noise
+from torchrl_frmd.prodmp import ProDMPDecoder
+
+__all__ = ["PolicyInputs", "ObservationEncoderModule", "InitialLatent", "ConsistencyHead", "DenoisingSampler",
+           "ProDMPDecoderModule", "ChunkOutput", "policy_sequential"]
+
+EMBEDDING = ("mp", "embedding")
+LATENT = ("mp", "latent")
+SIGMA = ("mp", "sigma")
+OBSERVATION_N = ("mp", "observation")
+POSITIONS = ("mp", "positions")
+VELOCITIES = ("mp", "velocities")
+
+
+def _flat(t: torch.Tensor, batch: torch.Size) -> torch.Tensor:
+    """(*batch, ...) -> (prod(batch), ...)."""
+    return t.reshape(-1, *t.shape[len(batch):])
+
+
+def _unflat(t: torch.Tensor, batch: torch.Size) -> torch.Tensor:
+    """(prod(batch), ...) -> (*batch, ...)."""
+    return t.reshape(*batch, *t.shape[1:])
+
+
+class _KeyedModule(TensorDictModuleBase):
+    """A TensorDictModule whose entries have names (``default_keys``) that :meth:`set_keys` maps to new keys."""
+
+    #: name -> default key, inputs then outputs; subclasses set it and say which names are outputs
+    default_keys: dict = {}
+    output_names: tuple = ()
+
+    def __init__(self, active: Sequence[str]):
+        super().__init__()
+        self._names = list(active)
+        self._keys = dict(self.default_keys)  # every entry, also those this instance does not read or write
+        self._refresh()
+
+    def _refresh(self) -> None:
+        self.in_keys = [self._keys[n] for n in self._names if n not in self.output_names]
+        self.out_keys = [self._keys[n] for n in self._names if n in self.output_names]
+
+    def key(self, name: str):
+        """The key the entry ``name`` is read from / written to."""
+        return self._keys[name]
+
+    def set_keys(self, **keys) -> "_KeyedModule":
+        """Rename entries, e.g. ``set_keys(positions="action")``; unknown names raise a ``ValueError``."""
+        unknown = set(keys) - set(self.default_keys)
+        if unknown:
+            raise ValueError(f"{type(self).__name__} has no entries {sorted(unknown)}; its entries are "
+                             f"{sorted(self.default_keys)}")
+        self._keys.update(keys)  # names this instance does not use (velocities when off) are kept for later
+        self._refresh()
+        return self
+
+    def _get(self, td: TensorDictBase, name: str) -> torch.Tensor:
+        key = self._keys[name]
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(f"{type(self).__name__} reads {key!r} ({name}), which the tensordict does not have; "
+                           f"it has {sorted(map(str, td.keys(True, True)))}")
+        return value
+
+
+class PolicyInputs(_KeyedModule):
+    """Raw env keys -> normalised observation and ProDMP initial conditions (``docs/design.md``).
+
+    ``init_pos = a_(t-1)`` and ``init_vel = (a_(t-1) - a_(t-2)) / prev_dt`` in normalised action units, zero where
+    ``("mp","num_prev")`` (or ``"is_init"``, when present) says the actions do not exist.
+
+    Args:
+        normalizer: the dataset's :class:`~torchrl_frmd.normalize.Normalizer`.
+        prev_dt: the time between the two previous actions: the training ``dt``, or ``dt / k`` in an env
+            stepping ``k`` times faster (``upsample``).
+        use_state: read and normalise ``"observation"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> m = PolicyInputs(Normalizer.identity(5, 2), prev_dt=0.1)
+        >>> td = TensorDict({"observation": torch.ones(4, 3, 5), ("mp", "prev_action"): torch.ones(4, 2, 2),
+        ...                  ("mp", "num_prev"): torch.full((4, 1), 2)}, [4])
+        >>> out = m(td)
+        >>> out["mp", "observation"].shape, out["mp", "init_pos"][0].tolist(), out["mp", "init_vel"][0].tolist()
+        (torch.Size([4, 3, 5]), [1.0, 1.0], [0.0, 0.0])
+    """
+
+    default_keys = {"observation": K.OBSERVATION, "prev_action": K.PREV_ACTION, "num_prev": K.NUM_PREV,
+                    "is_init": K.IS_INIT, "observation_n": OBSERVATION_N, "init_pos": K.INIT_POS,
+                    "init_vel": K.INIT_VEL}
+    output_names = ("observation_n", "init_pos", "init_vel")
+
+    def __init__(self, normalizer: Normalizer, prev_dt: float, *, use_state: bool = True):
+        names = (["observation"] if use_state else []) + ["prev_action", "num_prev"] + (
+            ["observation_n"] if use_state else []) + ["init_pos", "init_vel"]
+        super().__init__(names)
+        if prev_dt <= 0:
+            raise ValueError(f"prev_dt must be > 0, got {prev_dt}")
+        self.normalizer, self.prev_dt, self.use_state = normalizer, float(prev_dt), bool(use_state)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        prev = self._get(tensordict, "prev_action").float()
+        num_prev = self._get(tensordict, "num_prev")
+        is_init = tensordict.get(self._keys["is_init"], None)
+        if is_init is not None:  # a fresh episode has no previous action, whatever the cache says
+            num_prev = torch.where(is_init.reshape(num_prev.shape), 0, num_prev)
+        init_pos, init_vel = init_conditions(self.normalizer.normalize_action(prev), num_prev, self.prev_dt)
+        tensordict.set(self._keys["init_pos"], init_pos)
+        tensordict.set(self._keys["init_vel"], init_vel)
+        if self.use_state:
+            obs = self._get(tensordict, "observation").float()
+            if obs.ndim == len(batch) + 1:  # a single frame (*B, S) -> (*B, 1, S)
+                obs = obs.unsqueeze(-2)
+            tensordict.set(self._keys["observation_n"], self.normalizer.normalize_obs(obs))
+        return tensordict
+
+
+class ObservationEncoderModule(_KeyedModule):
+    """``observation`` and/or ``pixels`` -> per-frame features ``("mp","embedding")`` (B, m, E).
+
+    Args:
+        encoder: a module ``encoder(observation, pixels) -> (B, m, E)``, e.g. an
+            :class:`~torchrl_frmd.encoders.ObservationEncoder` or a pretrained vision backbone with that call.
+        use_state, use_pixels: which inputs to read; default: the encoder's ``uses_state``/``uses_pixels``
+            (state only when it does not say).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_frmd.encoders import ObservationEncoder
+        >>> m = ObservationEncoderModule(ObservationEncoder(5, state_mlp=True, state_dim=16))
+        >>> m.in_keys, m.out_keys
+        (['observation'], [('mp', 'embedding')])
+        >>> m(TensorDict({"observation": torch.randn(2, 7, 3, 5)}, [2, 7]))["mp", "embedding"].shape
+        torch.Size([2, 7, 3, 16])
+    """
+
+    default_keys = {"observation": K.OBSERVATION, "pixels": K.PIXELS, "embedding": EMBEDDING}
+    output_names = ("embedding",)
+
+    def __init__(self, encoder: nn.Module | Callable, *, use_state: bool | None = None,
+                 use_pixels: bool | None = None):
+        use_state = bool(getattr(encoder, "uses_state", True)) if use_state is None else bool(use_state)
+        use_pixels = bool(getattr(encoder, "uses_pixels", False)) if use_pixels is None else bool(use_pixels)
+        if not (use_state or use_pixels):
+            raise ValueError("an observation encoder module reads observation, pixels or both")
+        super().__init__((["observation"] if use_state else []) + (["pixels"] if use_pixels else []) + ["embedding"])
+        self.encoder, self.use_state, self.use_pixels = encoder, use_state, use_pixels
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        obs = _flat(self._get(tensordict, "observation"), batch) if self.use_state else None
+        pix = _flat(self._get(tensordict, "pixels"), batch) if self.use_pixels else None
+        tensordict.set(self._keys["embedding"], _unflat(self.encoder(obs, pix), batch))
+        return tensordict
+
+
+class InitialLatent(_KeyedModule):
+    """The sampler's start: ``("mp","latent")`` = σ_max·z and ``("mp","sigma")`` = σ_max, gated on the exploration
+    type exactly as the policies' (:func:`torchrl_frmd.policy.initial_noise`): the fixed typical draw under
+    ``DETERMINISTIC``, Gaussian noise under ``RANDOM`` (from :meth:`set_seed`'s generator when set).
+
+    Args:
+        shape: the per-sample latent shape ``(H, D)``.
+        sigma_max: the starting noise level.
+        deterministic: ``"fixed"`` or ``"zero"`` latent under ``DETERMINISTIC``.
+        default_interaction_type: what no exploration context means.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> from torchrl.envs.utils import ExplorationType, set_exploration_type
+        >>> m = InitialLatent((12, 2), 10.0)
+        >>> with set_exploration_type(ExplorationType.DETERMINISTIC):
+        ...     td = m(TensorDict({}, [3]))
+        >>> td["mp", "latent"].shape, td["mp", "sigma"].flatten().tolist()
+        (torch.Size([3, 12, 2]), [10.0, 10.0, 10.0])
+    """
+
+    default_keys = {"latent": LATENT, "sigma": SIGMA}
+    output_names = ("latent", "sigma")
+
+    def __init__(self, shape: Sequence[int], sigma_max: float, *, deterministic: str = "fixed",
+                 default_interaction_type: InteractionType = InteractionType.RANDOM):
+        super().__init__(["latent", "sigma"])
+        self.shape, self.sigma_max = tuple(int(n) for n in shape), float(sigma_max)
+        self.deterministic, self.default_interaction_type = deterministic, default_interaction_type
+        self.generator: torch.Generator | None = None
+
+    def set_seed(self, seed: int) -> "InitialLatent":
+        """Draw RANDOM latents from a generator seeded with ``seed``."""
+        self.generator = torch.Generator().manual_seed(int(seed))
+        return self
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch, device = tensordict.batch_size, tensordict.device
+        n = int(torch.Size(batch).numel())
+        z = initial_noise((n, *self.shape), self.sigma_max, device=device, generator=self.generator,
+                          default=self.default_interaction_type, deterministic=self.deterministic)
+        tensordict.set(self._keys["latent"], _unflat(z, batch))
+        tensordict.set(self._keys["sigma"], torch.full((*batch, 1, 1), self.sigma_max, device=device))
+        return tensordict
+
+
+class ConsistencyHead(_KeyedModule):
+    """Noisy chunk, σ, embedding and initial conditions -> ProDMP parameters ``("mp","params")`` (B, D, N+1).
+
+    The tokens, backbone and head of the denoiser ``F_θ`` (Eq. 6; ``MPDDenoiser.params_from_features``). Decoded
+    by :class:`ProDMPDecoderModule` they give ``D_θ(x, σ)``, which at σ_max is FRMD's one-step chunk (Eq. 11, where
+    ``c_skip(σ_max)`` is 2.5e-7; :class:`~torchrl_frmd.actor.FRMDActor`).
+
+    Args:
+        model: a :class:`~torchrl_frmd.networks.ConsistencyModel` or a bare ``MPDDenoiser``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_frmd.networks import MPDDenoiser
+        >>> head = ConsistencyHead(MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32))
+        >>> td = TensorDict({("mp", "latent"): torch.randn(4, 12, 2), ("mp", "sigma"): torch.full((4, 1, 1), 10.),
+        ...                  ("mp", "embedding"): torch.randn(4, 3, 5), ("mp", "init_pos"): torch.zeros(4, 2),
+        ...                  ("mp", "init_vel"): torch.zeros(4, 2)}, [4])
+        >>> head(td)["mp", "params"].shape
+        torch.Size([4, 2, 13])
+    """
+
+    default_keys = {"latent": LATENT, "sigma": SIGMA, "embedding": EMBEDDING, "init_pos": K.INIT_POS,
+                    "init_vel": K.INIT_VEL, "params": K.MP_PARAMS}
+    output_names = ("params",)
+
+    def __init__(self, model: nn.Module):
+        super().__init__(list(self.default_keys))
+        denoiser = getattr(model, "denoiser", model)
+        if not hasattr(denoiser, "params_from_features"):
+            raise TypeError(f"{type(denoiser).__name__} has no params_from_features (an MPDDenoiser has)")
+        self.model = model
+        self.denoiser = denoiser
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        x, sigma, emb, y0, dy0 = (_flat(self._get(tensordict, n), batch)
+                                  for n in ("latent", "sigma", "embedding", "init_pos", "init_vel"))
+        params = self.denoiser.params_from_features(x, sigma, emb, y0, dy0)  # (B, D, N+1)
+        tensordict.set(self._keys["params"], _unflat(params, batch))
+        return tensordict
+
+
+class DenoisingSampler(_KeyedModule):
+    """The MPD teacher's sampler as one step: latent, embedding, initial conditions -> the ProDMP parameters of
+    the last denoiser call (the sampler ends on it, so they decode to the sampled chunk exactly).
+
+    Args:
+        denoiser: an ``MPDDenoiser``.
+        sigmas: the noise levels, ending in 0 (``MPDTeacher.sigma_values()``).
+        sampler: one of ``edm.SAMPLERS``.
+    """
+
+    default_keys = {"latent": LATENT, "embedding": EMBEDDING, "init_pos": K.INIT_POS, "init_vel": K.INIT_VEL,
+                    "params": K.MP_PARAMS}
+    output_names = ("params",)
+
+    def __init__(self, denoiser: nn.Module, sigmas: Sequence[float], sampler: str = "dpmpp_2m"):
+        super().__init__(list(self.default_keys))
+        if sampler not in edm.SAMPLERS:
+            raise ValueError(f"sampler must be one of {edm.SAMPLERS}, got {sampler!r}")
+        self.denoiser, self.sigmas, self.sampler = denoiser, tuple(float(s) for s in sigmas), sampler
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        batch = tensordict.batch_size
+        x, emb, y0, dy0 = (_flat(self._get(tensordict, n), batch) for n in ("latent", "embedding", "init_pos",
+                                                                          "init_vel"))
+        net, last = self.denoiser, {}
+
+        def denoise(x_t, sigma):
+            last["params"] = net.params_from_features(x_t, sigma, emb, y0, dy0)
+            return net.decoder(last["params"], y0, dy0)
+
+        was_training = net.training
+        net.eval()
+        try:
+            edm.sample(denoise, x, self.sigmas, self.sampler)
+        finally:
+            net.train(was_training)
+        tensordict.set(self._keys["params"], _unflat(last["params"], batch))
+        return tensordict
+
+
+class ProDMPDecoderModule(_KeyedModule):
+    """ProDMP parameters and initial conditions -> positions (and velocities) of the chunk (FRMD Eqs. 1-3).
+
+    Reads ``("mp","params")`` (*B, D, N+1), ``("mp","init_pos")`` and ``("mp","init_vel")`` (*B, D); writes
+    ``("mp","positions")`` (*B, k·H, D) and, with ``velocities=True``, ``("mp","velocities")``. Differentiable in
+    the parameters, so it can end any network (a ``ProbabilisticActor`` over ProDMP weights, an MLP...).
+
+    Args:
+        decoder: the :class:`~torchrl_frmd.prodmp.ProDMPDecoder` (its ``dt`` is the rate it was trained at).
+        upsample: k; emit the chunk at ``decoder.dt / k`` (every k-th sample is the original chunk, bit for bit:
+            :meth:`~torchrl_frmd.prodmp.ProDMPDecoder.decode_upsampled`).
+        dt: the same as a period instead of a factor; must divide ``decoder.dt``.
+        velocities: also write the velocities (Eq. 3).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> dec = ProDMPDecoderModule(ProDMPDecoder(2, dt=0.05), dt=0.01, velocities=True)
+        >>> td = TensorDict({("mp", "params"): torch.randn(3, 2, 13), ("mp", "init_pos"): torch.ones(3, 2),
+        ...                  ("mp", "init_vel"): torch.zeros(3, 2)}, [3])
+        >>> out = dec(td)
+        >>> dec.upsample, out["mp", "positions"].shape, out["mp", "velocities"].shape
+        (5, torch.Size([3, 60, 2]), torch.Size([3, 60, 2]))
+        >>> dec.set_keys(positions="action_chunk").out_keys
+        ['action_chunk', ('mp', 'velocities')]
+    """
+
+    default_keys = {"params": K.MP_PARAMS, "init_pos": K.INIT_POS, "init_vel": K.INIT_VEL, "positions": POSITIONS,
+                    "velocities": VELOCITIES}
+    output_names = ("positions", "velocities")
+
+    def __init__(self, decoder: ProDMPDecoder, *, upsample: int | None = None, dt: float | None = None,
+                 velocities: bool = False):
+        super().__init__(["params", "init_pos", "init_vel", "positions"] + (["velocities"] if velocities else []))
+        self.decoder, self.velocities = decoder, bool(velocities)
+        self.upsample = upsample_factor(decoder.dt, upsample=upsample, dt=dt)
+
+    @property
+    def dt(self) -> float:
+        """The period of the emitted samples."""
+        return self.decoder.dt / self.upsample
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        params, y0, dy0 = (self._get(tensordict, n) for n in ("params", "init_pos", "init_vel"))
+        if self.upsample == 1 and not self.velocities:
+            pos, vel = self.decoder(params, y0, dy0), None
+        else:
+            pos, vel = self.decoder.decode_upsampled(params, y0, dy0, self.upsample)
+        tensordict.set(self._keys["positions"], pos)
+        if self.velocities:
+            tensordict.set(self._keys["velocities"], vel)
+        return tensordict
+
+
+def upsample_factor(base_dt: float, *, upsample: int | None = None, dt: float | None = None) -> int:
+    """The integer k with ``dt = base_dt / k`` from either ``upsample`` or ``dt`` (a ``ValueError`` otherwise).
+
+    Examples:
+        >>> upsample_factor(0.05, dt=0.01), upsample_factor(0.05, upsample=3), upsample_factor(0.05)
+        (5, 3, 1)
+    """
+    if upsample is not None and dt is not None:
+        raise ValueError("pass upsample= or dt=, not both")
+    if dt is not None:
+        k = round(base_dt / float(dt))
+        if k < 1 or abs(k * float(dt) - base_dt) > 1e-9 * max(1.0, base_dt):
+            raise ValueError(f"dt={dt} must divide the training period {base_dt} (dt = {base_dt} / k, k = 1, 2, ...)")
+        return int(k)
+    if upsample is None:
+        return 1
+    if isinstance(upsample, bool) or int(upsample) != upsample or int(upsample) < 1:
+        raise ValueError(f"upsample must be an integer >= 1, got {upsample!r}")
+    return int(upsample)
+
+
+class ChunkOutput(_KeyedModule):
+    """Normalised positions -> the env-scale ``"action_chunk"`` (un-normalised, clipped to the demo range).
+
+    Refuses a non-finite chunk with a ``ValueError`` (an action is never NaN; the policies' ``on_nonfinite="hold"``
+    lives in their single-module path).
+    """
+
+    default_keys = {"positions": POSITIONS, "action_chunk": K.ACTION_CHUNK}
+    output_names = ("action_chunk",)
+
+    def __init__(self, normalizer: Normalizer, *, clip: bool = True):
+        super().__init__(["positions", "action_chunk"])
+        self.normalizer, self.clip = normalizer, bool(clip)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        chunk = self.normalizer.unnormalize_action(self._get(tensordict, "positions"))
+        if self.clip:
+            chunk = torch.clamp(chunk, self.normalizer.action_min, self.normalizer.action_max)
+        if not bool(torch.isfinite(chunk).all()):
+            raise ValueError(f"{type(self).__name__} refuses to emit a NaN/inf action chunk (check the inputs)")
+        tensordict.set(self._keys["action_chunk"], chunk)
+        return tensordict
+
+
+def policy_sequential(policy, head: TensorDictModuleBase, encoder: nn.Module, decoder: ProDMPDecoder,
+                      latent_shape: Sequence[int], sigma_max: float) -> TensorDictSequential:
+    """A chunk policy's parts as one ``TensorDictSequential`` (module docstring), sharing its weights.
+
+    ``policy`` gives the normaliser, ``dt``, ``upsample``, which inputs it reads, its clipping and its
+    deterministic latent; ``head`` maps ``latent, embedding, init conditions -> params``.
+    """
+    k = int(getattr(policy, "upsample", 1))
+    inputs = PolicyInputs(policy.normalizer, policy.dt / k, use_state=policy.use_state)
+    enc = ObservationEncoderModule(encoder, use_state=policy.use_state, use_pixels=policy.use_pixels)
+    if policy.use_state:
+        enc.set_keys(observation=OBSERVATION_N)
+    latent = InitialLatent(latent_shape, sigma_max, deterministic=policy.deterministic_latent,
+                           default_interaction_type=policy.default_interaction_type)
+    if policy.generator is not None:
+        latent.generator = policy.generator
+    seq = TensorDictSequential(inputs, enc, latent, head, ProDMPDecoderModule(decoder, upsample=k),
+                               ChunkOutput(policy.normalizer, clip=policy.clip))
+    return seq.train(policy.training)
