@@ -26,10 +26,10 @@ import functools
 from torchrl.envs import (CatFrames, Compose, EnvBase, InitTracker, ParallelEnv, SerialEnv, StepCounter,
                           TransformedEnv, UnsqueezeTransform)
 
-from torchrl_frmd.envs.transforms import PreviousActions
+from torchrl_frmd.envs.transforms import FrameStride, PreviousActions
 from torchrl_frmd.tasks import TaskSpec, get_task
 
-__all__ = ["make_env", "make_base_env", "make_batched_env", "PreviousActions", "OBS_MODES"]
+__all__ = ["make_env", "make_base_env", "make_batched_env", "PreviousActions", "FrameStride", "OBS_MODES"]
 
 OBS_MODES = ("state", "pixels", "state+pixels")
 
@@ -43,11 +43,12 @@ def _parse_obs(obs: str) -> tuple[bool, bool]:
 def make_base_env(task: str | TaskSpec, *, obs: str = "state", seed: int = 0, seed_stride: int = 1,
                   max_steps: int | None = None, device="cpu", image_size: int = 84,
                   control_mode: str | None = None, terminate_on_success: bool = True,
-                  camera: str | None = None) -> EnvBase:
+                  camera: str | None = None, control_upsample: int = 1) -> EnvBase:
     """The untransformed simulator env (flat per-step observation); see :func:`make_env` for arguments."""
     spec = task if isinstance(task, TaskSpec) else get_task(task, control_mode=control_mode)
     if control_mode is not None and spec.simulator == "maniskill":
         spec = spec.with_(control_mode=control_mode)
+    _check_upsample(spec, control_upsample)
     state, pixels = _parse_obs(obs)
     kw = dict(seed=seed, seed_stride=seed_stride, max_steps=max_steps, state=state, pixels=pixels,
               image_size=image_size, terminate_on_success=terminate_on_success, device=device)
@@ -60,27 +61,51 @@ def make_base_env(task: str | TaskSpec, *, obs: str = "state", seed: int = 0, se
     if spec.simulator == "maniskill":
         from torchrl_frmd.envs.maniskill import ManiSkillEnv  # lazy: the ManiSkill adapter (simulator extra)
 
-        return ManiSkillEnv(spec, **kw)
+        return ManiSkillEnv(spec, control_upsample=control_upsample, **kw)
     raise ValueError(f"unknown simulator {spec.simulator!r}")  # pragma: no cover
 
 
-def frame_transforms(frame_stack: int, *, state: bool = True, pixels: bool = False) -> list:
-    """The observation-history transforms of :func:`make_env` (shared with offline window checks)."""
+def _check_upsample(spec: TaskSpec, control_upsample: int) -> None:
+    if isinstance(control_upsample, bool) or int(control_upsample) != control_upsample or control_upsample < 1:
+        raise ValueError(f"control_upsample must be an integer >= 1, got {control_upsample!r}")
+    if control_upsample == 1:
+        return
+    if spec.simulator != "maniskill":
+        raise ValueError(f"control_upsample={control_upsample}: {spec.task_id} is a MetaWorld task, whose actions are "
+                         "per-step end-effector displacements, so a faster controller would change what an action "
+                         "means; only absolute targets (ManiSkill pd_joint_pos, pd_ee_pose) can be upsampled")
+    if "delta" in (spec.control_mode or ""):
+        raise ValueError(f"control_upsample={control_upsample}: the controller {spec.control_mode!r} takes deltas per "
+                         "control step, so a faster controller would change what an action means; use an absolute "
+                         "one such as pd_joint_pos")
+
+
+def frame_transforms(frame_stack: int, *, state: bool = True, pixels: bool = False, stride: int = 1) -> list:
+    """The observation-history transforms of :func:`make_env` (shared with offline window checks).
+
+    ``stride`` > 1 keeps ``frame_stack`` frames ``stride`` env steps apart (:class:`FrameStride`): the history a
+    policy trained at ``stride`` times the env's period expects."""
     if frame_stack < 1:
         raise ValueError(f"frame_stack must be >= 1, got {frame_stack}")
+    n = (frame_stack - 1) * stride + 1
     out = []
     if state:
         out += [UnsqueezeTransform(-2, in_keys=["observation"], out_keys=["observation"]),
-                CatFrames(N=frame_stack, dim=-2, in_keys=["observation"], out_keys=["observation"])]
+                CatFrames(N=n, dim=-2, in_keys=["observation"], out_keys=["observation"])]
+        if stride > 1:
+            out.append(FrameStride(stride, -2, in_keys=["observation"]))
     if pixels:
         out += [UnsqueezeTransform(-4, in_keys=["pixels"], out_keys=["pixels"]),
-                CatFrames(N=frame_stack, dim=-4, in_keys=["pixels"], out_keys=["pixels"])]
+                CatFrames(N=n, dim=-4, in_keys=["pixels"], out_keys=["pixels"])]
+        if stride > 1:
+            out.append(FrameStride(stride, -4, in_keys=["pixels"]))
     return out
 
 
 def make_env(task: str | TaskSpec, *, obs: str = "state", seed: int = 0, frame_stack: int = 3,
              max_steps: int | None = None, device="cpu", image_size: int = 84, control_mode: str | None = None,
-             terminate_on_success: bool = True, seed_stride: int = 1, camera: str | None = None) -> TransformedEnv:
+             terminate_on_success: bool = True, seed_stride: int = 1, camera: str | None = None,
+             control_upsample: int = 1) -> TransformedEnv:
     """A TorchRL env for ``task`` with FRMD's keys (module docstring).
 
     Args:
@@ -95,6 +120,11 @@ def make_env(task: str | TaskSpec, *, obs: str = "state", seed: int = 0, frame_s
         terminate_on_success: end the episode at the first successful step.
         seed_stride: increment between successive episode seeds.
         camera: render camera (MetaWorld default ``"corner2"``; ManiSkill default its sensor camera).
+        control_upsample: k; step the controller k times faster than the task's period (ManiSkill with an
+            absolute controller only: ``sim_config`` control_freq = k / dt), for a policy built with
+            ``upsample=k`` (``docs/design.md`` §Control-rate upsampling). The observation history keeps frames
+            k steps apart (the training rate), ``("mp","prev_action")`` holds consecutive actions (dt / k apart)
+            and the episode limit defaults to k times the task's.
 
     Raises:
         ValueError: unknown task (close matches listed) or bad ``obs``.
@@ -112,9 +142,10 @@ def make_env(task: str | TaskSpec, *, obs: str = "state", seed: int = 0, frame_s
     state, pixels = _parse_obs(obs)
     base = make_base_env(task, obs=obs, seed=seed, seed_stride=seed_stride, max_steps=max_steps, device=device,
                          image_size=image_size, control_mode=control_mode,
-                         terminate_on_success=terminate_on_success, camera=camera)
+                         terminate_on_success=terminate_on_success, camera=camera,
+                         control_upsample=control_upsample)
     transforms = [InitTracker(), StepCounter()]
-    transforms += frame_transforms(frame_stack, state=state, pixels=pixels)
+    transforms += frame_transforms(frame_stack, state=state, pixels=pixels, stride=control_upsample)
     transforms.append(PreviousActions())
     return TransformedEnv(base, Compose(*transforms))
 

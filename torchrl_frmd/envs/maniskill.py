@@ -29,7 +29,23 @@ from torchrl_frmd.tasks import MISSING_EXTRA, TaskSpec
 __all__ = ["ManiSkillEnv", "run_motion_planner"]
 
 
-def _make_gym(spec: TaskSpec, *, pixels: bool, image_size: int, max_steps: int, camera: str | None):
+def control_sim_freq(dt: float, control_upsample: int) -> tuple[int, int]:
+    """``(control_freq, sim_freq)`` for a controller ``control_upsample`` times faster than ``1 / dt``.
+
+    ManiSkill needs ``sim_freq`` to be a multiple of ``control_freq``; the physics keeps its default 100 Hz
+    whenever that allows (k = 1 or 5 at 20 Hz), and otherwise runs at the next multiple above it.
+
+    Examples:
+        >>> control_sim_freq(0.05, 5), control_sim_freq(0.05, 2), control_sim_freq(0.05, 1)
+        ((100, 100), (40, 120), (20, 100))
+    """
+    control = int(round(control_upsample / dt))
+    sim = 100 if 100 % control == 0 else control * -(-100 // control)
+    return control, sim
+
+
+def _make_gym(spec: TaskSpec, *, pixels: bool, image_size: int, max_steps: int, camera: str | None,
+              control_upsample: int = 1):
     try:
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401  (registers the envs)
@@ -39,6 +55,9 @@ def _make_gym(spec: TaskSpec, *, pixels: bool, image_size: int, max_steps: int, 
               sim_backend="cpu", num_envs=1, max_episode_steps=max_steps, render_mode=None)
     if pixels:
         kw["sensor_configs"] = dict(width=image_size, height=image_size)
+    if control_upsample > 1:
+        control, sim = control_sim_freq(spec.dt, control_upsample)
+        kw["sim_config"] = dict(sim_freq=sim, control_freq=control)
     try:
         return gym.make(spec.name, **kw)
     except RuntimeError as err:
@@ -58,15 +77,24 @@ class ManiSkillEnv(SeededTaskEnv):
         image_size: sensor camera resolution.
         camera: sensor camera name (default ``"base_camera"``).
         terminate_on_success: ``terminated`` at the first successful step.
+        control_upsample: run the controller this many times faster than the task's ``1 / dt``
+            (:func:`control_sim_freq`); the episode limit then defaults to that many times the task's.
     """
 
     def __init__(self, spec: TaskSpec, *, seed: int = 0, seed_stride: int = 1, max_steps: int | None = None,
                  state: bool = True, pixels: bool = False, image_size: int = 84, camera: str | None = None,
-                 terminate_on_success: bool = True, device="cpu"):
+                 terminate_on_success: bool = True, device="cpu", control_upsample: int = 1):
+        max_steps = max_steps or spec.max_steps * int(control_upsample)
         super().__init__(spec, seed=seed, seed_stride=seed_stride, max_steps=max_steps, state=state, pixels=pixels,
                          image_size=image_size, terminate_on_success=terminate_on_success, device=device)
         self.camera = camera or "base_camera"
-        self._gym = _make_gym(spec, pixels=pixels, image_size=image_size, max_steps=self.max_steps, camera=camera)
+        self.control_upsample = int(control_upsample)
+        self._gym = _make_gym(spec, pixels=pixels, image_size=image_size, max_steps=self.max_steps, camera=camera,
+                              control_upsample=self.control_upsample)
+        want = control_sim_freq(spec.dt, self.control_upsample)[0]
+        if int(self._gym.unwrapped.control_freq) != want:
+            raise RuntimeError(f"ManiSkill runs {spec.name} at {self._gym.unwrapped.control_freq} Hz, not the "
+                               f"{want} Hz asked for (control_upsample={self.control_upsample}, dt={spec.dt})")
         self.last_step = None  # (obs, reward, terminated, truncated, info) of the last gym call
 
         obs, _ = self._gym.reset(seed=self._next_seed)

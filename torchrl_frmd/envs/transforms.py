@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Composite, Unbounded
-from torchrl.envs.transforms import Transform
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs.transforms import ObservationTransform, Transform
 
 from torchrl_frmd import keys as K
 
-__all__ = ["PreviousActions"]
+__all__ = ["PreviousActions", "FrameStride"]
 
 
 class PreviousActions(Transform):
@@ -84,3 +84,51 @@ class PreviousActions(Transform):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:  # offline use is not meaningful
         return tensordict
+
+
+class FrameStride(ObservationTransform):
+    """Keep every ``stride``-th frame of a frame history, ending at the newest: ``(.., (m-1)*stride + 1, ..)`` frames
+    along ``dim`` -> ``m`` frames ``stride`` steps apart.
+
+    With ``CatFrames(N=(m-1)*stride + 1)`` before it, an env stepping ``stride`` times faster than the policy was
+    trained at still shows the policy its training-rate history (``make_env(..., control_upsample=stride)``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> t = FrameStride(5, dim=-2, in_keys=["observation"])
+        >>> obs = torch.arange(11.0)[:, None].expand(11, 2)  # frames 0..10, the newest last
+        >>> t(TensorDict({"observation": obs}, []))["observation"][:, 0].tolist()
+        [0.0, 5.0, 10.0]
+    """
+
+    def __init__(self, stride: int, dim: int, in_keys, out_keys=None):
+        super().__init__(in_keys=in_keys, out_keys=out_keys or in_keys)
+        if stride < 1:
+            raise ValueError(f"stride must be >= 1, got {stride}")
+        if dim >= 0:
+            raise ValueError(f"dim must be negative (counted from the end, as CatFrames'), got {dim}")
+        self.stride, self.dim = int(stride), int(dim)
+
+    def _apply_transform(self, obs: torch.Tensor) -> torch.Tensor:
+        n = obs.shape[self.dim]
+        if (n - 1) % self.stride:
+            raise ValueError(f"FrameStride({self.stride}) needs (m-1)*{self.stride} + 1 frames, got {n}")
+        idx = torch.arange(0, n, self.stride, device=obs.device)
+        return obs.index_select(self.dim, idx)
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        return self._call(tensordict_reset)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        for key in self.in_keys:
+            spec = observation_spec[key]
+            shape = list(spec.shape)
+            shape[self.dim] = (shape[self.dim] - 1) // self.stride + 1
+            if isinstance(spec, Bounded):
+                new = Bounded(self._apply_transform(spec.space.low), self._apply_transform(spec.space.high),
+                              shape=torch.Size(shape), dtype=spec.dtype, device=spec.device)
+            else:
+                new = Unbounded(torch.Size(shape), dtype=spec.dtype, device=spec.device)
+            observation_spec[key] = new
+        return observation_spec

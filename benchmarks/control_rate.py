@@ -1,0 +1,111 @@
+"""Control-rate upsampling: one ProDMP policy run at its training rate and k times faster (ManiSkill).
+
+A ProDMP chunk is a continuous function of time, so a policy trained at ``dt`` can emit its chunk at ``dt / k``
+(``policy.set_upsample(k)``: k*H positions, every k-th the original chunk) for a controller stepping k times
+faster (``make_env(..., control_upsample=k)``: ManiSkill ``sim_config`` control_freq = k / dt). This script rolls
+one checkpoint out at each factor on the same test seeds and prints success and smoothness side by side.
+
+Smoothness is measured on the end-effector path: the robust non-smooth count and the LDLJ
+(``docs/protocol.md`` §Smoothness) at the rate the env ran, and again on the path sampled every k-th step
+(the training rate), so that the two rows are also compared at one sampling rate.
+
+Usage::
+
+    python benchmarks/control_rate.py RUN_DIR --task maniskill/PushCube-v1 --factors 1 5 --episodes 40 \\
+        --out results/control_rate.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from functools import partial
+
+import torch
+from torchrl.envs.utils import ExplorationType
+
+from torchrl_frmd import metrics as M
+from torchrl_frmd.envs import make_env
+from torchrl_frmd.eval import evaluate, load_policy, wilson_interval
+from torchrl_frmd.checkpoint import atomic_write_text
+from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
+
+
+def _smoothness(paths, dt: float, stride: int = 1) -> dict:
+    """Mean robust non-smooth count and LDLJ over the episodes, on the paths sampled every ``stride`` steps."""
+    rob, ld = [], []
+    for p in paths:
+        q = p[::stride].double()
+        if q.shape[0] < 5:
+            continue
+        rob.append(float(M.nonsmooth_count_robust(q)))
+        value = float(M.ldlj(q, dt * stride))
+        if math.isfinite(value):
+            ld.append(value)
+    mean = lambda xs: sum(xs) / len(xs) if xs else float("nan")  # noqa: E731
+    return {"nonsmooth_robust": mean(rob), "ldlj": mean(ld)}
+
+
+def run(checkpoint: str, task: str, factors, episodes: int, split: str, exploration: str) -> list[dict]:
+    spec = get_task(task)
+    seeds = (validation_seeds if split == "validation" else eval_seeds)(episodes)
+    mode = ExplorationType.RANDOM if exploration == "random" else ExplorationType.DETERMINISTIC
+    rows = []
+    for k in factors:
+        policy, _ = load_policy(checkpoint)
+        policy.set_upsample(k)
+        horizon = getattr(policy, "horizon", None) or 12
+        factory = partial(make_env, task, control_upsample=k, max_steps=spec.max_steps * k)
+        t0 = time.perf_counter()
+        res = evaluate(policy, task, seeds=seeds, env_factory=factory, max_steps=spec.max_steps * k,
+                       n_exec=horizon * k, dt=spec.dt / k, exploration_type=mode, progress=False)
+        wall = time.perf_counter() - t0
+        n, s = res.num_episodes, sum(bool(x) for x in res.success)
+        lo, hi = wilson_interval(s, n)
+        row = {"factor": k, "control_hz": round(k / spec.dt), "episodes": n, "successes": s,
+               "success_rate": s / n, "ci95": [lo, hi], "mean_length_s": sum(res.lengths) / n * spec.dt / k,
+               "native": _smoothness(res.paths, spec.dt / k),
+               "at_training_rate": _smoothness(res.paths, spec.dt / k, k),
+               "policy": type(policy).__name__, "wall_s": wall}
+        rows.append(row)
+        print(f"k={k} ({row['control_hz']} Hz): success {s}/{n} [{lo:.2f}, {hi:.2f}], "
+              f"non-smooth {row['native']['nonsmooth_robust']:.2f} (at {round(1 / spec.dt)} Hz sampling "
+              f"{row['at_training_rate']['nonsmooth_robust']:.2f}), LDLJ {row['native']['ldlj']:.2f} "
+              f"({row['at_training_rate']['ldlj']:.2f}), {wall:.0f} s", flush=True)
+    return rows
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("checkpoint", help="run directory or .pt of a ProDMP policy (teacher or student)")
+    p.add_argument("--task", default="maniskill/PushCube-v1")
+    p.add_argument("--factors", type=int, nargs="+", default=[1, 5])
+    p.add_argument("--episodes", type=int, default=40)
+    p.add_argument("--split", choices=["test", "validation"], default="test")
+    p.add_argument("--exploration", choices=["deterministic", "random"], default="deterministic")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--out", default=None, help="write the rows as JSON here")
+    a = p.parse_args(argv)
+    torch.set_num_threads(a.threads)
+    rows = run(a.checkpoint, a.task, a.factors, a.episodes, a.split, a.exploration)
+    hz = round(1 / get_task(a.task).dt)
+    print(f"\n| control rate | success (95 % CI) | non-smooth (robust) | LDLJ | non-smooth at {hz} Hz sampling | "
+          f"LDLJ at {hz} Hz sampling |\n|---|---|---|---|---|---|")
+    for r in rows:
+        lo, hi = r["ci95"]
+        print(f"| {r['control_hz']} Hz (k = {r['factor']}) | {100 * r['success_rate']:.1f} % "
+              f"[{100 * lo:.1f}, {100 * hi:.1f}] | {r['native']['nonsmooth_robust']:.2f} | {r['native']['ldlj']:.2f} | "
+              f"{r['at_training_rate']['nonsmooth_robust']:.2f} | {r['at_training_rate']['ldlj']:.2f} |")
+    if a.out:
+        os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
+        atomic_write_text(a.out, json.dumps({"checkpoint": a.checkpoint, "task": a.task, "rows": rows}, indent=1))
+        print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
