@@ -58,6 +58,8 @@ def test_network_and_policy_shapes_ranges_and_nfe():
     assert net(torch.randn(4, 12, 2), torch.randint(0, 100, (4,)), torch.randn(4, 3, 5)).shape == (4, 12, 2)
     norm = Normalizer(torch.zeros(5), torch.ones(5), torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 0.5]))
     pol = DiffusionPolicy(net, norm, dt=0.1).eval()
+    with pytest.raises(ValueError, match="one fixed rate"):  # no ProDMP parameters: no control-rate upsampling
+        pol.set_upsample(2)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         td = pol(env_td(3))
         again = pol(td.clone())["action_chunk"]

@@ -219,3 +219,28 @@ def test_maniskill_specs_and_keys():
     assert torch.allclose(td["next", "ee_pos"][-1], ee)
     assert td[K.NUM_PREV][:, 0].tolist() == [0, 1, 2, 2, 0]
     env.close()
+
+
+@pytest.mark.skipif(not _has_maniskill, reason="mani-skill not installed")
+def test_maniskill_control_upsample_runs_the_controller_faster_with_a_training_rate_history():
+    env = make_env("maniskill/PushCube-v1", seed=5, control_upsample=5)
+    assert env.base_env.unwrapped.control_freq == 100 and env.base_env.unwrapped.sim_freq == 100
+    assert env.base_env.max_steps == 500  # 5 x the task's 100 steps: the same 5 s
+    check_env_specs(env)
+    td = env.rollout(11, break_when_any_done=False)
+    obs = td["next", "observation"]
+    assert obs.shape == (11, 3, 35)
+    # frames are 5 env steps (one training period) apart; the previous actions are consecutive env steps
+    assert torch.equal(obs[10, 1], obs[5, 2]) and torch.equal(obs[10, 0], obs[0, 2])
+    assert torch.equal(td["next", K.PREV_ACTION][4], torch.stack([td["action"][3], td["action"][4]]))
+    env.close()
+
+
+def test_control_upsample_refuses_relative_actions():
+    with pytest.raises(ValueError, match="per-step end-effector displacements"):
+        make_env("metaworld/reach-v3", control_upsample=2)
+    with pytest.raises(ValueError, match="integer"):
+        make_env("metaworld/reach-v3", control_upsample=0)
+    if _has_maniskill:
+        with pytest.raises(ValueError, match="deltas"):
+            make_env("maniskill/PushCube-v1", control_upsample=5, control_mode="pd_joint_delta_pos")

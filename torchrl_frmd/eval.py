@@ -388,7 +388,7 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
              progress: bool = True, record: bool = True,
              exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
              env_factory: Callable[..., EnvBase] | None = None, dt: float | None = None,
-             parallel: bool | None = None, compute_metrics: bool = True) -> EvalResult:
+             parallel: bool | None = None, compute_metrics: bool = True, control_upsample: int = 1) -> EvalResult:
     """Roll ``policy`` out for ``episodes`` seeded episodes of ``task`` and record everything.
 
     Args:
@@ -410,6 +410,9 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
             reset of the env must play episode ``seed + k * seed_stride`` (tests, custom envs).
         dt: control period for the LDLJ; defaults to the task's.
         compute_metrics: compute the smoothness metrics of every episode path.
+        control_upsample: k; run the env's controller k times faster than the task's rate
+            (``make_env(..., control_upsample=k)``) for a policy with ``upsample == k``: the episode limit and
+            ``dt`` then default to k times the task's limit and its period / k (``n_exec`` counts fine steps).
 
     Returns:
         :class:`EvalResult` (episodes in the order of ``seeds`` per worker; see ``EvalResult.seeds``).
@@ -440,10 +443,15 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
         except ValueError:
             if env_factory is None:
                 raise
-    max_steps = int(max_steps if max_steps is not None else (spec.max_steps if spec is not None else 500))
-    dt = float(dt if dt is not None else (spec.dt if spec is not None else 1.0))
+    k = int(control_upsample)
+    if k != int(getattr(policy, "upsample", 1)):
+        raise ValueError(f"control_upsample={k} but the policy emits its chunk at upsample="
+                         f"{getattr(policy, 'upsample', 1)}: call policy.set_upsample({k}) first")
+    max_steps = int(max_steps if max_steps is not None else (k * spec.max_steps if spec is not None else 500))
+    dt = float(dt if dt is not None else (spec.dt / k if spec is not None else 1.0))
     if env_factory is None:
-        env_factory = partial(make_env, task, obs=obs, max_steps=max_steps, terminate_on_success=True)
+        env_factory = partial(make_env, task, obs=obs, max_steps=max_steps, terminate_on_success=True,
+                              control_upsample=k)
     parallel = num_envs > 1 if parallel is None else parallel
 
     timed = _TimedPolicy(policy)
@@ -540,7 +548,10 @@ def cli(argv: list[str] | None = None) -> int:
                    help="TorchRL exploration type: deterministic (the fixed initial latent) or random (sampled noise)")
     p.add_argument("--num-steps", type=int, default=None,
                    help="sampler steps (teacher, dp; the student's multistep consistency steps); default: the run's")
-    p.add_argument("--n-exec", type=int, default=12, help="actions executed per policy call")
+    p.add_argument("--n-exec", type=int, default=12, help="actions executed per policy call (at the training rate)")
+    p.add_argument("--upsample", type=int, default=1,
+                   help="run the controller K times faster and the ProDMP chunk at dt/K (ManiSkill absolute "
+                        "controllers; docs/design.md, Control-rate upsampling)")
     p.add_argument("--num-envs", type=int, default=1, help="episodes in parallel (ParallelEnv workers)")
     p.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
@@ -550,6 +561,8 @@ def cli(argv: list[str] | None = None) -> int:
     torch.set_num_threads(a.threads)
     try:
         policy, ckpt = load_policy(a.checkpoint, kind=a.kind, num_steps=a.num_steps)
+        if a.upsample != 1 and hasattr(policy, "set_upsample"):
+            policy.set_upsample(a.upsample)  # a policy without it is refused by evaluate, naming the reason
         task = a.task or _ckpt_task(ckpt)
         if task is None:
             p.error("the checkpoint does not name its task: pass --task")
@@ -560,7 +573,8 @@ def cli(argv: list[str] | None = None) -> int:
         seeds = (validation_seeds if a.split == "validation" else eval_seeds)(a.episodes)
         exploration = ExplorationType.RANDOM if a.exploration == "random" else ExplorationType.DETERMINISTIC
         res = evaluate(policy, task, a.episodes, seeds=seeds, max_steps=a.max_steps, num_envs=a.num_envs,
-                       n_exec=a.n_exec, exploration_type=exploration, progress=not a.no_progress)
+                       n_exec=a.n_exec * a.upsample, exploration_type=exploration, progress=not a.no_progress,
+                       control_upsample=a.upsample)
     except (CheckpointError, ValueError) as e:
         print(f"frmd evaluate: error: {e}", file=sys.stderr)
         return 1

@@ -1,0 +1,149 @@
+"""Latency of the policies of two versions of this package, timed in one process, interleaved round by round.
+
+A code change to the policy path (e.g. splitting ``MPDDenoiser.forward`` into encoder / head / decoder for the
+TensorDictModules of :mod:`torchrl_frmd.modules`) must not slow the policies down. Timing the two versions in
+two runs on a shared CPU mixes the change with the load of the moment; here both are imported side by side:
+the *before* tree is copied into a temporary directory with its package renamed (``torchrl_frmd`` ->
+``torchrl_frmd_before``), both versions build the same policies from the **same weights**, and every round
+times each policy of each version back to back (``torchrl_frmd.bench.time_policy``, batch 1, eager, 1 thread,
+DETERMINISTIC). The paired ratio after / before is taken per round and summarised by its median and range.
+The composed ``FRMDActor.sequential()`` of the *after* version is timed beside them.
+
+Usage::
+
+    git worktree add /tmp/before <commit>           # the version to compare against
+    python benchmarks/bench_before_after.py /tmp/before --rounds 10 --iters 300 --json out.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import re
+import shutil
+import statistics
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+
+def import_renamed(tree: str, name: str = "torchrl_frmd_before"):
+    """Import ``<tree>/torchrl_frmd`` as the package ``name`` (a renamed copy in a temporary directory)."""
+    src = Path(tree) / "torchrl_frmd"
+    if not (src / "__init__.py").is_file():
+        raise FileNotFoundError(f"{src} is not a torchrl_frmd package (pass the root of a checkout)")
+    tmp = Path(tempfile.mkdtemp(prefix="frmd_before_"))
+    shutil.copytree(src, tmp / name)
+    for f in (tmp / name).rglob("*.py"):
+        f.write_text(re.sub(r"\btorchrl_frmd\b", name, f.read_text()))
+    sys.path.insert(0, str(tmp))
+    return importlib.import_module(name), tmp
+
+
+def build(pkg, arch: dict, steps: int, state: dict | None):
+    """FRMD (1 step) and the teacher (``steps`` steps) of package ``pkg``; weights from ``state`` if given."""
+    networks = importlib.import_module(f"{pkg.__name__}.networks")
+    actor = importlib.import_module(f"{pkg.__name__}.actor")
+    teacher = importlib.import_module(f"{pkg.__name__}.teacher")
+    normalize = importlib.import_module(f"{pkg.__name__}.normalize")
+    torch.manual_seed(0)
+    den = networks.MPDDenoiser(arch["obs_dim"], arch["action_dim"], dt=arch["dt"], backbone=arch["backbone"],
+                               n_layers=arch["n_layers"], d_model=arch["d_model"], n_heads=arch["n_heads"],
+                               dropout_attn=0.0)
+    if state is not None:
+        den.load_state_dict(state)
+    norm = normalize.Normalizer.identity(arch["obs_dim"], arch["action_dim"])
+    frmd = actor.FRMDActor(networks.ConsistencyModel(den), norm, arch["dt"]).eval()
+    mpd = teacher.MPDTeacher(den, norm, arch["dt"], num_steps=steps).eval()
+    return {"frmd_1": frmd, f"teacher_{steps}": mpd}, den.state_dict()
+
+
+def example(arch: dict):
+    from tensordict import TensorDict
+
+    g = torch.Generator().manual_seed(0)
+    return TensorDict({"observation": torch.randn(1, 3, arch["obs_dim"], generator=g),
+                       ("mp", "prev_action"): torch.rand(1, 2, arch["action_dim"], generator=g) * 2 - 1,
+                       ("mp", "num_prev"): torch.full((1, 1), 2)}, [1])
+
+
+class _Seq(TensorDictModuleBase):
+    in_keys, out_keys = [], []
+
+    def __init__(self, seq):
+        super().__init__()
+        self.seq = seq
+
+    def forward(self, td):
+        return self.seq(td)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("before", help="root of a checkout of the version to compare against")
+    p.add_argument("--arch", default="obs_dim=39,action_dim=4,dt=0.0125,n_layers=4,d_model=128,n_heads=4,"
+                                     "backbone=encoder", help="the cpu-small teacher/student network")
+    p.add_argument("--steps", type=int, default=10, help="teacher sampler steps")
+    p.add_argument("--rounds", type=int, default=10)
+    p.add_argument("--iters", type=int, default=300, help="timed calls per policy and version (split over rounds)")
+    p.add_argument("--warmup", type=int, default=30)
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    arch = {k: v for k, v in (kv.split("=") for kv in a.arch.split(","))}
+    arch = {k: (v if k == "backbone" else (float(v) if k == "dt" else int(v))) for k, v in arch.items()}
+    torch.set_num_threads(1)
+
+    import torchrl_frmd as after_pkg
+    from torchrl_frmd.bench import time_policy
+
+    before_pkg, tmp = import_renamed(a.before)
+    try:
+        after, state = build(after_pkg, arch, a.steps, None)
+        before, _ = build(before_pkg, arch, a.steps, state)
+        td = example(arch)
+        with torch.inference_mode(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for name in after:  # the two versions give the same chunk from the same weights
+                diff = (after[name](td.clone())["action_chunk"] - before[name](td.clone())["action_chunk"]).abs().max()
+                print(f"{name}: max |after - before| chunk difference {float(diff):.2e}")
+        policies = {f"{n}/before": before[n] for n in before}
+        policies.update({f"{n}/after": after[n] for n in after})
+        policies["frmd_1/after-sequential"] = _Seq(after["frmd_1"].sequential())
+        per_round = max(1, a.iters // a.rounds)
+        medians: dict[str, list[float]] = {n: [] for n in policies}
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            for r in range(a.rounds):
+                for name, pol in policies.items():
+                    stats = time_policy(pol, td, warmup=a.warmup if r == 0 else 5, iters=per_round, threads=1,
+                                        nfe=1, flops=False)
+                    medians[name].append(stats.p50_ms)
+        rows = {}
+        print(f"\n| policy | before p50 (ms) | after p50 (ms) | after / before (paired median, range over "
+              f"{a.rounds} rounds) |\n|---|---|---|---|")
+        for base in after:
+            b, f = medians[f"{base}/before"], medians[f"{base}/after"]
+            ratios = sorted(x / y for x, y in zip(f, b))
+            rows[base] = {"before_p50_ms": statistics.median(b), "after_p50_ms": statistics.median(f),
+                          "ratio_median": statistics.median(ratios), "ratio_min": ratios[0], "ratio_max": ratios[-1]}
+            print(f"| {base} | {rows[base]['before_p50_ms']:.3f} | {rows[base]['after_p50_ms']:.3f} | "
+                  f"{rows[base]['ratio_median']:.3f} [{ratios[0]:.3f}, {ratios[-1]:.3f}] |")
+        s, b = medians["frmd_1/after-sequential"], medians["frmd_1/before"]
+        ratios = sorted(x / y for x, y in zip(s, b))
+        rows["frmd_1_sequential"] = {"p50_ms": statistics.median(s), "ratio_median": statistics.median(ratios),
+                                     "ratio_min": ratios[0], "ratio_max": ratios[-1]}
+        print(f"| frmd_1, composed sequential() (after) | - | {statistics.median(s):.3f} | "
+              f"{statistics.median(ratios):.3f} [{ratios[0]:.3f}, {ratios[-1]:.3f}] |")
+        if a.json:
+            Path(a.json).write_text(json.dumps({"arch": arch, "rounds": a.rounds, "iters": a.iters, "rows": rows,
+                                                "medians": medians}, indent=1))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
