@@ -227,3 +227,12 @@ def test_chunk_output_and_latent():
     with set_exploration_type(ExplorationType.RANDOM):
         c = lat(TensorDict({}, [3]))["mp", "latent"]
     assert not torch.equal(a, c)
+
+
+def test_modules_are_exported_from_the_package():
+    import torchrl_frmd
+    from torchrl_frmd import modules
+
+    for name in ("PolicyInputs", "ObservationEncoderModule", "InitialLatent", "ConsistencyHead", "DenoisingSampler",
+                 "ProDMPDecoderModule", "ChunkOutput"):
+        assert getattr(torchrl_frmd, name) is getattr(modules, name) and name in torchrl_frmd.__all__

@@ -35,7 +35,7 @@ from torchrl_frmd.policy import initial_noise
 from torchrl_frmd.prodmp import ProDMPDecoder
 
 __all__ = ["PolicyInputs", "ObservationEncoderModule", "InitialLatent", "ConsistencyHead", "DenoisingSampler",
-           "ProDMPDecoderModule", "ChunkOutput", "policy_sequential"]
+           "ProDMPDecoderModule", "ChunkOutput", "policy_sequential", "upsample_factor"]
 
 EMBEDDING = ("mp", "embedding")
 LATENT = ("mp", "latent")
@@ -286,6 +286,17 @@ class DenoisingSampler(_KeyedModule):
         denoiser: an ``MPDDenoiser``.
         sigmas: the noise levels, ending in 0 (``MPDTeacher.sigma_values()``).
         sampler: one of ``edm.SAMPLERS``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_frmd.networks import MPDDenoiser
+        >>> net = MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32).eval()
+        >>> step = DenoisingSampler(net, [10.0, 1.0, 0.1, 0.0])
+        >>> td = TensorDict({("mp", "latent"): 10 * torch.randn(4, 12, 2), ("mp", "embedding"): torch.randn(4, 3, 5),
+        ...                  ("mp", "init_pos"): torch.zeros(4, 2), ("mp", "init_vel"): torch.zeros(4, 2)}, [4])
+        >>> step(td)["mp", "params"].shape
+        torch.Size([4, 2, 13])
     """
 
     default_keys = {"latent": LATENT, "embedding": EMBEDDING, "init_pos": K.INIT_POS, "init_vel": K.INIT_VEL,
@@ -399,6 +410,14 @@ class ChunkOutput(_KeyedModule):
 
     Refuses a non-finite chunk with a ``ValueError`` (an action is never NaN; the policies' ``on_nonfinite="hold"``
     lives in their single-module path).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("mp", "positions"): torch.full((1, 12, 2), 3.0)}, [1])
+        >>> out = ChunkOutput(Normalizer.identity(5, 2))(td)
+        >>> out["action_chunk"][0, 0].tolist()  # un-normalised to the demo range [-1, 1], then clipped
+        [1.0, 1.0]
     """
 
     default_keys = {"positions": POSITIONS, "action_chunk": K.ACTION_CHUNK}
