@@ -175,6 +175,11 @@ def test_sequential_equals_the_policy(kind, upsample):
     assert out["action_chunk"].shape == (4, upsample * H, D)
     for key in (("mp", "embedding"), ("mp", "latent"), ("mp", "positions")):
         assert key in out.keys(True)
+    # the compiled fast path of the single module equals the composed eager path too
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        composed = seq(_env_td())["action_chunk"]
+        fast = policy.compile(backend="jit")(_env_td())["action_chunk"]
+    torch.testing.assert_close(fast, composed, atol=1e-5, rtol=1e-5)
 
 
 def test_a_part_of_the_sequential_can_be_swapped():
