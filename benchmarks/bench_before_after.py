@@ -1,18 +1,20 @@
-"""Latency of the policies of two versions of this package, timed in one process, interleaved round by round.
+"""Latency of the policies of two versions of this package, timed in one process, interleaved call by call.
 
 A code change to the policy path (e.g. splitting ``MPDDenoiser.forward`` into encoder / head / decoder for the
 TensorDictModules of :mod:`torchrl_frmd.modules`) must not slow the policies down. Timing the two versions in
 two runs on a shared CPU mixes the change with the load of the moment; here both are imported side by side:
 the *before* tree is copied into a temporary directory with its package renamed (``torchrl_frmd`` ->
-``torchrl_frmd_before``), both versions build the same policies from the **same weights**, and every round
-times each policy of each version back to back (``torchrl_frmd.bench.time_policy``, batch 1, eager, 1 thread,
-DETERMINISTIC). The paired ratio after / before is taken per round and summarised by its median and range.
+``torchrl_frmd_before``), both versions build the same policies from the **same weights**, and each policy of
+each version is timed (batch 1, ``inference_mode``, eager, 1 thread,
+DETERMINISTIC): the policies are called in turn, call by call, in a freshly shuffled order each time (no version
+always runs after the same call, e.g. a cache-flushing teacher call), so each after / before pair shares the
+load of its moment; the paired ratio is summarised by its median and interquartile range.
 The composed ``FRMDActor.sequential()`` of the *after* version is timed beside them.
 
 Usage::
 
     git worktree add /tmp/before <commit>           # the version to compare against
-    python benchmarks/bench_before_after.py /tmp/before --rounds 10 --iters 300 --json out.json
+    python benchmarks/bench_before_after.py /tmp/before --iters 300 --json out.json
 """
 
 from __future__ import annotations
@@ -20,11 +22,13 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import random
 import re
 import shutil
 import statistics
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import torch
@@ -89,8 +93,7 @@ def main(argv=None) -> int:
     p.add_argument("--arch", default="obs_dim=39,action_dim=4,dt=0.0125,n_layers=4,d_model=128,n_heads=4,"
                                      "backbone=encoder", help="the cpu-small teacher/student network")
     p.add_argument("--steps", type=int, default=10, help="teacher sampler steps")
-    p.add_argument("--rounds", type=int, default=10)
-    p.add_argument("--iters", type=int, default=300, help="timed calls per policy and version (split over rounds)")
+    p.add_argument("--iters", type=int, default=300, help="timed calls per policy and version")
     p.add_argument("--warmup", type=int, default=30)
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
@@ -99,8 +102,6 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
 
     import torchrl_frmd as after_pkg
-    from torchrl_frmd.bench import time_policy
-
     before_pkg, tmp = import_renamed(a.before)
     try:
         after, state = build(after_pkg, arch, a.steps, None)
@@ -113,33 +114,40 @@ def main(argv=None) -> int:
         policies = {f"{n}/before": before[n] for n in before}
         policies.update({f"{n}/after": after[n] for n in after})
         policies["frmd_1/after-sequential"] = _Seq(after["frmd_1"].sequential())
-        per_round = max(1, a.iters // a.rounds)
-        medians: dict[str, list[float]] = {n: [] for n in policies}
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            for r in range(a.rounds):
-                for name, pol in policies.items():
-                    stats = time_policy(pol, td, warmup=a.warmup if r == 0 else 5, iters=per_round, threads=1,
-                                        nfe=1, flops=False)
-                    medians[name].append(stats.p50_ms)
+        times: dict[str, list[float]] = {n: [] for n in policies}
+        with torch.inference_mode(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            for _ in range(a.warmup):
+                for pol in policies.values():
+                    pol(td.clone())
+            order, rng = list(policies), random.Random(0)
+            for _ in range(a.iters):  # call by call, each policy in turn: adjacent calls share the load; the
+                rng.shuffle(order)  # order is shuffled every time, so no version always follows the same call
+                for name in order:
+                    pol, x = policies[name], td.clone()
+                    t0 = time.perf_counter()
+                    pol(x)
+                    times[name].append(1e3 * (time.perf_counter() - t0))
+
+        def paired(num: str, den: str) -> dict:
+            r = sorted(x / y for x, y in zip(times[num], times[den]))
+            q = lambda f: r[min(len(r) - 1, int(f * len(r)))]  # noqa: E731
+            return {"p50_ms": statistics.median(times[num]), "p10_ms": sorted(times[num])[len(r) // 10],
+                    "ratio_median": statistics.median(r), "ratio_q25": q(0.25), "ratio_q75": q(0.75)}
+
         rows = {}
-        print(f"\n| policy | before p50 (ms) | after p50 (ms) | after / before (paired median, range over "
-              f"{a.rounds} rounds) |\n|---|---|---|---|")
+        print(f"\n| policy | before p50 / p10 (ms) | after p50 / p10 (ms) | after / before, paired per call: median "
+              f"[IQR] over {a.iters} pairs |\n|---|---|---|---|")
         for base in after:
-            b, f = medians[f"{base}/before"], medians[f"{base}/after"]
-            ratios = sorted(x / y for x, y in zip(f, b))
-            rows[base] = {"before_p50_ms": statistics.median(b), "after_p50_ms": statistics.median(f),
-                          "ratio_median": statistics.median(ratios), "ratio_min": ratios[0], "ratio_max": ratios[-1]}
-            print(f"| {base} | {rows[base]['before_p50_ms']:.3f} | {rows[base]['after_p50_ms']:.3f} | "
-                  f"{rows[base]['ratio_median']:.3f} [{ratios[0]:.3f}, {ratios[-1]:.3f}] |")
-        s, b = medians["frmd_1/after-sequential"], medians["frmd_1/before"]
-        ratios = sorted(x / y for x, y in zip(s, b))
-        rows["frmd_1_sequential"] = {"p50_ms": statistics.median(s), "ratio_median": statistics.median(ratios),
-                                     "ratio_min": ratios[0], "ratio_max": ratios[-1]}
-        print(f"| frmd_1, composed sequential() (after) | - | {statistics.median(s):.3f} | "
-              f"{statistics.median(ratios):.3f} [{ratios[0]:.3f}, {ratios[-1]:.3f}] |")
+            b, f = paired(f"{base}/before", f"{base}/after"), paired(f"{base}/after", f"{base}/before")
+            rows[base] = {"before": b, "after": f}
+            print(f"| {base} | {b['p50_ms']:.3f} / {b['p10_ms']:.3f} | {f['p50_ms']:.3f} / {f['p10_ms']:.3f} | "
+                  f"{f['ratio_median']:.3f} [{f['ratio_q25']:.3f}, {f['ratio_q75']:.3f}] |")
+        q = paired("frmd_1/after-sequential", "frmd_1/before")
+        rows["frmd_1_sequential"] = q
+        print(f"| frmd_1, composed sequential() (after) | - | {q['p50_ms']:.3f} / {q['p10_ms']:.3f} | "
+              f"{q['ratio_median']:.3f} [{q['ratio_q25']:.3f}, {q['ratio_q75']:.3f}] |")
         if a.json:
-            Path(a.json).write_text(json.dumps({"arch": arch, "rounds": a.rounds, "iters": a.iters, "rows": rows,
-                                                "medians": medians}, indent=1))
+            Path(a.json).write_text(json.dumps({"arch": arch, "iters": a.iters, "rows": rows}, indent=1))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return 0
