@@ -241,3 +241,15 @@ def test_modules_are_exported_from_the_package():
     for name in ("PolicyInputs", "ObservationEncoderModule", "InitialLatent", "ConsistencyHead", "DenoisingSampler",
                  "ProDMPDecoderModule", "ChunkOutput"):
         assert getattr(torchrl_frmd, name) is getattr(modules, name) and name in torchrl_frmd.__all__
+
+
+def test_sequential_velocities_are_the_derivative_of_the_chunk():
+    """``sequential(velocities=True)``: env-scale velocities whose integral over the chunk is its displacement."""
+    net, norm = _net(), _normalizer()
+    actor = FRMDActor(ConsistencyModel(net), norm, DT, clip=False, upsample=5).eval()
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        out = actor.sequential(velocities=True)(_env_td())
+    pos, vel = out["action_chunk"], out["mp", "chunk_velocity"]
+    assert vel.shape == pos.shape == (4, 60, D)
+    fd = (pos[:, 2:] - pos[:, :-2]) / (2 * DT / 5)  # central differences at dt/5 against the closed form
+    assert (fd - vel[:, 1:-1]).abs().max() < 0.05 * vel.abs().max()

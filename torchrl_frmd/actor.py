@@ -168,13 +168,14 @@ class FRMDActor(ChunkPolicy):
         """The denoiser's :class:`~torchrl_frmd.prodmp.ProDMPDecoder` (``None`` for a toy denoiser without one)."""
         return getattr(self.consistency_model.denoiser, "decoder", None)
 
-    def sequential(self) -> TensorDictSequential:
+    def sequential(self, *, velocities: bool = False) -> TensorDictSequential:
         """This actor as a ``TensorDictSequential`` of its parts, sharing its weights (:mod:`torchrl_frmd.modules`).
 
         ``PolicyInputs -> ObservationEncoderModule -> InitialLatent -> ConsistencyHead -> ProDMPDecoderModule ->
         ChunkOutput``: the same chunk as calling the actor (one-step FRMD; within float tolerance, tested), with
-        every intermediate key in the tensordict. Take it apart (``seq[1]`` is the encoder), swap a part, rebuild
-        with ``TensorDictSequential(*parts)``. Only ``num_steps = 1``.
+        every intermediate key in the tensordict (``velocities=True`` adds the chunk's velocities,
+        ``("mp","chunk_velocity")`` in env units per second). Take it apart (``seq[1]`` is the encoder), swap a
+        part, rebuild with ``TensorDictSequential(*parts)``. Only ``num_steps = 1``.
 
         Examples:
             >>> import torch
@@ -197,7 +198,7 @@ class FRMDActor(ChunkPolicy):
         if self.prodmp_decoder() is None or not hasattr(net, "encode"):
             raise ValueError("sequential() needs an MPDDenoiser-like network (encode, params_from_features, decoder)")
         return policy_sequential(self, ConsistencyHead(self.consistency_model), net.encoder, net.decoder,
-                                 (self.horizon, self.normalizer.action_dim), self.sigma_max)
+                                 (self.horizon, self.normalizer.action_dim), self.sigma_max, velocities=velocities)
 
     @property
     def nfe(self) -> int:

@@ -43,6 +43,7 @@ SIGMA = ("mp", "sigma")
 OBSERVATION_N = ("mp", "observation")
 POSITIONS = ("mp", "positions")
 VELOCITIES = ("mp", "velocities")
+CHUNK_VELOCITY = ("mp", "chunk_velocity")
 
 
 def _flat(t: torch.Tensor, batch: torch.Size) -> torch.Tensor:
@@ -406,7 +407,8 @@ def upsample_factor(base_dt: float, *, upsample: int | None = None, dt: float | 
 
 
 class ChunkOutput(_KeyedModule):
-    """Normalised positions -> the env-scale ``"action_chunk"`` (un-normalised, clipped to the demo range).
+    """Normalised positions -> the env-scale ``"action_chunk"`` (un-normalised, clipped to the demo range), and with
+    ``velocities=True`` the normalised velocities -> ``("mp","chunk_velocity")`` in env units per second.
 
     Refuses a non-finite chunk with a ``ValueError`` (an action is never NaN; the policies' ``on_nonfinite="hold"``
     lives in their single-module path).
@@ -420,12 +422,15 @@ class ChunkOutput(_KeyedModule):
         [1.0, 1.0]
     """
 
-    default_keys = {"positions": POSITIONS, "action_chunk": K.ACTION_CHUNK}
-    output_names = ("action_chunk",)
+    default_keys = {"positions": POSITIONS, "velocities": VELOCITIES, "action_chunk": K.ACTION_CHUNK,
+                    "chunk_velocity": CHUNK_VELOCITY}
+    output_names = ("action_chunk", "chunk_velocity")
 
-    def __init__(self, normalizer: Normalizer, *, clip: bool = True):
-        super().__init__(["positions", "action_chunk"])
-        self.normalizer, self.clip = normalizer, bool(clip)
+    def __init__(self, normalizer: Normalizer, *, clip: bool = True, velocities: bool = False):
+        names = ["positions"] + (["velocities"] if velocities else []) + ["action_chunk"] + (
+            ["chunk_velocity"] if velocities else [])
+        super().__init__(names)
+        self.normalizer, self.clip, self.velocities = normalizer, bool(clip), bool(velocities)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         chunk = self.normalizer.unnormalize_action(self._get(tensordict, "positions"))
@@ -434,15 +439,20 @@ class ChunkOutput(_KeyedModule):
         if not bool(torch.isfinite(chunk).all()):
             raise ValueError(f"{type(self).__name__} refuses to emit a NaN/inf action chunk (check the inputs)")
         tensordict.set(self._keys["action_chunk"], chunk)
+        if self.velocities:  # env units per second, not clipped
+            tensordict.set(self._keys["chunk_velocity"],
+                           self.normalizer.unnormalize_action_rate(self._get(tensordict, "velocities")))
         return tensordict
 
 
 def policy_sequential(policy, head: TensorDictModuleBase, encoder: nn.Module, decoder: ProDMPDecoder,
-                      latent_shape: Sequence[int], sigma_max: float) -> TensorDictSequential:
+                      latent_shape: Sequence[int], sigma_max: float, *, velocities: bool = False
+                      ) -> TensorDictSequential:
     """A chunk policy's parts as one ``TensorDictSequential`` (module docstring), sharing its weights.
 
     ``policy`` gives the normaliser, ``dt``, ``upsample``, which inputs it reads, its clipping and its
-    deterministic latent; ``head`` maps ``latent, embedding, init conditions -> params``.
+    deterministic latent; ``head`` maps ``latent, embedding, init conditions -> params``. ``velocities`` also
+    writes the chunk's velocities (``("mp","velocities")`` normalised, ``("mp","chunk_velocity")`` env scale).
     """
     k = int(getattr(policy, "upsample", 1))
     inputs = PolicyInputs(policy.normalizer, policy.dt / k, use_state=policy.use_state)
@@ -453,6 +463,7 @@ def policy_sequential(policy, head: TensorDictModuleBase, encoder: nn.Module, de
                            default_interaction_type=policy.default_interaction_type)
     if policy.generator is not None:
         latent.generator = policy.generator
-    seq = TensorDictSequential(inputs, enc, latent, head, ProDMPDecoderModule(decoder, upsample=k),
-                               ChunkOutput(policy.normalizer, clip=policy.clip))
+    seq = TensorDictSequential(inputs, enc, latent, head,
+                               ProDMPDecoderModule(decoder, upsample=k, velocities=velocities),
+                               ChunkOutput(policy.normalizer, clip=policy.clip, velocities=velocities))
     return seq.train(policy.training)

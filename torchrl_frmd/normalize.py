@@ -122,6 +122,11 @@ class Normalizer(nn.Module):
         """``(a + 1) / 2 (a_max - a_min) + a_min``, as one fused multiply-add."""
         return torch.addcmul(self._unact_shift, action, self._unact_gain)
 
+    def unnormalize_action_rate(self, rate: torch.Tensor) -> torch.Tensor:
+        """A time derivative of normalised actions (e.g. ProDMP velocities) in env units: ``rate * (a_max - a_min) / 2``
+        (the affine map's gain; its shift does not act on a derivative)."""
+        return rate * self._unact_gain
+
     def extra_repr(self) -> str:
         return f"obs_dim={self.obs_dim}, action_dim={self.action_dim}"
 

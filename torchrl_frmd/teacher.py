@@ -128,17 +128,18 @@ class MPDTeacher(ChunkPolicy):
         """The denoiser's :class:`~torchrl_frmd.prodmp.ProDMPDecoder`."""
         return getattr(self.denoiser, "decoder", None)
 
-    def sequential(self) -> TensorDictSequential:
+    def sequential(self, *, velocities: bool = False) -> TensorDictSequential:
         """This teacher as a ``TensorDictSequential`` of its parts, sharing its weights (:mod:`torchrl_frmd.modules`):
         ``PolicyInputs -> ObservationEncoderModule -> InitialLatent -> DenoisingSampler -> ProDMPDecoderModule ->
         ChunkOutput``. The sampler step runs the whole sampler and writes the last denoiser call's parameters,
-        which decode to the sampled chunk (exactly for ``dpmpp_2m``; to rounding for the ODE solvers)."""
+        which decode to the sampled chunk (exactly for ``dpmpp_2m``; to rounding for the ODE solvers). ``velocities``
+        adds the chunk's velocities (``("mp","chunk_velocity")``, env units per second)."""
         net = self.denoiser
         if not hasattr(net, "params_from_features"):
             raise ValueError("sequential() needs an MPDDenoiser (encode, params_from_features, decoder)")
         head = DenoisingSampler(net, self.sigma_values(), self.sampler)
         return policy_sequential(self, head, net.encoder, net.decoder, (net.horizon, self.normalizer.action_dim),
-                                 self.sigma_max)
+                                 self.sigma_max, velocities=velocities)
 
     def configure(self, **options) -> "MPDTeacher":
         """Change sampler options in place (``num_steps``, ``sampler``, ``schedule``, ``sigma_min``,
