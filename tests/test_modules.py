@@ -253,3 +253,11 @@ def test_sequential_velocities_are_the_derivative_of_the_chunk():
     assert vel.shape == pos.shape == (4, 60, D)
     fd = (pos[:, 2:] - pos[:, :-2]) / (2 * DT / 5)  # central differences at dt/5 against the closed form
     assert (fd - vel[:, 1:-1]).abs().max() < 0.05 * vel.abs().max()
+
+
+def test_evaluate_refuses_a_control_rate_the_policy_was_not_set_to():
+    from torchrl_frmd.eval import evaluate
+
+    actor = FRMDActor(ConsistencyModel(_net()), _normalizer(), DT).eval()
+    with pytest.raises(ValueError, match="set_upsample"):
+        evaluate(actor, "maniskill/PushCube-v1", 1, control_upsample=5, progress=False)
