@@ -30,8 +30,8 @@ from torch import nn
 
 from torchrl_frmd import edm
 from torchrl_frmd import keys as K
-from torchrl_frmd.normalize import Normalizer, init_conditions
-from torchrl_frmd.policy import initial_noise
+from torchrl_frmd.normalize import Normalizer
+from torchrl_frmd.policy import initial_noise, normalize_inputs
 from torchrl_frmd.prodmp import ProDMPDecoder
 
 __all__ = ["PolicyInputs", "ObservationEncoderModule", "InitialLatent", "ConsistencyHead", "DenoisingSampler",
@@ -134,19 +134,19 @@ class PolicyInputs(_KeyedModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         batch = tensordict.batch_size
-        prev = self._get(tensordict, "prev_action").float()
-        num_prev = self._get(tensordict, "num_prev")
-        is_init = tensordict.get(self._keys["is_init"], None)
-        if is_init is not None:  # a fresh episode has no previous action, whatever the cache says
-            num_prev = torch.where(is_init.reshape(num_prev.shape), 0, num_prev)
-        init_pos, init_vel = init_conditions(self.normalizer.normalize_action(prev), num_prev, self.prev_dt)
+        obs = None
+        if self.use_state:
+            obs = self._get(tensordict, "observation")
+            if obs.ndim == len(batch) + 1:  # a single frame (*B, S) -> (*B, 1, S)
+                obs = obs.unsqueeze(-2)
+        obs, init_pos, init_vel = normalize_inputs(self.normalizer, self.prev_dt, obs,
+                                                   self._get(tensordict, "prev_action"),
+                                                   self._get(tensordict, "num_prev"),
+                                                   tensordict.get(self._keys["is_init"], None))
         tensordict.set(self._keys["init_pos"], init_pos)
         tensordict.set(self._keys["init_vel"], init_vel)
         if self.use_state:
-            obs = self._get(tensordict, "observation").float()
-            if obs.ndim == len(batch) + 1:  # a single frame (*B, S) -> (*B, 1, S)
-                obs = obs.unsqueeze(-2)
-            tensordict.set(self._keys["observation_n"], self.normalizer.normalize_obs(obs))
+            tensordict.set(self._keys["observation_n"], obs)
         return tensordict
 
 

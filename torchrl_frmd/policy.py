@@ -58,7 +58,7 @@ from torchrl_frmd.screen import nonfinite_rows, require, screen_passes, screen_v
 
 __all__ = ["ChunkPolicy", "initial_noise", "fixed_latent", "DETERMINISTIC_LATENTS", "NonFiniteActionWarning",
            "ON_NONFINITE", "ZERO_NOISE_TYPES", "trace_frozen", "present_inputs", "checkpoint_weights",
-           "checkpoint_dt"]
+           "checkpoint_dt", "normalize_inputs"]
 
 #: what a policy does when an input or its output chunk is not finite: raise a ValueError, or hold the last
 #: commanded action (with a NonFiniteActionWarning)
@@ -124,6 +124,24 @@ def initial_noise(shape: Sequence[int], sigma_max: float, *, device=None, dtype=
     else:
         noise = torch.randn(shape, generator=generator, device=device, dtype=dtype)
     return noise * sigma_max
+
+
+def normalize_inputs(normalizer: Normalizer, prev_dt: float, obs: torch.Tensor | None, prev: torch.Tensor,
+                     num_prev: torch.Tensor, is_init: torch.Tensor | None = None):
+    """Raw ``observation``, ``[a_(t-2), a_(t-1)]``, their count and ``is_init`` -> normalised
+    ``(observation or None, init_pos, init_vel)``: the one place every policy path (the single module and
+    :class:`~torchrl_frmd.modules.PolicyInputs`) turns env keys into network inputs (pure tensor code).
+
+    ``prev_dt`` is the time between the two previous actions. Every op runs once per call, also inside the
+    compiled graph, so no-op casts and reshapes are skipped.
+    """
+    if is_init is not None:  # a fresh episode has no previous action, whatever the cache says
+        num_prev = torch.where(_like(is_init, num_prev), 0, num_prev)
+    if obs is not None:
+        obs = normalizer.normalize_obs(obs if obs.dtype == torch.float32 else obs.float())
+    prev = prev if prev.dtype == torch.float32 else prev.float()  # the network runs in float32
+    init_pos, init_vel = init_conditions(normalizer.normalize_action(prev), num_prev, prev_dt)
+    return obs, init_pos, init_vel
 
 
 class ChunkPolicy(TensorDictModuleBase):
@@ -262,16 +280,10 @@ class ChunkPolicy(TensorDictModuleBase):
         return obs, pix, prev, num_prev, flat.get(K.IS_INIT, None), batch
 
     def _normalize(self, obs, pix, prev, num_prev, is_init=None):
-        """Raw tensors -> normalised ``(observation, pixels, init_pos, init_vel)`` (pure tensor code)."""
-        # (every op here runs once per call, also inside the compiled graph: no-op casts and reshapes are skipped)
-        if is_init is not None:  # a fresh episode has no previous action, whatever the cache says
-            num_prev = torch.where(_like(is_init, num_prev), 0, num_prev)
-        if obs is not None:
-            obs = self.normalizer.normalize_obs(obs if obs.dtype == torch.float32 else obs.float())
-        prev = prev if prev.dtype == torch.float32 else prev.float()  # the network runs in float32
+        """Raw tensors -> normalised ``(observation, pixels, init_pos, init_vel)`` (:func:`normalize_inputs`)."""
         # with upsample = k the env steps k times faster, so the two previous actions are dt / k apart
-        init_pos, init_vel = init_conditions(self.normalizer.normalize_action(prev), num_prev,
-                                             self.dt / self.upsample)
+        obs, init_pos, init_vel = normalize_inputs(self.normalizer, self.dt / self.upsample, obs, prev, num_prev,
+                                                   is_init)
         return obs, pix, init_pos, init_vel
 
     def normalized_inputs(self, tensordict: TensorDictBase):
