@@ -32,7 +32,7 @@ from torchrl_frmd import edm
 from torchrl_frmd import keys as K
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.policy import initial_noise, normalize_inputs
-from torchrl_frmd.prodmp import ProDMPDecoder
+from torchrl_frmd.prodmp import ProDMPDecoder, check_factor
 
 __all__ = ["PolicyInputs", "ObservationEncoderModule", "InitialLatent", "ConsistencyHead", "DenoisingSampler",
            "ProDMPDecoderModule", "ChunkOutput", "policy_sequential", "upsample_factor"]
@@ -399,11 +399,7 @@ def upsample_factor(base_dt: float, *, upsample: int | None = None, dt: float | 
         if k < 1 or abs(k * float(dt) - base_dt) > 1e-9 * max(1.0, base_dt):
             raise ValueError(f"dt={dt} must divide the training period {base_dt} (dt = {base_dt} / k, k = 1, 2, ...)")
         return int(k)
-    if upsample is None:
-        return 1
-    if isinstance(upsample, bool) or int(upsample) != upsample or int(upsample) < 1:
-        raise ValueError(f"upsample must be an integer >= 1, got {upsample!r}")
-    return int(upsample)
+    return 1 if upsample is None else check_factor(upsample)
 
 
 class ChunkOutput(_KeyedModule):

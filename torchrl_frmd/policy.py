@@ -54,6 +54,7 @@ from tensordict.nn.probabilistic import interaction_type
 from torchrl_frmd import keys as K
 from torchrl_frmd.checkpoint import load_checkpoint
 from torchrl_frmd.normalize import Normalizer, init_conditions
+from torchrl_frmd.prodmp import check_factor
 from torchrl_frmd.screen import nonfinite_rows, require, screen_passes, screen_values, where
 
 __all__ = ["ChunkPolicy", "initial_noise", "fixed_latent", "DETERMINISTIC_LATENTS", "NonFiniteActionWarning",
@@ -224,12 +225,11 @@ class ChunkPolicy(TensorDictModuleBase):
         training rate (``make_env(..., control_upsample=factor)``, ``docs/design.md`` §Control-rate upsampling).
         A policy without a ProDMP decoder (Diffusion Policy) emits samples at one fixed rate and refuses.
         """
-        if isinstance(factor, bool) or int(factor) != factor or int(factor) < 1:
-            raise ValueError(f"upsample must be an integer >= 1, got {factor!r}")
-        if int(factor) > 1 and self.prodmp_decoder() is None:
+        factor = check_factor(factor)
+        if factor > 1 and self.prodmp_decoder() is None:
             raise ValueError(f"{type(self).__name__} emits samples at one fixed rate (no ProDMP parameters), so it "
                              "cannot be upsampled; only ProDMP policies (MPDTeacher, FRMDActor) can")
-        self.upsample = int(factor)
+        self.upsample = factor
         return self
 
     def set_seed(self, seed: int) -> "ChunkPolicy":

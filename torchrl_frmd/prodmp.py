@@ -33,7 +33,7 @@ from typing import Sequence
 import torch
 from torch import nn
 
-__all__ = ["ProDMPDecoder", "integrate_dmp"]
+__all__ = ["ProDMPDecoder", "integrate_dmp", "check_factor"]
 
 _PRECOMPUTE_LENGTH = 6.0  # s-range of the quadrature grid, as MP_PyTorch (used for auto-scaling)
 
@@ -286,7 +286,7 @@ class ProDMPDecoder(nn.Module):
             >>> fine.traj_steps, round(fine.dt, 4), fine.tau == dec.tau
             (60, 0.01, True)
         """
-        factor = _check_factor(factor)
+        factor = check_factor(factor)
         if factor == 1:
             return self
         args = dict(self._args, dt=self.dt / factor, traj_steps=self.traj_steps * factor, tau=self.tau)
@@ -310,7 +310,7 @@ class ProDMPDecoder(nn.Module):
             >>> pos.shape, bool(torch.equal(pos[:, 4::5], coarse))
             (torch.Size([4, 60, 3]), True)
         """
-        factor = _check_factor(factor)
+        factor = check_factor(factor)
         pos, vel = self.decode(params, init_pos, init_vel)  # (*B, H, D) each
         if factor == 1:
             return pos, vel
@@ -356,7 +356,8 @@ class ProDMPDecoder(nn.Module):
         return sol.to(positions.dtype)
 
 
-def _check_factor(factor) -> int:
+def check_factor(factor) -> int:
+    """An upsampling factor as an ``int`` (a ``ValueError`` unless it is an integer >= 1; ``True`` is refused)."""
     if isinstance(factor, bool) or int(factor) != factor or int(factor) < 1:
         raise ValueError(f"the upsampling factor must be an integer >= 1, got {factor!r}")
     return int(factor)
