@@ -36,7 +36,7 @@ from torch import nn
 from tensordict.nn import InteractionType, TensorDictSequential
 
 from torchrl_frmd.modules import ConsistencyHead, policy_sequential
-from torchrl_frmd.networks import ConsistencyModel
+from torchrl_frmd.networks import ConsistencyModel, conditioned_denoiser
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.policy import ChunkPolicy
 
@@ -208,9 +208,7 @@ class FRMDActor(ChunkPolicy):
     # -- generation ---------------------------------------------------------------------------------
     def _generate(self, observation, pixels, init_pos, init_vel):
         b, d = init_pos.shape  # (B, D)
-        net = self.consistency_model.denoiser
-        split = hasattr(net, "params_from_features")  # MPDDenoiser: encode the observation once per chunk
-        features = net.encode(observation, pixels) if split else None  # (B, m, E)
+        denoise = conditioned_denoiser(self.consistency_model.denoiser, observation, pixels, init_pos, init_vel)
         x = self.noise((b, self.horizon, d), self.sigma_max, like=init_pos)  # (B, H, D), N(0, σ_max²) or fixed
         params = None
         last = len(self.sigmas) - 1
@@ -219,11 +217,7 @@ class FRMDActor(ChunkPolicy):
                 std = (sigma ** 2 - self.consistency_model.sigma_min ** 2) ** 0.5
                 x = x + self.noise(x.shape, std, like=x)  # (B, H, D)
             s = torch.full((b, 1, 1), sigma, device=x.device, dtype=x.dtype)  # (B, 1, 1)
-            if split:
-                params = net.params_from_features(x, s, features, init_pos, init_vel)  # (B, D, N+1)
-                x0 = net.decoder(params, init_pos, init_vel)  # (B, H, D)
-            else:
-                x0, params = net(x, s, observation, init_pos, init_vel, pixels)  # (B, H, D), (B, D, N+1)
+            x0, params = denoise(x, s)  # (B, H, D), (B, D, N+1); the observation is encoded once per chunk
             if i == last and params is not None:
                 x = x0  # the chunk is the ProDMP trajectory of ("mp","params") (class docstring)
             else:

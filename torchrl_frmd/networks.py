@@ -46,7 +46,8 @@ from torchrl_frmd import edm
 from torchrl_frmd.encoders import ObservationEncoder
 from torchrl_frmd.prodmp import ProDMPDecoder
 
-__all__ = ["MPDDenoiser", "ConsistencyModel", "SigmaEmbedding", "BACKBONE_PRESETS", "as_batch_sigma"]
+__all__ = ["MPDDenoiser", "ConsistencyModel", "SigmaEmbedding", "BACKBONE_PRESETS", "as_batch_sigma",
+           "conditioned_denoiser"]
 
 #: default (n_layers, d_model, n_heads) per backbone; explicit arguments override them.
 BACKBONE_PRESETS = {
@@ -393,6 +394,25 @@ class MPDDenoiser(nn.Module):
         """
         params = self.params_from_features(x, sigma, self.encode(observation, pixels), init_pos, init_vel)
         return self.decoder(params, init_pos, init_vel), params  # (B, H, D), (B, D, N+1)
+
+
+def conditioned_denoiser(net: nn.Module, observation: torch.Tensor | None, pixels: torch.Tensor | None,
+                         init_pos: torch.Tensor, init_vel: torch.Tensor):
+    """``(x, sigma) -> (traj, params)`` with the observation and initial conditions bound, for a sampler's loop.
+
+    For an :class:`MPDDenoiser` the observation is encoded once here (:meth:`MPDDenoiser.encode`; it does not
+    depend on sigma) and each call runs only ``params_from_features`` and the decoder; any other module with the
+    denoiser call ``net(x, sigma, observation, init_pos, init_vel, pixels)`` is called whole.
+    """
+    if not hasattr(net, "params_from_features"):
+        return lambda x, sigma: net(x, sigma, observation, init_pos, init_vel, pixels)
+    features = net.encode(observation, pixels)  # (B, m, E)
+
+    def denoise(x: torch.Tensor, sigma) -> tuple[torch.Tensor, torch.Tensor]:
+        params = net.params_from_features(x, sigma, features, init_pos, init_vel)  # (B, D, N+1)
+        return net.decoder(params, init_pos, init_vel), params  # (B, H, D)
+
+    return denoise
 
 
 class ConsistencyModel(nn.Module):

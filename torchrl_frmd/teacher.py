@@ -36,7 +36,7 @@ from tensordict.nn import InteractionType, TensorDictSequential
 
 from torchrl_frmd import edm
 from torchrl_frmd.modules import DenoisingSampler, policy_sequential
-from torchrl_frmd.networks import MPDDenoiser
+from torchrl_frmd.networks import MPDDenoiser, conditioned_denoiser
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.policy import ChunkPolicy, checkpoint_dt
 
@@ -202,20 +202,12 @@ class MPDTeacher(ChunkPolicy):
         x = self.noise((b, self.denoiser.horizon, d), self.sigma_max, like=init_pos) if noise is None else noise
         last: dict[str, Any] = {}
 
-        net = self.denoiser
-        split = hasattr(net, "params_from_features")  # MPDDenoiser: encode the observation once per chunk
-
         def denoise(x_t: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:  # sigma (B, 1, 1)
-            if split:
-                params = net.params_from_features(x_t, sigma, features, init_pos, init_vel)  # (B, D, N+1)
-                traj = net.decoder(params, init_pos, init_vel)
-            else:
-                traj, params = net(x_t, sigma, observation, init_pos, init_vel, pixels)
-            last["params"] = params
+            traj, last["params"] = bound(x_t, sigma)
             return traj  # (B, H, D)
 
         with _eval_mode(self.denoiser):
-            features = net.encode(observation, pixels) if split else None  # (B, m, E), independent of sigma
+            bound = conditioned_denoiser(self.denoiser, observation, pixels, init_pos, init_vel)  # encodes once
             chunk = edm.sample(denoise, x, self.sigma_values(), self.sampler)  # (B, H, D)
         return chunk, last["params"]
 
