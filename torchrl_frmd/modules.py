@@ -375,10 +375,7 @@ class ProDMPDecoderModule(_KeyedModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         params, y0, dy0 = (self._get(tensordict, n) for n in ("params", "init_pos", "init_vel"))
-        if self.upsample == 1 and not self.velocities:
-            pos, vel = self.decoder(params, y0, dy0), None
-        else:
-            pos, vel = self.decoder.decode_upsampled(params, y0, dy0, self.upsample)
+        pos, vel = self.decoder.decode_upsampled(params, y0, dy0, self.upsample, velocities=self.velocities)
         tensordict.set(self._keys["positions"], pos)
         if self.velocities:
             tensordict.set(self._keys["velocities"], vel)

@@ -300,7 +300,8 @@ class ChunkPolicy(TensorDictModuleBase):
         out = self._generate(obs_n, pix, init_pos, init_vel)
         chunk_n, params = out if isinstance(out, tuple) else (out, None)
         if self.upsample > 1:  # (B, k*H, D): the same ProDMP trajectory at dt / k (set_upsample)
-            chunk_n, _ = self.prodmp_decoder().decode_upsampled(params, init_pos, init_vel, self.upsample)
+            chunk_n, _ = self.prodmp_decoder().decode_upsampled(params, init_pos, init_vel, self.upsample,
+                                                                velocities=False)
         chunk = self.normalizer.unnormalize_action(chunk_n)
         if self.clip:
             chunk = torch.clamp(chunk, self.normalizer.action_min, self.normalizer.action_max)

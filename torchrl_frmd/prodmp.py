@@ -293,8 +293,9 @@ class ProDMPDecoder(nn.Module):
         return ProDMPDecoder(**args).to(self.pos_w.device)
 
     def decode_upsampled(self, params: torch.Tensor, init_pos: torch.Tensor, init_vel: torch.Tensor,
-                         factor: int):
-        """Positions and velocities (*B, factor*H, D) at ``dt/factor, 2 dt/factor, ..., H dt``.
+                         factor: int, *, velocities: bool = True):
+        """Positions and velocities (*B, factor*H, D) at ``dt/factor, 2 dt/factor, ..., H dt`` (velocities ``None``
+        with ``velocities=False``, which skips computing them).
 
         Every ``factor``-th sample (the times ``dt, 2dt, ...``) *is* :meth:`decode`'s output, bit for bit; the
         samples in between come from the same closed form (Eqs. 2-3) at the finer times (:meth:`upsampled`,
@@ -311,17 +312,18 @@ class ProDMPDecoder(nn.Module):
             (torch.Size([4, 60, 3]), True)
         """
         factor = check_factor(factor)
-        pos, vel = self.decode(params, init_pos, init_vel)  # (*B, H, D) each
+        decode = (lambda dec: dec.decode(params, init_pos, init_vel)) if velocities else (  # noqa: E731
+            lambda dec: (dec(params, init_pos, init_vel), None))
+        pos, vel = decode(self)  # (*B, H, D) each
         if factor == 1:
             return pos, vel
-        fine = self._fine_decoder(factor, pos)
-        fpos, fvel = fine.decode(params, init_pos, init_vel)  # (*B, k*H, D)
+        fpos, fvel = decode(self._fine_decoder(factor, pos))  # (*B, k*H, D)
 
         def interleave(f, c):  # (*B, k*H, D) with every k-th sample replaced by the coarse one
             f = f.unflatten(-2, (self.traj_steps, factor))  # (*B, H, k, D)
             return torch.cat([f[..., :-1, :], c.unsqueeze(-2)], dim=-2).flatten(-3, -2)
 
-        return interleave(fpos, pos), interleave(fvel, vel)
+        return interleave(fpos, pos), (interleave(fvel, vel) if velocities else None)
 
     def _fine_decoder(self, factor: int, like: torch.Tensor) -> "ProDMPDecoder":
         """:meth:`upsampled` decoders, cached per (factor, device, dtype) outside the module tree (so they are
