@@ -226,9 +226,7 @@ def write_report(out: str | os.PathLike) -> dict:
     tables = {"success_table.md": success_table(results), "latency_table.md": latency_table(results),
               "smoothness_table.md": smoothness_table(results)}
     for name, text in tables.items():
-        (out / f".{name}.tmp").write_text(text + "\n")
-        os.replace(out / f".{name}.tmp", out / name)
-        files[name] = str(out / name)
+        files[name] = str(atomic_write_text(out / name, text + "\n"))
     summary = {"tasks": [r["task"] for r in results],
                "aggregates": {m: aggregate_success(results, m) for m in report_methods(results)}, "results": results}
     write_json(out / "results.json", summary)
