@@ -1,0 +1,34 @@
+#!/usr/bin/env bash
+# The budget study of docs/teacher.md (§Budget): the cpu-small teacher and Diffusion Policy trained to 30k optimiser
+# steps on two medium tasks, with training-time rollouts on 20 *validation* episodes (seeds 200000+) every 2500
+# steps. The cosine schedule spans the 30k steps, so each curve is one long run, not a set of short ones.
+# Resumable: a finished run is skipped, an interrupted one resumes from its last.pt (checkpoints every 2500).
+#
+#   bash benchmarks/budget_curves.sh QUEUE [DATA_ROOT] [RUNS]     # QUEUE: a (teachers) or b (Diffusion Policy)
+#
+# DATA_ROOT holds maniskill_PickCube-v1 and metaworld_bin-picking-v3 (100 expert demos each,
+# `frmd collect --task T --num-demos 100 --out DATA_ROOT/<slug>`). One run is 2-4 h of one core on a 2-core CPU;
+# the two queues run side by side, one single-thread process each.
+set -euo pipefail
+QUEUE=${1:?usage: budget_curves.sh a|b [DATA_ROOT] [RUNS]}
+DATA=${2:-data}
+RUNS=${3:-runs/budget}
+mkdir -p "$RUNS"
+
+run() {  # stage name dataset [field overrides...]
+  local stage=$1 name=$2 data=$3; shift 3
+  local out=$RUNS/$name extra=()
+  [[ -f $out/DONE ]] && return 0
+  [[ -f $out/checkpoints/last.pt ]] && extra=(--resume)
+  frmd train "$stage" --data "$DATA/$data" --out "$out" --preset cpu-small --num-threads 1 \
+    --steps 30000 --eval-every 2500 --eval-episodes 20 --ckpt-every 2500 --no-progress "${extra[@]}" "$@" \
+    && touch "$out/DONE"
+}
+
+P=maniskill_PickCube-v1
+B=metaworld_bin-picking-v3
+case $QUEUE in
+  a) run teacher teacher_PickCube $P; run teacher teacher_bin-picking $B ;;
+  b) run dp dp_PickCube $P; run dp dp_bin-picking $B ;;
+  *) echo "unknown queue $QUEUE (a or b)" >&2; exit 2 ;;
+esac
