@@ -13,8 +13,8 @@ The composed ``FRMDActor.sequential()`` of the *after* version is timed beside t
 
 Usage::
 
-    git worktree add /tmp/before <commit>           # the version to compare against
-    python benchmarks/bench_before_after.py /tmp/before --iters 300 --json out.json
+    git worktree add BEFORE_DIR <commit>           # the version to compare against
+    python benchmarks/bench_before_after.py BEFORE_DIR --iters 300 --json out.json
 """
 
 from __future__ import annotations

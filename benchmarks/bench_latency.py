@@ -39,7 +39,7 @@ Usage::
 
     python benchmarks/bench_latency.py                      # random weights, cpu-small architecture
     python benchmarks/bench_latency.py --check-cost --steps 10 --threads 1   # what the finite check costs
-    python benchmarks/bench_latency.py --teacher /work/runs/teacher_drawer-open --student RUN_DIR
+    python benchmarks/bench_latency.py --teacher RUNS/teacher_drawer-open --student RUN_DIR
     python benchmarks/bench_latency.py --threads 1 2 --modes eager jit --inductor --json out.json
 """
 

@@ -4,7 +4,7 @@ The teacher and distillation studies (``docs/teacher.md``, ``docs/frmd.md``) tra
 ``frmd train-teacher`` / ``frmd distill`` (the training-time rollouts use the *validation* seeds, 200000+);
 this script reads what the engine wrote into each run directory and prints the table::
 
-    python benchmarks/summarize_runs.py /work/runs/abl/D_enc /work/runs/abl/D_mpd01 --labels base "MPD decoder"
+    python benchmarks/summarize_runs.py RUNS/abl/D_enc RUNS/abl/D_mpd01 --labels base "MPD decoder"
 
 Columns: success (in %) at every training-time evaluation, with the Wilson 95 % interval of the best one and
 the number of episodes; the mean training loss over the last 250 steps; ``mse_low_sigma`` / ``mse_high_sigma``

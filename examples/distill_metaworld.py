@@ -2,7 +2,7 @@
 
     python examples/distill_metaworld.py                               # drawer-open-v3, small CPU budget
     python examples/distill_metaworld.py --task metaworld/dial-turn-v3
-    python examples/distill_metaworld.py --teacher /work/runs/teacher_drawer-open   # reuse a trained teacher
+    python examples/distill_metaworld.py --teacher RUNS/teacher_drawer-open   # reuse a trained teacher
     python examples/distill_metaworld.py --preset paper                # the paper's 30k-step schedules (hours)
     python examples/distill_metaworld.py --preset micro --episodes 2   # smoke test (seconds, meaningless numbers)
 
