@@ -21,7 +21,12 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from torchrl_frmd import edm, keys as K
+from torchrl_frmd.actor import FRMDActor
 from torchrl_frmd.networks import ConsistencyModel
+from torchrl_frmd.normalize import Normalizer
+from torchrl_frmd.policy import ChunkPolicy
+from torchrl_frmd.screen import read_windows
+from torchrl_frmd.teacher import MPDTeacher
 
 
 @dataclass
@@ -160,16 +165,12 @@ class MPDLoss(LossModule):
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tk = self.tensor_keys
-        if tensordict.batch_dims != 1:
-            tensordict = tensordict.reshape(-1)
-        target = tensordict.get(tk.action_chunk)  # (B, H, D) normalised
-        if target.ndim != 3:
-            raise ValueError(f"{tk.action_chunk!r} must be (B, H, D), got {tuple(target.shape)}")
+        tensordict, v = read_windows(self, tensordict, observation=self.use_state, pixels=self.use_pixels,
+                                     action_is_pad=self.mask_padding)  # any leading batch dims, flattened to (B,)
+        target = v["action_chunk"]  # (B, H, D) normalised
         b = target.shape[0]
-        obs = tensordict.get(tk.observation) if self.use_state else None  # (B, m, S)
-        pixels = tensordict.get(tk.pixels) if self.use_pixels else None  # (B, m, [C,] 3, h, w)
-        init_pos, init_vel = tensordict.get(tk.init_pos), tensordict.get(tk.init_vel)  # (B, D) each
+        obs, pixels = v.get("observation"), v.get("pixels")  # (B, m, S), (B, m, [C,] 3, h, w)
+        init_pos, init_vel = v["init_pos"], v["init_vel"]  # (B, D) each
 
         sigma = self.sample_sigma(b, device=target.device, dtype=target.dtype)  # (B,)
         noise = torch.randn_like(target)  # (B, H, D), explicit: losses run under DETERMINISTIC
@@ -180,7 +181,7 @@ class MPDLoss(LossModule):
 
         mask = None
         if self.mask_padding:
-            mask = ~tensordict.get(tk.action_is_pad).reshape(b, -1).bool()  # (B, H)
+            mask = ~v["action_is_pad"].reshape(b, -1).bool()  # (B, H)
         loss = self._reduce_loss(err, tensordict, mask=mask)
 
         with torch.no_grad():
@@ -265,10 +266,12 @@ class ConsistencyDistillationLoss(LossModule):
     step it after every optimiser step.
 
     Args:
-        actor_network: the student :class:`~torchrl_frmd.actor.ConsistencyModel` (its σ_min/σ_max span the
-            grid). Build it from the teacher with :meth:`from_teacher` (student = deep copy of the teacher).
-        teacher_network: the frozen teacher denoiser ``(x, sigma, observation, init_pos, init_vel, pixels)
-            -> (x0_hat, params)``. Its parameters are stored as buffers (no gradient, no EMA).
+        actor_network: the student: an :class:`~torchrl_frmd.actor.FRMDActor` (the policy you deploy; the loss
+            trains its consistency model in place) or a bare :class:`~torchrl_frmd.networks.ConsistencyModel`.
+            Its σ_min/σ_max span the grid. :meth:`from_teacher` builds it from a deep copy of the teacher.
+        teacher_network: the frozen teacher: an :class:`~torchrl_frmd.teacher.MPDTeacher` (its denoiser is used) or
+            a denoiser ``(x, sigma, observation, init_pos, init_vel, pixels) -> (x0_hat, params)`` such as
+            :class:`~torchrl_frmd.networks.MPDDenoiser`. Its parameters are stored as buffers (no gradient, no EMA).
 
     Keyword Args:
         num_scales: N, the number of grid points (default 40).
@@ -284,16 +287,24 @@ class ConsistencyDistillationLoss(LossModule):
         share_dropout_rng: give the online and target evaluations the same dropout masks (see ``forward``).
         mask_padding: exclude padded chunk steps (``action_is_pad``) from d. Off by default: the student
             emits the whole chunk at deployment, and padded windows are valid teacher ODE trajectories.
-        use_pixels: also read ``"pixels"`` (default: read it when the tensordict has it).
-        reduction: ``"mean"`` | ``"sum"`` | ``"none"`` over the batch.
+        use_pixels: also read ``"pixels"`` (default: when the student reads images; else when the tensordict has
+            them).
+        reduction: ``"mean"`` | ``"sum"`` | ``"none"`` over the batch (``"none"`` keeps its leading batch dims).
+
+    Any leading batch dims ``*B`` are accepted (``[2, 8]`` windows are 16 samples). A missing key (an empty batch
+    included) or a NaN/inf input is refused with an error that names the key and the loss.
+
+    :meth:`deployable_actor` returns the :class:`~torchrl_frmd.actor.FRMDActor` that holds the weights this loss
+    trains (the online student θ, live) or a snapshot of the EMA target θ⁻ -- the counterpart of TorchRL's
+    :meth:`~torchrl.objectives.LossModule.get_stateful_net` for the deployable policy.
 
     Attributes:
-        tensor_keys.observation: normalised observation frames (B, m, S); default ``"observation"``.
-        tensor_keys.pixels: camera frames (B, m, 3, h, w) uint8; default ``"pixels"``.
-        tensor_keys.action_chunk: normalised expert chunk τ⁰ (B, H, D); default ``"action_chunk"``.
-        tensor_keys.action_is_pad: (B, H) bool; default ``"action_is_pad"``.
-        tensor_keys.init_pos: ProDMP y₀ (B, D); default ``("mp", "init_pos")``.
-        tensor_keys.init_vel: ProDMP ẏ₀ (B, D); default ``("mp", "init_vel")``.
+        tensor_keys.observation: normalised observation frames (*B, m, S); default ``"observation"``.
+        tensor_keys.pixels: camera frames (*B, m, 3, h, w) uint8; default ``"pixels"``.
+        tensor_keys.action_chunk: normalised expert chunk τ⁰ (*B, H, D); default ``"action_chunk"``.
+        tensor_keys.action_is_pad: (*B, H) bool; default ``"action_is_pad"``.
+        tensor_keys.init_pos: ProDMP y₀ (*B, D); default ``("mp", "init_pos")``.
+        tensor_keys.init_vel: ProDMP ẏ₀ (*B, D); default ``("mp", "init_vel")``.
 
     Examples:
         >>> import torch
@@ -340,9 +351,18 @@ class ConsistencyDistillationLoss(LossModule):
                  share_dropout_rng: bool = True, mask_padding: bool = False, use_pixels: bool | None = None,
                  reduction: str = "mean"):
         super().__init__()
-        for name in ("sigma_min", "sigma_max"):
-            if not hasattr(actor_network, name):
-                raise TypeError(f"actor_network must be a ConsistencyModel (it has no {name!r})")
+        # the deployable policy, if given: kept out of the module tree (its weights are the student's, below)
+        self.__dict__["_policy"] = actor_network if isinstance(actor_network, FRMDActor) else None
+        if isinstance(actor_network, FRMDActor):
+            actor_network = actor_network.consistency_model
+        if not isinstance(actor_network, ConsistencyModel):
+            raise TypeError(f"actor_network (the student) must be an FRMDActor or a ConsistencyModel, got "
+                            f"{type(actor_network).__name__}")
+        if isinstance(teacher_network, MPDTeacher):
+            teacher_network = teacher_network.denoiser
+        elif isinstance(teacher_network, (ChunkPolicy, ConsistencyModel)):
+            raise TypeError(f"teacher_network must be an MPDTeacher or its denoiser (an MPDDenoiser), got "
+                            f"{type(teacher_network).__name__}")
         if not 1 <= skip < num_scales:
             raise ValueError(f"skip k must satisfy 1 <= k < num_scales={num_scales}, got {skip}")
         if teacher_steps not in ("one", "k"):
@@ -361,7 +381,9 @@ class ConsistencyDistillationLoss(LossModule):
                              "the student (ConsistencyDistillationLoss.from_teacher does this)")
         self.num_scales, self.skip, self.solver, self.teacher_steps = int(num_scales), int(skip), solver, teacher_steps
         self.metric, self.weighting, self.reduction = metric, weighting, reduction
-        self.share_dropout_rng, self.mask_padding, self.use_pixels = share_dropout_rng, mask_padding, use_pixels
+        self.share_dropout_rng, self.mask_padding = share_dropout_rng, mask_padding
+        self.use_state = actor_network.uses_state
+        self.use_pixels = (True if actor_network.uses_pixels else None) if use_pixels is None else bool(use_pixels)
         self.register_buffer("sigmas", consistency_grid(num_scales, actor_network.sigma_min,
                                                         actor_network.sigma_max, schedule=schedule, rho=rho))
         # Student: online params (trainable) + target params θ⁻ (cloned buffers, moved only by SoftUpdate).
@@ -374,21 +396,84 @@ class ConsistencyDistillationLoss(LossModule):
         self.teacher_network.eval()
 
     @classmethod
-    def from_teacher(cls, teacher_network: nn.Module, *, sigma_min: float = 0.05, sigma_max: float = 10.0,
-                     beta: float = 100.0, gamma: float = 0.5, **kwargs) -> "ConsistencyDistillationLoss":
-        """Student (and hence target) initialised from a deep copy of the teacher's weights (FRMD §III-D)."""
-        student = ConsistencyModel(copy.deepcopy(teacher_network), sigma_min=sigma_min, sigma_max=sigma_max,
-                                   beta=beta, gamma=gamma)
-        student.train()
-        return cls(student, teacher_network, **kwargs)
+    def from_teacher(cls, teacher_network: nn.Module, *, sigma_min: float | None = None,
+                     sigma_max: float | None = None, beta: float = 100.0, gamma: float = 0.5,
+                     **kwargs) -> "ConsistencyDistillationLoss":
+        """Student (and hence target) initialised from a deep copy of the teacher's weights (FRMD §III-D).
+
+        From an :class:`~torchrl_frmd.teacher.MPDTeacher` the student is an :class:`~torchrl_frmd.actor.FRMDActor`
+        with the teacher's normaliser, ``dt`` and noise range (so :meth:`deployable_actor` needs no arguments);
+        from a bare denoiser it is a :class:`~torchrl_frmd.networks.ConsistencyModel`. ``sigma_min``/``sigma_max``
+        default to the teacher's range (0.05, 10 for a bare denoiser).
+        """
+        policy = teacher_network if isinstance(teacher_network, MPDTeacher) else None
+        net = policy.denoiser if policy is not None else teacher_network
+        sigma_min = (policy.sigma_min if policy is not None else 0.05) if sigma_min is None else sigma_min
+        sigma_max = (policy.sigma_max if policy is not None else 10.0) if sigma_max is None else sigma_max
+        student = ConsistencyModel(copy.deepcopy(net), sigma_min=sigma_min, sigma_max=sigma_max, beta=beta,
+                                   gamma=gamma).train()
+        if policy is not None:
+            student = FRMDActor(student, policy.normalizer, policy.dt, use_state=policy.use_state,
+                                use_pixels=policy.use_pixels, clip=policy.clip)
+        return cls(student, net, **kwargs)
+
+    def deployable_actor(self, normalizer: Normalizer | None = None, dt: float | None = None, *,
+                         target: bool = False, **actor_kwargs) -> FRMDActor:
+        """The :class:`~torchrl_frmd.actor.FRMDActor` holding this loss's student weights, ready to deploy.
+
+        ``target=False`` (default): the online student θ, live -- its parameters *are* ``loss.parameters()`` (the
+        ones the optimiser steps), re-bound here after a ``.to(device)`` or ``load_state_dict`` of the loss. Built
+        from an ``FRMDActor``, the loss returns that very actor; built from a ``ConsistencyModel``, a new
+        ``FRMDActor(student, normalizer, dt, **actor_kwargs)`` around it (``dt`` defaults to the denoiser's ProDMP
+        ``dt``). ``target=True``: a detached copy in eval mode holding the EMA target θ⁻ (Eq. 13), e.g. for
+        evaluation.
+
+        The live actor shares the student's train/eval mode: call ``.eval()`` to evaluate it without dropout and
+        ``loss.train()`` before training on.
+
+        Raises:
+            ValueError: the loss was built from a ``ConsistencyModel`` and ``normalizer`` (or an inferable ``dt``)
+                is missing.
+
+        Examples:
+            >>> from torchrl_frmd.networks import MPDDenoiser
+            >>> from torchrl_frmd.normalize import Normalizer
+            >>> from torchrl_frmd.teacher import MPDTeacher
+            >>> teacher = MPDTeacher(MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32), Normalizer.identity(5, 2), 0.1)
+            >>> loss = ConsistencyDistillationLoss.from_teacher(teacher, num_scales=10)
+            >>> actor = loss.deployable_actor()
+            >>> {id(p) for p in actor.parameters()} == {id(p) for p in loss.parameters()}  # what the optimiser steps
+            True
+            >>> type(loss.deployable_actor(target=True)).__name__
+            'FRMDActor'
+        """
+        net, policy = self.actor_network, self._policy
+        if policy is None or normalizer is not None or dt is not None or actor_kwargs:
+            normalizer = policy.normalizer if normalizer is None and policy is not None else normalizer
+            dt = (policy.dt if policy is not None else getattr(net.denoiser, "dt", None)) if dt is None else dt
+            if normalizer is None or dt is None:
+                missing = " and ".join(n for n, v in (("normalizer= (the demo dataset's Normalizer)", normalizer),
+                                                      ("dt= (the control period)", dt)) if v is None)
+                raise ValueError(f"this loss was built from a ConsistencyModel: pass {missing}, or build the loss "
+                                 f"from an FRMDActor")
+            policy = FRMDActor(net, normalizer, float(dt), **actor_kwargs)
+        params = self.actor_network_params
+        if target:
+            policy = copy.deepcopy(policy).eval().requires_grad_(False)
+            TensorDict.from_module(policy.consistency_model).data.update_(self.target_actor_network_params.data)
+        else:
+            params.to_module(net, preserve_module_state=False)  # permanent: the module holds the loss's parameters
+        device = next(iter(params.values(True, True))).device
+        return policy.to(device)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass  # no value estimator in an offline distillation loss
 
     @property
     def in_keys(self):
-        keys = [self.tensor_keys.observation, self.tensor_keys.action_chunk, self.tensor_keys.init_pos,
-                self.tensor_keys.init_vel]
+        keys = [self.tensor_keys.action_chunk, self.tensor_keys.init_pos, self.tensor_keys.init_vel]
+        if self.use_state:
+            keys.append(self.tensor_keys.observation)
         if self.use_pixels:
             keys.append(self.tensor_keys.pixels)
         if self.mask_padding:
@@ -403,18 +488,6 @@ class ConsistencyDistillationLoss(LossModule):
         return self
 
     # -- pieces of Algorithm 1 ----------------------------------------------------------------------
-    def _inputs(self, tensordict: TensorDictBase):
-        x0 = tensordict.get(self.tensor_keys.action_chunk)
-        if x0.ndim != 3:
-            raise ValueError(f"{self.tensor_keys.action_chunk!r} must be (B, H, D), got shape {tuple(x0.shape)}")
-        obs = tensordict.get(self.tensor_keys.observation, None)
-        pixels = None if self.use_pixels is False else tensordict.get(self.tensor_keys.pixels, None)
-        if self.use_pixels and pixels is None:
-            raise KeyError(f"use_pixels=True but the batch has no {self.tensor_keys.pixels!r}")
-        init_pos = tensordict.get(self.tensor_keys.init_pos)
-        init_vel = tensordict.get(self.tensor_keys.init_vel)
-        return x0, obs, pixels, init_pos, init_vel
-
     def teacher_estimate(self, x_nk: torch.Tensor, n: torch.Tensor, cond: tuple) -> torch.Tensor:
         """τ̂ⁿ from τ^{n+k} (Eq. 10 of FRMD); ``n`` is the 1-based grid index (B,). No gradient."""
         obs, pixels, init_pos, init_vel = cond
@@ -463,8 +536,12 @@ class ConsistencyDistillationLoss(LossModule):
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """One Monte-Carlo estimate of L_CD (Eq. 12 of FRMD) on a batch of dataset windows."""
-        x0, obs, pixels, init_pos, init_vel = self._inputs(tensordict)  # x0: (B, H, D)
+        """One Monte-Carlo estimate of L_CD (Eq. 12 of FRMD) on a batch of dataset windows (any leading dims)."""
+        batch = tensordict.batch_size
+        tensordict, v = read_windows(self, tensordict, observation=self.use_state, pixels=self.use_pixels,
+                                     action_is_pad=self.mask_padding)  # flattened to (B,)
+        x0, obs, pixels = v["action_chunk"], v.get("observation"), v.get("pixels")  # x0: (B, H, D)
+        init_pos, init_vel = v["init_pos"], v["init_vel"]  # (B, D) each
         b, device = x0.shape[0], x0.device
         cond = (obs, pixels, init_pos, init_vel)
         n = torch.randint(1, self.num_scales - self.skip + 1, (b,), device=device)  # (B,) n ~ U{1..N-k}
@@ -487,12 +564,12 @@ class ConsistencyDistillationLoss(LossModule):
             target, _ = self.actor_network(x_n, sigma_n.view(b, 1, 1), obs, init_pos, init_vel,
                                            pixels=pixels)  # (B, H, D), θ⁻, no graph
 
-        pad = tensordict.get(self.tensor_keys.action_is_pad, None) if self.mask_padding else None
-        if self.mask_padding and pad is None:
-            raise KeyError(f"mask_padding=True but the batch has no {self.tensor_keys.action_is_pad!r}")
+        pad = v.get("action_is_pad") if self.mask_padding else None  # (B, H)
         dist = self.distance(online, target, pad)  # (B,)
         weight = self.weight(sigma_n, sigma_nk)  # (B,)
         loss = self._reduce_loss(weight * dist, tensordict, reduction=self.reduction)
+        if self.reduction == "none":
+            loss = loss.reshape(batch)  # (*B,)
         with torch.no_grad():
             out = {
                 "loss_consistency": loss,
