@@ -6,12 +6,15 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 
 from torchrl_frmd import edm
-from torchrl_frmd.actor import ConsistencyModel
+from torchrl_frmd.actor import ConsistencyModel, FRMDActor
 from torchrl_frmd.losses import ConsistencyDistillationLoss, consistency_grid, pseudo_huber_distance
 from torchrl_frmd.networks import MPDDenoiser
+from torchrl_frmd.normalize import Normalizer
+from torchrl_frmd.teacher import MPDTeacher
 
 S_OBS, D, H = 5, 2, 12
 
@@ -266,6 +269,79 @@ def test_state_dict_round_trip_resume():
     fresh.load_state_dict(state)
     assert (fresh.target_actor_network_params == loss.target_actor_network_params).all()
     assert (fresh.actor_network_params == loss.actor_network_params).all()
+
+
+# -- the student you train is the actor you deploy ---------------------------------------------------
+def _policy_batch(b=4):
+    return TensorDict({"observation": torch.randn(b, 3, S_OBS, generator=torch.Generator().manual_seed(5)),
+                       ("mp", "prev_action"): torch.zeros(b, 2, D), ("mp", "num_prev"): torch.ones(b, 1)}, [b])
+
+
+def _chunk(actor):
+    with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
+        return actor(_policy_batch())["action_chunk"]
+
+
+def _train(loss, updater, steps=2):
+    opt = torch.optim.Adam(loss.parameters(), lr=1e-2)
+    for i in range(steps):
+        opt.zero_grad()
+        loss(_batch(seed=i).reshape(2, 8))["loss_consistency"].backward()  # any leading batch dims
+        opt.step()
+        updater.step()
+
+
+def test_an_frmd_actor_student_and_an_mpd_teacher_policy():
+    norm = Normalizer.identity(S_OBS, D)
+    teacher = MPDTeacher(_tiny_teacher(seed=1), norm, dt=0.1)
+    actor = FRMDActor(ConsistencyModel(_tiny_teacher(seed=2)), norm, dt=0.1).eval()
+    loss = ConsistencyDistillationLoss(actor, teacher, num_scales=10)
+    updater = SoftUpdate(loss, eps=0.9)
+    assert {id(p) for p in loss.parameters()} == {id(p) for p in actor.parameters()}  # the optimiser steps these
+    teacher0 = copy.deepcopy(teacher.denoiser.state_dict())
+    before = _chunk(actor)
+    _train(loss, updater)
+    deployed = loss.deployable_actor()
+    assert deployed is actor and not torch.allclose(_chunk(actor), before)  # the trained weights, in the actor
+    assert all(torch.equal(v, teacher.denoiser.state_dict()[k]) for k, v in teacher0.items())  # teacher frozen
+    with pytest.raises(TypeError, match="the student.*FRMDActor or a ConsistencyModel, got MPDTeacher"):
+        ConsistencyDistillationLoss(teacher, _tiny_teacher())
+    with pytest.raises(TypeError, match="teacher_network must be an MPDTeacher or its denoiser.*got FRMDActor"):
+        ConsistencyDistillationLoss(ConsistencyModel(_tiny_teacher()), actor)
+
+
+def test_deployable_actor_holds_the_trained_and_the_target_weights():
+    norm = Normalizer.identity(S_OBS, D)
+    loss = ConsistencyDistillationLoss.from_teacher(MPDTeacher(_tiny_teacher(), norm, dt=0.1), num_scales=10)
+    updater = SoftUpdate(loss, eps=0.9)
+    _train(loss, updater)
+    actor = loss.deployable_actor().eval()
+    assert isinstance(actor, FRMDActor) and actor.normalizer is norm and actor.dt == 0.1
+    # a resumed loss (fresh objects, then the state) deploys the same policy: the weights are re-bound
+    fresh = ConsistencyDistillationLoss.from_teacher(MPDTeacher(_tiny_teacher(seed=4), norm, dt=0.1), num_scales=10)
+    SoftUpdate(fresh, eps=0.9)
+    fresh.load_state_dict(loss.state_dict())
+    torch.testing.assert_close(_chunk(fresh.deployable_actor().eval()), _chunk(actor))
+    # target=True: a frozen copy holding θ⁻, not θ
+    ema = loss.deployable_actor(target=True)
+    assert ema is not actor and not ema.training and not any(p.requires_grad for p in ema.parameters())
+    got = TensorDict.from_module(ema.consistency_model).data
+    assert (got == loss.target_actor_network_params.data).all()
+    assert not (got == loss.actor_network_params.data).all()
+    # from a bare ConsistencyModel: the deployment facts must be given (dt comes from the ProDMP denoiser)
+    bare = ConsistencyDistillationLoss.from_teacher(_tiny_teacher(), num_scales=10)
+    SoftUpdate(bare, eps=0.9)
+    with pytest.raises(ValueError, match="pass normalizer="):
+        bare.deployable_actor()
+    built = bare.deployable_actor(norm, num_steps=2)
+    assert built.dt == 0.1 and built.num_steps == 2 and built.consistency_model is bare.actor_network
+    assert {id(p) for p in built.parameters()} == {id(p) for p in bare.parameters()}
+
+
+def test_reduction_none_keeps_the_leading_batch_dims():
+    loss = ConsistencyDistillationLoss.from_teacher(GaussianDenoiser(), num_scales=10, reduction="none")
+    SoftUpdate(loss, eps=0.95)
+    assert loss(_batch(16).reshape(2, 8))["loss_consistency"].shape == (2, 8)
 
 
 # -- 2-D Gaussian mixture: the one-step student reproduces the teacher's multi-step samples ------------

@@ -65,6 +65,7 @@ from torchrl_frmd import keys as K
 from torchrl_frmd.encoders import ObservationEncoder
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.policy import ZERO_NOISE_TYPES, ChunkPolicy
+from torchrl_frmd.screen import read_windows
 
 __all__ = ["DDPMSchedule", "squaredcos_cap_v2_betas", "ConditionalUnet1D", "DiffusionUnet", "DiffusionPolicy",
            "DiffusionPolicyLoss", "DP_SIZES", "dp_size_for"]
@@ -431,6 +432,8 @@ class DiffusionPolicyLoss(LossModule):
 
     ``t ~ U{0, ..., T-1}``, ``eps ~ N(0, I)`` (drawn explicitly: losses run under DETERMINISTIC exploration),
     ``x_t = sqrt(abar_t) a + sqrt(1 - abar_t) eps``, ``loss_diffusion = mean |eps_theta(x_t, t, obs) - eps|^2``.
+    Any leading batch dims are accepted; a missing key or a NaN/inf input is refused naming the key
+    (:func:`torchrl_frmd.screen.read_windows`).
     With ``mask_padding=True`` the padded steps (``action_is_pad``) are left out of the mean; the default
     keeps them, as Chi et al.'s and MPD's training do (their windows pad with the last action).
 
@@ -494,9 +497,9 @@ class DiffusionPolicyLoss(LossModule):
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        a0 = tensordict.get(self.tensor_keys.action_chunk)  # (B, H, D), normalised
-        obs = tensordict.get(self.tensor_keys.observation) if self.use_state else None
-        pix = tensordict.get(self.tensor_keys.pixels) if self.use_pixels else None
+        tensordict, v = read_windows(self, tensordict, observation=self.use_state, pixels=self.use_pixels,
+                                     action_is_pad=self.mask_padding, init_pos=False, init_vel=False)  # (*B) -> (B,)
+        a0, obs, pix = v["action_chunk"], v.get("observation"), v.get("pixels")  # (B, H, D) normalised, ...
         B = a0.shape[0]
         t = torch.randint(0, self.schedule.num_train_timesteps, (B,), device=a0.device)  # (B,)
         eps = torch.randn_like(a0)  # (B, H, D)
@@ -506,7 +509,7 @@ class DiffusionPolicyLoss(LossModule):
         err = (pred - eps).pow(2)  # (B, H, D)
         mask = None
         if self.mask_padding:
-            pad = tensordict.get(self.tensor_keys.action_is_pad)  # (B, H)
+            pad = v["action_is_pad"]  # (B, H)
             mask = (~pad).unsqueeze(-1).expand_as(err)
         loss = self._reduce_loss(err, tensordict, mask=mask, reduction=self.reduction)
         return TensorDict({"loss_diffusion": loss, "t_mean": t.float().mean().detach(),
