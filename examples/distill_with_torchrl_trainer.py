@@ -6,15 +6,19 @@
 
 TorchRL's ``Trainer`` is built around a collector: every iteration it takes a batch from the collector, then runs
 ``optim_steps_per_batch`` optimisation steps, each fed by its ``"process_optim_batch"`` hook. Offline
-distillation has no environment data to collect, so (``docs/data.md`` §Trainer without a collector):
+distillation has no environment data to collect, so the package provides the two stand-ins
+(:mod:`torchrl_frmd.data.trainer`, ``docs/data.md`` §Trainer without a collector):
 
-* a **stand-in collector** yields empty TensorDicts (their ``numel`` counts as frames, so ``total_frames`` sets
-  the number of iterations);
-* a ``"process_optim_batch"`` hook replaces that empty batch by ``replay_buffer.sample()`` -- a batch of demo
-  windows from ``DemoDataset``, which *is* a TorchRL replay buffer;
+* ``OfflineCollector`` yields empty TensorDicts (their ``numel`` counts as frames, so ``total_frames`` sets the
+  number of iterations);
+* ``OfflineReplayBufferTrainer(dataset).register(trainer)`` samples a batch of demo windows from the
+  ``DemoDataset`` (a read-only TorchRL replay buffer) at every optimiser step, and writes nothing;
 * the EMA target θ⁻ ← μθ⁻ + (1 − μ)θ is a ``SoftUpdate`` stepped by ``TargetNetUpdaterHook`` registered at
   **"post_optim"**, i.e. after every optimiser step (``TargetNetUpdaterHook.register`` would use
   ``"post_steps"``, once per collector batch, and ``Trainer(target_net_updater=...)`` only serialises it).
+
+The loss is built from an ``MPDTeacher``, so its student is an ``FRMDActor``: ``loss.deployable_actor()`` is the
+policy to deploy, holding the weights the Trainer optimised.
 
 The project's own engine (``torchrl_frmd.engine.Engine``, used by ``frmd distill``) runs the same loss and the same
 ``SoftUpdate`` in a plain offline loop -- the shape of TorchRL's offline examples -- and adds what long runs need:
@@ -26,36 +30,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-
-
-class OfflineCollector:
-    """What ``Trainer`` needs from a collector when the data come from a replay buffer: empty batches."""
-
-    init_random_frames = 0
-
-    def __init__(self, frames_per_batch: int, total_frames: int):
-        self.frames_per_batch, self.total_frames = frames_per_batch, total_frames
-
-    def __iter__(self):
-        from tensordict import TensorDict
-
-        for _ in range(self.total_frames // self.frames_per_batch):
-            yield TensorDict(batch_size=[self.frames_per_batch])
-
-    def set_seed(self, seed, static_seed=False):
-        return seed
-
-    def shutdown(self):
-        pass
-
-    def state_dict(self):
-        return {}
-
-    def load_state_dict(self, state_dict):
-        pass
-
-    def update_policy_weights_(self, *args, **kwargs):
-        pass
 
 
 def synthetic_windows(n: int, obs_dim: int, action_dim: int, horizon: int = 12, frames: int = 3):
@@ -87,38 +61,39 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
 
     import torch
+    from tensordict import TensorDict
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
     from torchrl.objectives import SoftUpdate
     from torchrl.trainers import Trainer, TargetNetUpdaterHook
     from torchrl.trainers.trainers import DefaultOptimizationStepper
 
+    from torchrl_frmd.data import DemoDataset, OfflineCollector, OfflineReplayBufferTrainer
     from torchrl_frmd.losses import ConsistencyDistillationLoss
     from torchrl_frmd.networks import MPDDenoiser
+    from torchrl_frmd.normalize import Normalizer
+    from torchrl_frmd.teacher import MPDTeacher
 
     torch.manual_seed(0)
     if a.teacher is not None:
-        from torchrl_frmd.checkpoint import load_checkpoint
-        from torchrl_frmd.teacher import MPDTeacher
-
-        teacher, _, _ = MPDTeacher.parts_from_checkpoint(load_checkpoint(a.teacher, expected_kind="teacher"))
+        teacher = MPDTeacher.from_checkpoint(a.teacher)
     else:
-        teacher = MPDDenoiser(39, 4, dt=0.0125, n_layers=1, d_model=32, dropout_attn=0.0)
+        teacher = MPDTeacher(MPDDenoiser(39, 4, dt=0.0125, n_layers=1, d_model=32, dropout_attn=0.0),
+                             Normalizer.identity(39, 4), dt=0.0125)
     if a.data is not None:
-        from torchrl_frmd.data.dataset import DemoDataset
-
         replay_buffer = DemoDataset(a.data, batch_size=a.batch_size)
     else:
-        replay_buffer = synthetic_windows(512, teacher.obs_dim, teacher.action_dim)
+        replay_buffer = synthetic_windows(512, teacher.denoiser.obs_dim, teacher.denoiser.action_dim)
 
     # the loss (Algorithm 1 of FRMD) and its EMA target, exactly as the engine builds them
     loss = ConsistencyDistillationLoss.from_teacher(teacher, num_scales=40, skip=2)
     target_updater = SoftUpdate(loss, eps=a.mu)
     optimizer = torch.optim.AdamW(loss.parameters(), lr=a.lr, weight_decay=1e-6)
 
-    trainer = Trainer(collector=OfflineCollector(frames_per_batch=1, total_frames=a.iterations),
-                      total_frames=a.iterations, frame_skip=1, optim_steps_per_batch=a.optim_steps,
-                      loss_module=loss, optimizer=optimizer, optimization_stepper=DefaultOptimizationStepper(),
-                      clip_norm=1.0, progress_bar=False, log_interval=10**9)
-    trainer.register_op("process_optim_batch", lambda batch: replay_buffer.sample(a.batch_size))
+    trainer = Trainer(collector=OfflineCollector(total_frames=a.iterations), total_frames=a.iterations,
+                      frame_skip=1, optim_steps_per_batch=a.optim_steps, loss_module=loss, optimizer=optimizer,
+                      optimization_stepper=DefaultOptimizationStepper(), clip_norm=1.0, progress_bar=False,
+                      log_interval=10**9)
+    OfflineReplayBufferTrainer(replay_buffer, batch_size=a.batch_size).register(trainer)
     trainer.register_op("post_optim", TargetNetUpdaterHook(target_updater))  # EMA after every optimiser step
 
     online0 = loss.actor_network_params.data.clone()
@@ -132,6 +107,17 @@ def main(argv=None) -> int:
                        loss.target_actor_network_params.items(True, True))
     print(f"{trainer._optim_count} optimiser steps; loss_consistency first {losses[0]:.3e} last {losses[-1]:.3e}; "
           f"max |Δθ| {moved_online:.2e}, max |Δθ⁻| {moved_target:.2e} (the target trails the student, μ={a.mu})")
+
+    # the policy to deploy: the FRMDActor whose weights the Trainer just optimised
+    actor = loss.deployable_actor().eval()
+    d = teacher.normalizer.action_dim
+    obs = TensorDict({"observation": torch.zeros(1, 3, teacher.normalizer.obs_dim),
+                      ("mp", "prev_action"): torch.zeros(1, 2, d), ("mp", "num_prev"): torch.zeros(1, 1)}, [1])
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        chunk = actor(obs)["action_chunk"]
+    shares = {id(p) for p in actor.parameters()} == {id(p) for p in loss.parameters()}
+    print(f"deployable {type(actor).__name__}: action_chunk {tuple(chunk.shape)}, "
+          f"holds the optimised weights: {shares}")
     return 0
 
 

@@ -81,3 +81,7 @@ def test_distill_with_torchrl_trainer(iterations, optim_steps):
     assert int(m.group(1)) == iterations * optim_steps  # the replay-buffer hook fed every optimiser step
     d_online, d_target = float(m.group(2)), float(m.group(3))
     assert 0 < d_target < d_online  # the post_optim SoftUpdate moved the target, trailing the student
+    # the package's OfflineCollector / OfflineReplayBufferTrainer, not a copy in the example
+    source = (ROOT / "examples" / "distill_with_torchrl_trainer.py").read_text()
+    assert "OfflineReplayBufferTrainer(" in source and "class OfflineCollector" not in source
+    assert "deployable FRMDActor: action_chunk (1, 12, 4), holds the optimised weights: True" in out

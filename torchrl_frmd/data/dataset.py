@@ -287,6 +287,12 @@ class DemoDataset(BaseDatasetExperienceReplay):
             td.set(K.PIXELS, self._pixels[td.get("pixels_index")])  # (B, m, 3, h, w) uint8
         return out
 
+    def extend(self, data, *args, **kwargs):
+        """Refused: the windows are a dataset on disk. Say so, and what a ``torchrl.trainers.Trainer`` needs."""
+        raise RuntimeError(f"DemoDataset {self.root} is read-only: it cannot be extended. With torchrl's Trainer, "
+                           f"register torchrl_frmd.data.OfflineReplayBufferTrainer(dataset) instead of "
+                           f"ReplayBufferTrainer: it samples the dataset at every optimiser step and writes nothing")
+
     # -- info ---------------------------------------------------------------------------------------------
     @property
     def normalizer(self) -> Normalizer:
