@@ -87,8 +87,8 @@ class OfflineReplayBufferTrainer(ReplayBufferTrainer):
 
     :meth:`register` hooks :meth:`sample` at ``"process_optim_batch"``, but not ``extend`` at ``"batch_process"``:
     the collector's batches are empty frame counters (:class:`OfflineCollector`), and the dataset refuses writes.
-    Nor the priority update (``"post_loss"``, deprecated in torchrl): demo windows are sampled uniformly. The checkpoint state is the sampler's (its RNG), not
-    the dataset: the windows live on disk.
+    Nor the priority update (``"post_loss"``, deprecated in torchrl): demo windows are sampled uniformly. The
+    checkpoint state is the sampler's (its RNG), not the dataset: the windows live on disk.
 
     Args:
         replay_buffer: the dataset.
