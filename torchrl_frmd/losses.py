@@ -77,13 +77,16 @@ class MPDLoss(LossModule):
             ``uses_state``/``uses_pixels`` (state only when it has neither).
         reduction: ``"mean"`` (default), ``"sum"`` or ``"none"`` for ``loss_diffusion``.
 
-    Attributes (tensor_keys, remap with :meth:`set_keys`):
-        observation: normalised observation history (B, m, S). Defaults to ``"observation"``.
-        pixels: raw uint8 images (B, m, [C,] 3, h, w). Defaults to ``"pixels"``.
-        action_chunk: normalised target chunk (B, H, D). Defaults to ``"action_chunk"``.
-        action_is_pad: (B, H) bool padding mask. Defaults to ``"action_is_pad"``.
-        init_pos, init_vel: (B, D) normalised initial conditions. Defaults to ``("mp","init_pos")``,
+    Attributes (tensor_keys, remap with :meth:`set_keys`; any leading batch dims ``*B``, flattened to B):
+        observation: normalised observation history (*B, m, S). Defaults to ``"observation"``.
+        pixels: raw uint8 images (*B, m, [C,] 3, h, w). Defaults to ``"pixels"``.
+        action_chunk: normalised target chunk (*B, H, D). Defaults to ``"action_chunk"``.
+        action_is_pad: (*B, H) bool padding mask. Defaults to ``"action_is_pad"``.
+        init_pos, init_vel: (*B, D) normalised initial conditions. Defaults to ``("mp","init_pos")``,
             ``("mp","init_vel")``.
+
+    A missing key (an empty batch included) or a NaN/inf input is refused with an error naming the key and the loss
+    (:func:`torchrl_frmd.screen.read_windows`).
 
     Returns:
         A TensorDict with ``loss_diffusion`` (optimised) and detached diagnostics ``sigma_mean``,
