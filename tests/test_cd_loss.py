@@ -308,6 +308,9 @@ def test_an_frmd_actor_student_and_an_mpd_teacher_policy():
         ConsistencyDistillationLoss(teacher, _tiny_teacher())
     with pytest.raises(TypeError, match="teacher_network must be an MPDTeacher or its denoiser.*got FRMDActor"):
         ConsistencyDistillationLoss(ConsistencyModel(_tiny_teacher()), actor)
+    other = FRMDActor(ConsistencyModel(_tiny_teacher()), Normalizer.identity(S_OBS, D), dt=0.05)
+    with pytest.raises(ValueError, match=r"share the demo data's normaliser and dt; they differ in \['dt'\]"):
+        ConsistencyDistillationLoss(other, teacher)
 
 
 def test_deployable_actor_holds_the_trained_and_the_target_weights():

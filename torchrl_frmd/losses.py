@@ -201,6 +201,19 @@ class MPDLoss(LossModule):
 # ---------------------------------------------------------------------------------------------------
 # ConsistencyDistillationLoss (student)
 # ---------------------------------------------------------------------------------------------------
+def check_same_deployment(student: FRMDActor | None, teacher: MPDTeacher) -> None:
+    """Refuse a student policy whose control period or normaliser differs from the teacher's (same demo data)."""
+    if student is None:
+        return
+    ours, theirs = student.normalizer.state_dict(), teacher.normalizer.state_dict()
+    differ = [k for k in theirs if k not in ours or ours[k].shape != theirs[k].shape
+              or not torch.allclose(ours[k].double(), theirs[k].double())]
+    differ += ["dt"] if abs(student.dt - teacher.dt) > 1e-9 else []
+    if differ:
+        raise ValueError(f"the student FRMDActor and the MPDTeacher must share the demo data's normaliser and dt; "
+                         f"they differ in {differ}")
+
+
 def consistency_grid(num_scales: int, sigma_min: float, sigma_max: float, *, schedule: str = "karras",
                      rho: float = 7.0) -> torch.Tensor:
     """The CD discretisation t_1 < … < t_N on [σ_min, σ_max], **ascending** (FRMD's Algorithm 1 indexing).
@@ -356,12 +369,12 @@ class ConsistencyDistillationLoss(LossModule):
         super().__init__()
         # the deployable policy, if given: kept out of the module tree (its weights are the student's, below)
         self.__dict__["_policy"] = actor_network if isinstance(actor_network, FRMDActor) else None
-        if isinstance(actor_network, FRMDActor):
-            actor_network = actor_network.consistency_model
+        actor_network = actor_network.consistency_model if self._policy is not None else actor_network
         if not isinstance(actor_network, ConsistencyModel):
             raise TypeError(f"actor_network (the student) must be an FRMDActor or a ConsistencyModel, got "
                             f"{type(actor_network).__name__}")
         if isinstance(teacher_network, MPDTeacher):
+            check_same_deployment(self._policy, teacher_network)
             teacher_network = teacher_network.denoiser
         elif isinstance(teacher_network, (ChunkPolicy, ConsistencyModel)):
             raise TypeError(f"teacher_network must be an MPDTeacher or its denoiser (an MPDDenoiser), got "
@@ -428,15 +441,9 @@ class ConsistencyDistillationLoss(LossModule):
         ones the optimiser steps), re-bound here after a ``.to(device)`` or ``load_state_dict`` of the loss. Built
         from an ``FRMDActor``, the loss returns that very actor; built from a ``ConsistencyModel``, a new
         ``FRMDActor(student, normalizer, dt, **actor_kwargs)`` around it (``dt`` defaults to the denoiser's ProDMP
-        ``dt``). ``target=True``: a detached copy in eval mode holding the EMA target θ⁻ (Eq. 13), e.g. for
-        evaluation.
-
-        The live actor shares the student's train/eval mode: call ``.eval()`` to evaluate it without dropout and
-        ``loss.train()`` before training on.
-
-        Raises:
-            ValueError: the loss was built from a ``ConsistencyModel`` and ``normalizer`` (or an inferable ``dt``)
-                is missing.
+        ``dt``; a ``ValueError`` says what is missing). ``target=True``: a detached copy in eval mode holding the
+        EMA target θ⁻ (Eq. 13), e.g. for evaluation. The live actor shares the student's train/eval mode: call
+        ``.eval()`` to evaluate it without dropout and ``loss.train()`` before training on.
 
         Examples:
             >>> from torchrl_frmd.networks import MPDDenoiser
