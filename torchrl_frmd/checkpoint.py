@@ -67,7 +67,7 @@ from typing import Any, Mapping
 
 import torch
 
-from torchrl_frmd.files import writer_tag
+from torchrl_frmd.files import project_contents, remove_orphans, writer_tag
 
 __all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "resolve_checkpoint",
            "atomic_torch_save", "atomic_write_text", "to_plain", "CHECKPOINT_DIR", "is_run_dir"]
@@ -120,9 +120,12 @@ def to_plain(obj: Any) -> Any:
 
 def _atomic_write(path: str | os.PathLike, mode: str, write) -> pathlib.Path:
     """Open a temp file ``.<name>.<writer>.tmp`` beside ``path`` (``mode`` "wb"/"w"), ``write(f)``, fsync and
-    ``os.replace`` it onto ``path``; the temp file is removed on any failure, Ctrl-C included."""
+    ``os.replace`` it onto ``path``; the temp file is removed on any failure, Ctrl-C included. The orphaned
+    temporaries of ``path`` that killed writers left (:func:`torchrl_frmd.files.remove_orphans`) go first."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    prefix = f".{path.name}."
+    remove_orphans(path.parent, lambda n: n.startswith(prefix) and n.endswith(".tmp"))
     tmp = path.parent / f".{path.name}.{writer_tag()}.tmp"
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the usual permissions (umask applies)
     try:
@@ -194,9 +197,15 @@ def resolve_checkpoint(path: str | os.PathLike, which: str = "best") -> pathlib.
         which: for directories, ``"best"`` (falls back to ``"last"`` when no evaluation ran) or ``"last"``.
 
     Raises:
-        CheckpointError: nothing to load at ``path``.
+        CheckpointError: nothing to load at ``path``, or a dataset or an evaluation result (its own message).
     """
     p = pathlib.Path(path)
+    found = project_contents(p)  # a dataset or an evaluation result where a checkpoint belongs: its own message
+    if found in ("dataset", "evaluation"):
+        what = ("a dataset (the --out of `frmd collect`)" if found == "dataset" else
+                "an evaluation result (the --out of `frmd evaluate`)")
+        raise CheckpointError(f"{p} is {what}, not a checkpoint: pass a training run directory or one of its .pt "
+                              f"files (the --out of `frmd train-*`)")
     if p.is_file():
         return p
     if not p.exists():

@@ -1,4 +1,12 @@
-"""What the project may delete: temporaries that name their writer, and the clean-up of orphaned ones.
+"""What the project may write over or delete: paths it can prove it wrote, and temporaries that name their writer.
+
+**The one rule for every path the project writes.** A command writes to a new path (missing, or an empty
+directory), or to a path it can prove it wrote: a directory or file carrying the project's *marker*
+(:func:`marker`: ``"written_by": "torchrl_frmd"`` and ``"contents"``, one of :data:`CONTENTS`) in the JSON file
+that describes it -- a dataset's ``metadata.json``, a run's ``config.json``, an evaluation's results JSON
+(:func:`project_contents` tells which, also for the layouts written before the marker existed). Anything else
+is refused by :func:`check_writable` with a ``FileExistsError`` that names what is there, before any work
+starts; nothing the project did not write is ever replaced or deleted.
 
 Every temporary file or directory the project writes (a dataset being collected, a checkpoint being saved, a
 hard link being swapped in) carries a *writer tag* ``<host>-<pid>-<rand>`` in its name
@@ -25,6 +33,7 @@ Examples:
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import re
 import shutil
@@ -33,7 +42,17 @@ import uuid
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["writer_tag", "writer_of", "pid_alive", "is_orphan", "remove_orphans", "describe_entries"]
+__all__ = ["writer_tag", "writer_of", "pid_alive", "is_orphan", "remove_orphans", "describe_entries", "WRITTEN_BY",
+           "CONTENTS", "marker", "read_json_object", "project_contents", "describe_path", "check_writable"]
+
+#: the ``"written_by"`` entry of every JSON file that marks what this project wrote
+WRITTEN_BY = "torchrl_frmd"
+#: what a marker may name: a dataset directory, a training run directory, an evaluation results file
+CONTENTS = ("dataset", "run", "evaluation")
+#: the file of a marked directory that carries its marker
+MARKER_FILE = {"dataset": "metadata.json", "run": "config.json"}
+_NAMES = {"dataset": "a torchrl_frmd dataset", "run": "a torchrl_frmd training run",
+          "evaluation": "a torchrl_frmd evaluation result"}
 
 _TAG = re.compile(r"(?<![0-9a-f])([0-9a-f]{6})-(\d+)-([0-9a-f]{6})(?![0-9a-f])")
 
@@ -121,3 +140,147 @@ def describe_entries(path: str | os.PathLike, limit: int = 6) -> str:
     names = sorted(e.name + ("/" if e.is_dir() else "") for e in Path(path).iterdir())
     more = f" (+{len(names) - limit} more)" if len(names) > limit else ""
     return ", ".join(names[:limit]) + more if names else "nothing"
+
+
+# ----------------------------------------------------------------------------------------- what we wrote
+def marker(contents: str) -> dict:
+    """The entries that mark a JSON file (or the directory it describes) as written by this project.
+
+    Examples:
+        >>> marker("run")
+        {'written_by': 'torchrl_frmd', 'contents': 'run'}
+    """
+    if contents not in CONTENTS:
+        raise ValueError(f"contents must be one of {CONTENTS}, got {contents!r}")
+    return {"written_by": WRITTEN_BY, "contents": contents}
+
+
+def read_json_object(path: str | os.PathLike) -> dict | None:
+    """The JSON object in file ``path``, or ``None`` (missing, unreadable, not JSON, not an object)."""
+    try:
+        with open(path) as f:
+            obj = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return obj if isinstance(obj, dict) else None
+
+
+def _older_layout(contents: str, obj: dict) -> bool:
+    """The unmarked JSON of what earlier versions wrote: a dataset's ``metadata.json`` (format version, sha256
+    checksum, normaliser, step count), a run's ``config.json`` (its stage kind and config class), an evaluation's
+    results (per-episode successes and lengths, task, summary)."""
+    if contents == "dataset":
+        checksum = obj.get("checksum")
+        return (isinstance(obj.get("format_version"), int) and isinstance(checksum, dict)
+                and checksum.get("algorithm") == "sha256" and isinstance(obj.get("normalizer"), dict)
+                and isinstance(obj.get("num_steps"), int))
+    if contents == "run":
+        return isinstance(obj.get("kind"), str) and isinstance(obj.get("config_class"), str)
+    return {"format_version", "summary", "task", "seeds", "success", "lengths"} <= set(obj)
+
+
+def project_contents(path: str | os.PathLike) -> str | None:
+    """What this project wrote at ``path``: ``"dataset"``, ``"run"``, ``"evaluation"``, or ``None``.
+
+    A directory is a dataset or a run when its :data:`MARKER_FILE` carries the marker naming it (or the
+    older layout); a file is an evaluation when it is a JSON object with that marker (or the older layout).
+    A hand-made ``metadata.json`` saying only ``"written_by"`` names no ``contents``: not ours.
+
+    Examples:
+        >>> import tempfile, pathlib, json
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> _ = (d / "config.json").write_text(json.dumps({**marker("run"), "steps": 3}))
+        >>> project_contents(d), project_contents(d / "config.json")
+        ('run', None)
+    """
+    p = Path(path)
+    if p.is_symlink():
+        return None
+    if p.is_dir():
+        for contents, name in MARKER_FILE.items():
+            obj = read_json_object(p / name)
+            if obj is not None and (_marked(obj, contents) or _older_layout(contents, obj)):
+                return contents
+        return None
+    if p.is_file() and p.suffix == ".json":
+        obj = read_json_object(p)
+        if obj is not None and (_marked(obj, "evaluation") or _older_layout("evaluation", obj)):
+            return "evaluation"
+    return None
+
+
+def _marked(obj: dict, contents: str) -> bool:
+    return obj.get("written_by") == WRITTEN_BY and obj.get("contents") == contents
+
+
+def _only_temporaries(directory: Path) -> bool:
+    """Whether ``directory`` holds nothing but (sub-directories of) temporaries carrying a writer tag: empty, or
+    the remains of a write of this project killed before it wrote anything else."""
+    for entry in directory.iterdir():
+        if entry.is_dir() and not entry.is_symlink():
+            if not _only_temporaries(entry):
+                return False
+        elif not (entry.name.startswith(".") and entry.name.endswith(".tmp") and writer_of(entry.name)):
+            return False
+    return True
+
+
+def describe_path(path: str | os.PathLike) -> str:
+    """What is at ``path``, for an error message: a project dataset/run/evaluation, a checkpoint, a file, or the
+    entries of a directory."""
+    p = Path(path)
+    found = project_contents(p)
+    if found:
+        return _NAMES[found]
+    if p.is_symlink():
+        return "a symbolic link"
+    if p.is_dir():
+        if p.name == "checkpoints" or (p / "checkpoints").is_dir():
+            return f"a training run's checkpoints (it holds {describe_entries(p)})"
+        return f"a directory holding {describe_entries(p)}"
+    if p.is_file():
+        what = "a checkpoint" if p.suffix == ".pt" else "a file"
+        return f"{what} of {p.stat().st_size} bytes"
+    return "nothing"
+
+
+def check_writable(path: str | os.PathLike, contents: str, *, hint: str = "") -> Path:
+    """Refuse, before any work, to write ``contents`` (one of :data:`CONTENTS`) to ``path`` unless the rule allows
+    it (module docstring): ``path`` is new (missing; for a directory also an empty one) or already holds what this
+    project wrote of the same ``contents``. Returns the absolute path.
+
+    Raises:
+        FileExistsError: naming what is there (a user file, a checkpoint, another kind of project output, a
+            non-empty directory with its entries, a symbolic link, the current directory).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> _ = (d / "notes.txt").write_text("mine")
+        >>> try:
+        ...     check_writable(d / "notes.txt", "evaluation")
+        ... except FileExistsError as e:
+        ...     print(str(e).split(": ")[1].split(";")[0])
+        it is a file of 4 bytes, not a torchrl_frmd evaluation result
+    """
+    p = Path(os.path.abspath(path))
+    name = _NAMES[contents]
+    tail = f"; {hint}" if hint else ""
+    if p.is_symlink():
+        raise FileExistsError(f"{p} is a symbolic link; it is left untouched{tail}")
+    if not p.exists():
+        return p
+    directory = contents in MARKER_FILE
+    if directory and not p.is_dir():
+        raise FileExistsError(f"{p}: it is {describe_path(p)}, not a directory for {name}; it is left untouched"
+                              f"{tail}")
+    if not directory and p.is_dir():
+        raise FileExistsError(f"{p}: it is a directory, not a file for {name}; give a file name inside it (e.g. "
+                              f"{p / 'results.json'}){tail}")
+    if directory and _only_temporaries(p):
+        return p
+    found = project_contents(p)
+    if found == contents:
+        return p
+    raise FileExistsError(f"{p}: it is {describe_path(p)}, not {name}; it was not written by this command, so "
+                          f"it is left untouched{tail}")

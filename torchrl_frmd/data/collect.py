@@ -29,10 +29,12 @@ On-disk format (``format_version`` :data:`FORMAT_VERSION`), written atomically (
         episode (T,) i64, step (T,) i64, episode_seed (T,) i64, is_init (T, 1), env_state (T, E) (ManiSkill),
         next/{observation, ee_pos, success, done, terminated, truncated}
 
-What may be replaced (``overwrite=True`` / ``--overwrite``): only a dataset this project wrote (its
-``metadata.json`` says ``"written_by": "torchrl_frmd"``, or has the full layout of an older one) or a partial one
-(a ``*.tmp-*`` directory), holding nothing but ``data/`` and ``metadata.json``. Anything else is refused with a
-message naming what is there; a training run directory gets its own message. Orphaned temporaries of this
+What may be replaced (``overwrite=True`` / ``--overwrite``, the rule of :mod:`torchrl_frmd.files`): only a
+dataset this project wrote (its ``metadata.json`` carries the dataset marker ``"written_by": "torchrl_frmd",
+"contents": "dataset"``, or has the full layout of an older one) or a partial one (a ``*.tmp-*`` directory),
+holding nothing but ``data/`` and ``metadata.json``, and below ``data/`` nothing its checksum does not list.
+Anything else is refused with a message naming what is there; a training run directory gets its own message. The
+current directory is never an ``--out``, even empty (the dataset is renamed into place). Orphaned temporaries of this
 ``DIR`` (``DIR.tmp-*``/``DIR.old-*`` of a writer that is gone) are removed, and reported, before a new write.
 
 Ctrl-C: the current episode is finished (a second press abandons it), then the demos collected so far are
@@ -61,18 +63,17 @@ from tensordict import TensorDict
 from torchrl_frmd.checkpoint import is_run_dir
 from torchrl_frmd.envs import make_env
 from torchrl_frmd.envs.common import stack_steps, step_record
-from torchrl_frmd.files import describe_entries, is_orphan, writer_of, writer_tag
+from torchrl_frmd.files import (WRITTEN_BY, describe_entries, is_orphan, marker, project_contents, read_json_object,
+                                writer_of, writer_tag)
 from torchrl_frmd.interrupt import sigint_guard
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.tasks import DEMO_SEED_BASE, EVAL_SEED_BASE, TaskSpec, get_task
 
 __all__ = ["collect_demos", "cli", "FORMAT_VERSION", "content_checksum", "file_checksums", "write_dataset",
            "run_expert_episode", "CollectionShortfall", "CollectionInterrupted", "is_project_dataset",
-           "check_out_dir", "WRITTEN_BY"]
+           "check_out_dir", "foreign_entries", "WRITTEN_BY"]
 
 FORMAT_VERSION = 1
-#: the ``"written_by"`` entry of every ``metadata.json`` this project writes: what ``--overwrite`` may replace
-WRITTEN_BY = "torchrl_frmd"
 #: the only entries of a dataset directory
 DATASET_ENTRIES = frozenset({"data", "metadata.json"})
 
@@ -256,7 +257,7 @@ def write_dataset(out_dir: str | Path, data: TensorDict, metadata: dict, *, over
         meta["normalizer"] = {k: v.tolist() for k, v in norm.state_dict().items()}
         meta["num_steps"] = int(data.shape[0])
         meta["format_version"] = FORMAT_VERSION
-        meta["written_by"] = WRITTEN_BY
+        meta.update(marker("dataset"))  # what --overwrite may replace (torchrl_frmd.files)
         meta["checksum"] = {"algorithm": "sha256", "data": content_checksum(tmp / "data"),
                             "files": file_checksums(tmp / "data")}
         with open(tmp / "metadata.json", "w") as f:
@@ -278,37 +279,36 @@ def write_dataset(out_dir: str | Path, data: TensorDict, metadata: dict, *, over
     return out_dir
 
 
-def _read_metadata(path: Path) -> dict | None:
-    try:
-        with open(path / "metadata.json") as f:
-            meta = json.load(f)
-    except (OSError, ValueError):
-        return None
-    return meta if isinstance(meta, dict) else None
-
-
 def is_project_dataset(path: str | os.PathLike) -> bool:
-    """Whether ``path`` holds a dataset this project wrote: its ``metadata.json`` says ``"written_by":
-    "torchrl_frmd"``, or has every entry an older :func:`write_dataset` wrote (format version, sha256 checksum,
-    normaliser, step count)."""
-    meta = _read_metadata(Path(path))
-    if meta is None:
-        return False
-    if meta.get("written_by") == WRITTEN_BY:
-        return True
-    checksum = meta.get("checksum")
-    return (isinstance(meta.get("format_version"), int) and isinstance(checksum, dict)
-            and checksum.get("algorithm") == "sha256" and isinstance(meta.get("normalizer"), dict)
-            and isinstance(meta.get("num_steps"), int))
+    """Whether ``path`` holds a dataset this project wrote (:func:`torchrl_frmd.files.project_contents`: its
+    ``metadata.json`` carries the dataset marker, or has every entry an older :func:`write_dataset` wrote)."""
+    return project_contents(path) == "dataset"
+
+
+def foreign_entries(path: str | os.PathLike) -> list[str]:
+    """The entries of a dataset directory its writer did not write: anything beside ``data/`` and
+    ``metadata.json``, and every file below ``data/`` that its ``metadata.json`` checksum does not list."""
+    path = Path(path)
+    extra = sorted(e.name + ("/" if e.is_dir() else "") for e in path.iterdir() if e.name not in DATASET_ENTRIES)
+    data = path / "data"
+    if data.is_dir() and not data.is_symlink():
+        checksum = (read_json_object(path / "metadata.json") or {}).get("checksum")
+        listed = (checksum.get("files") if isinstance(checksum, dict) else None) or {}
+        extra += sorted(f"data/{p.relative_to(data)}" for p in data.rglob("*")
+                        if (p.is_file() or p.is_symlink()) and str(p.relative_to(data)) not in listed)
+    elif data.exists():
+        extra.append("data (not a directory)")
+    return extra
 
 
 def check_out_dir(out_dir: str | os.PathLike, overwrite: bool) -> None:
     """Raise ``FileExistsError`` unless ``out_dir`` may receive a dataset (module docstring: what may be replaced).
 
-    Free: a missing or empty directory. With ``overwrite``: also a dataset this project wrote, or a partial one
-    (``*.tmp-*``), when it holds nothing but ``data/`` and ``metadata.json``. Never: a file, a symbolic link,
-    the current directory or one above it, a training run, or anything else -- the message names what is there
-    and suggests nothing that would delete it.
+    Free: a missing or empty directory (not the current one: the dataset is renamed into place, which would pull
+    the directory away from under the shell). With ``overwrite``: also a dataset this project wrote, or a partial
+    one (``*.tmp-*``), when it holds nothing its writer did not write (:func:`foreign_entries`). Never: a file, a
+    symbolic link, the current directory or one above it, a training run, or anything else -- the message names
+    what is there and suggests nothing that would delete it.
     """
     out_dir = Path(os.path.abspath(out_dir))
     if out_dir.is_symlink():
@@ -317,13 +317,14 @@ def check_out_dir(out_dir: str | os.PathLike, overwrite: bool) -> None:
         return
     if not out_dir.is_dir():
         raise FileExistsError(f"{out_dir} exists and is not a directory")
+    cwd = Path(os.getcwd())
+    if cwd == out_dir or out_dir in cwd.parents:
+        raise FileExistsError(f"{out_dir} is the current directory (or holds it): the dataset is renamed into place, "
+                              f"which would replace the shell's directory; give a new directory name, e.g. --out "
+                              f"{Path(os.path.relpath(out_dir / 'data', cwd))}")
     entries = {e.name for e in out_dir.iterdir()}
     if not entries:
         return
-    cwd = Path(os.getcwd())
-    if cwd == out_dir or out_dir in cwd.parents:
-        raise FileExistsError(f"{out_dir} is the current directory (or holds it) and is not empty: choose a new "
-                              f"--out directory")
     if is_run_dir(out_dir):
         raise FileExistsError(f"{out_dir} is a training run directory ({describe_entries(out_dir)}), not a dataset; "
                               f"it is never replaced: choose another --out directory")
@@ -332,13 +333,13 @@ def check_out_dir(out_dir: str | os.PathLike, overwrite: bool) -> None:
         raise FileExistsError(f"{out_dir} is not empty and is not a dataset written by torchrl_frmd (it holds: "
                               f"{describe_entries(out_dir)}); --overwrite only replaces such datasets, so it is left "
                               f"untouched: choose another --out directory")
-    extra = entries - DATASET_ENTRIES
+    extra = foreign_entries(out_dir) if is_project_dataset(out_dir) else []
     if extra:
-        raise FileExistsError(f"{out_dir} holds a torchrl_frmd dataset plus entries it did not write "
-                              f"({', '.join(sorted(extra))}); move them out before replacing it, or choose another "
-                              f"--out directory")
+        raise FileExistsError(f"{out_dir} holds a torchrl_frmd dataset plus files it did not write "
+                              f"({', '.join(extra[:8])}{' ...' * (len(extra) > 8)}); move them out before replacing "
+                              f"it, or choose another --out directory")
     if not overwrite:
-        meta = _read_metadata(out_dir) or {}
+        meta = read_json_object(out_dir / "metadata.json") or {}
         what = (f" ({meta.get('task', '?')}, {meta.get('num_episodes', '?')} demos"
                 f"{', interrupted' if meta.get('interrupted') else ''})") if meta else ""
         raise FileExistsError(f"{out_dir} already holds a dataset{what}; pass overwrite=True (--overwrite) to replace "
