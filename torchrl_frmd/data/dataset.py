@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 from pathlib import Path
 from typing import Any
@@ -32,14 +33,16 @@ from torchrl.data.datasets.common import BaseDatasetExperienceReplay
 from torchrl.data.replay_buffers.samplers import Sampler
 
 from torchrl_frmd import keys as K
-from torchrl_frmd.checkpoint import is_run_dir
+from torchrl_frmd.checkpoint import CHECKPOINT_DIR, is_run_dir
 from torchrl_frmd.data.collect import FORMAT_VERSION, content_checksum, file_checksums
 from torchrl_frmd.data.info import DatasetInfo
-from torchrl_frmd.files import describe_entries
+from torchrl_frmd.files import describe_entries, describe_path, project_contents
 from torchrl_frmd.normalize import Normalizer, init_conditions
 from torchrl_frmd.prodmp import ProDMPDecoder
+from torchrl_frmd.tasks import TaskSpec, get_task
 
-__all__ = ["DemoDataset", "ShardSampler", "load_demos", "window_indices", "DatasetError", "cli_fit_report"]
+__all__ = ["DemoDataset", "ShardSampler", "load_demos", "window_indices", "DatasetError", "cli_fit_report",
+           "check_tensors_only"]
 
 
 class DatasetError(ValueError):
@@ -52,17 +55,21 @@ def load_demos(path: str | Path, *, verify: bool = True) -> tuple[TensorDict, di
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
-        DatasetError: a training run directory (its own message), partial (a ``*.tmp-*`` directory of an
-            interrupted collection), not a dataset at all (no ``metadata.json``), unreadable metadata, other
-            ``format_version``, checksum mismatch (naming the changed files), or NaN/inf values (naming the file).
+        DatasetError: a training run directory or an evaluation result (their own messages), partial (a
+            ``*.tmp-*`` directory of an interrupted collection), not a dataset at all (no ``metadata.json``),
+            unreadable metadata (not an object, no ``normalizer``, no ``dt``), other ``format_version``, checksum
+            mismatch (naming the changed files), a non-tensor leaf (:func:`check_tensors_only`: nothing is
+            unpickled), or NaN/inf values (naming the file).
     """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"dataset directory {path} does not exist")
     if not path.is_dir():
-        raise DatasetError(f"{path} is a file, not a dataset directory (written by `frmd collect --out DIR`)")
+        what = ("an evaluation result (the --out of `frmd evaluate`)" if project_contents(path) == "evaluation"
+                else describe_path(path))
+        raise DatasetError(f"{path} is {what}, not a dataset directory (written by `frmd collect --out DIR`)")
     meta_file = path / "metadata.json"
-    if is_run_dir(path):
+    if is_run_dir(path) or (path.name == CHECKPOINT_DIR and is_run_dir(path.parent)):
         raise DatasetError(f"{path}: this is a training run, not a dataset (it holds {describe_entries(path)}); pass "
                            f"the dataset directory instead (the --out of `frmd collect`)")
     if ".tmp-" in path.name:
@@ -77,6 +84,9 @@ def load_demos(path: str | Path, *, verify: bool = True) -> tuple[TensorDict, di
             meta = json.load(f)
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise DatasetError(f"{meta_file}: not valid JSON ({err})") from err
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{meta_file}: holds a JSON {type(meta).__name__}, not an object of dataset metadata "
+                           f"(task, dt, normalizer, ...); re-collect the dataset")
     version = meta.get("format_version")
     if version != FORMAT_VERSION:
         raise DatasetError(f"{meta_file}: format_version {version!r}, this torchrl_frmd reads {FORMAT_VERSION}; "
@@ -85,13 +95,15 @@ def load_demos(path: str | Path, *, verify: bool = True) -> tuple[TensorDict, di
     if not data_dir.is_dir():
         raise DatasetError(f"{data_dir} is missing (partial dataset)")
     if verify:
-        expected = meta.get("checksum", {})
+        expected = meta.get("checksum") if isinstance(meta.get("checksum"), dict) else {}
         if content_checksum(data_dir) != expected.get("data"):
             files = file_checksums(data_dir)
             known = expected.get("files", {})
             bad = sorted(k for k in set(files) | set(known) if files.get(k) != known.get(k))
             names = ", ".join(str(data_dir / b) for b in bad) or "unknown"
             raise DatasetError(f"{path}: content checksum mismatch (corrupt or modified files: {names})")
+    _check_metadata(meta, meta_file)
+    check_tensors_only(data_dir)  # before load_memmap, which would unpickle a non-tensor leaf
     try:
         data = TensorDict.load_memmap(data_dir)
     except Exception as err:  # missing/truncated memmap files
@@ -102,6 +114,62 @@ def load_demos(path: str | Path, *, verify: bool = True) -> tuple[TensorDict, di
             rel = key if isinstance(key, str) else "/".join(key)
             raise DatasetError(f"{data_dir / (rel + '.memmap')}: contains NaN or inf values (key {key!r})")
     return data, meta
+
+
+#: the ``_type`` a directory's ``meta.json`` names in a memmap TensorDict of tensors (any other class -- a
+#: non-tensor leaf, a tensorclass -- makes ``load_memmap`` unpickle or import what the file names)
+_TD_TYPE = re.compile(r"<class 'tensordict\.(?:\w+\.)*TensorDict'>")
+
+
+def check_tensors_only(data_dir: str | Path) -> None:
+    """Refuse a memmap directory that holds anything but tensors, *without* loading it.
+
+    ``TensorDict.load_memmap`` rebuilds a non-tensor leaf (``NonTensorData`` / ``NonTensorStack``: a
+    ``meta.json`` naming that class, often beside a ``pickle.pkl``) by unpickling it, which runs whatever code the
+    file's author put in. A dataset of this project holds tensors only: ``*.memmap`` files and the ``meta.json`` of
+    each (nested) TensorDict, whose entries are tensors or TensorDicts. Everything else is refused, naming the file.
+
+    Raises:
+        DatasetError: a non-tensor leaf, a file of another kind (``pickle.pkl``, ...), a symbolic link, or a
+            ``meta.json`` that is unreadable or names another class.
+    """
+    data_dir = Path(data_dir)
+    refuse = "a dataset holds tensors only and is never unpickled; it is not loaded for your safety"
+    for d in [data_dir, *sorted(p for p in data_dir.rglob("*") if p.is_dir())]:
+        for entry in sorted(d.iterdir()):
+            if entry.is_symlink():
+                raise DatasetError(f"{entry}: a symbolic link inside the dataset; {refuse}")
+            if entry.is_file() and entry.name != "meta.json" and entry.suffix != ".memmap":
+                raise DatasetError(f"{entry}: not a tensor file (a dataset's data/ holds only *.memmap and "
+                                   f"meta.json files); {refuse}")
+        meta_file = d / "meta.json"
+        try:
+            meta = json.loads(meta_file.read_text())
+        except (OSError, ValueError) as err:
+            raise DatasetError(f"{meta_file}: missing or unreadable ({type(err).__name__}); the directory is not "
+                               f"a memmap TensorDict of tensors; {refuse}") from err
+        kind = meta.get("_type") if isinstance(meta, dict) else None
+        if not isinstance(kind, str) or not _TD_TYPE.fullmatch(kind):
+            raise DatasetError(f"{meta_file}: a non-tensor leaf ({kind or type(meta).__name__}); {refuse}")
+        for key, value in meta.items():
+            if isinstance(value, dict) and "dtype" not in value and value.get("type") != "TensorDict":
+                raise DatasetError(f"{d / key}: a non-tensor leaf ({value.get('type', '?')}), described in "
+                                   f"{meta_file}; {refuse}")
+
+
+_NORMALIZER_KEYS = ("obs_loc", "obs_scale", "action_min", "action_max")
+
+
+def _check_metadata(meta: dict, meta_file: Path) -> None:
+    """The entries every loader reads: ``normalizer`` (an object of four lists) and ``dt`` (a number)."""
+    norm = meta.get("normalizer")
+    if not isinstance(norm, dict) or any(not isinstance(norm.get(k), list) for k in _NORMALIZER_KEYS):
+        have = "no 'normalizer' entry" if norm is None else f"'normalizer' = {json.dumps(norm)[:60]}"
+        raise DatasetError(f"{meta_file}: {have}; a dataset's metadata needs 'normalizer': an object of the lists "
+                           f"{', '.join(_NORMALIZER_KEYS)} (written by `frmd collect`); re-collect the dataset")
+    dt = meta.get("dt")
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not dt > 0:
+        raise DatasetError(f"{meta_file}: 'dt' = {dt!r}; it needs the control period in seconds (a number > 0)")
 
 
 def window_indices(episode: torch.Tensor, frame_stack: int, horizon: int):
@@ -288,6 +356,38 @@ class DemoDataset(BaseDatasetExperienceReplay):
         return out
 
     # -- info ---------------------------------------------------------------------------------------------
+    def task_spec(self, hint: str = "") -> TaskSpec:
+        """The registered task the demos were collected on, checked against the data (what an evaluation of a run
+        trained on them rolls out).
+
+        Raises:
+            DatasetError: the metadata names no task, an unknown one, or one that does not fit the data (its
+                observation/action sizes, the metadata's ``simulator``/``name``, ``dt``): an edited
+                ``metadata.json``. ``hint`` is appended (e.g. how to train without evaluation).
+        """
+        meta_file, task = self.root / "metadata.json", self._meta.get("task")
+        tail = f"; {hint}" if hint else ""
+        if task is None:
+            raise DatasetError(f"{meta_file} names no task, so nothing can be evaluated on this dataset{tail}")
+        try:
+            spec = get_task(task)
+        except (ValueError, TypeError) as e:
+            raise DatasetError(f"{meta_file}: 'task' = {task!r} is not a task this torchrl_frmd can roll out ({e})"
+                               f"{tail}") from None
+        raw = self._raw
+        have = {"obs_dim": raw["observation"].shape[-1] if "observation" in raw.keys() else None,
+                "action_dim": raw["action"].shape[-1]}
+        bad = [f"{n}: the task has {getattr(spec, n)}, the data {have[n]}" for n in have
+               if getattr(spec, n) is not None and have[n] is not None and int(getattr(spec, n)) != int(have[n])]
+        bad += [f"{n}: the task has {getattr(spec, n)!r}, the metadata {self._meta[n]!r}" for n in ("simulator", "name")
+                if self._meta.get(n) is not None and self._meta[n] != getattr(spec, n)]
+        if abs(self.dt - float(spec.dt)) > 1e-9:
+            bad.append(f"dt: the task has {spec.dt}, the metadata {self.dt}")
+        if bad:
+            raise DatasetError(f"{meta_file}: 'task' = {task!r} does not fit the data ({'; '.join(bad)}): the metadata "
+                               f"was edited or belongs to another dataset; restore its task or re-collect the dataset")
+        return spec
+
     @property
     def normalizer(self) -> Normalizer:
         """The dataset's :class:`~torchrl_frmd.normalize.Normalizer` (stored in ``metadata.json``)."""
