@@ -42,15 +42,29 @@ class DistContext:
 def resolve_device(device: str, local_rank: int = 0) -> torch.device:
     """``"auto"`` -> ``cuda:LOCAL_RANK`` when CUDA is available, else ``cpu``; ``"cuda"`` -> ``cuda:LOCAL_RANK``.
 
+    Raises:
+        ValueError: not a device name, or a CUDA device this machine does not have (one line, for the CLI).
+
     Examples:
         >>> resolve_device("cpu")
         device(type='cpu')
     """
     if device == "auto":
         return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
-    if device == "cuda" and torch.cuda.is_available():
-        return torch.device(f"cuda:{local_rank}")
-    return torch.device(device)
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise ValueError(f"--device {device!r} is not a torch device (use auto, cpu, cuda or cuda:N)") from e
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {device}: this machine's torch has no CUDA device (torch "
+                             f"{torch.__version__}, torch.cuda.is_available() is False); use --device cpu or auto")
+        if device == "cuda":
+            return torch.device(f"cuda:{local_rank}")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise ValueError(f"--device {device}: there are {torch.cuda.device_count()} CUDA devices (cuda:0.."
+                             f"cuda:{torch.cuda.device_count() - 1})")
+    return dev
 
 
 def init_distributed(device: str = "auto") -> DistContext:

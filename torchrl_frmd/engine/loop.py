@@ -23,10 +23,12 @@ backward -> ``optimizer.step()`` -> ``updater.step()``), with what a long run ne
   and exits 130. Orphaned temporaries of a killed run (``.<name>.<writer>.tmp``) are removed at the next start.
 * Failure modes: a NaN/inf loss or gradient stops the run with :class:`NonFiniteLossError` (the step, and a
   dump of the offending batch in ``RUN_DIR/nonfinite_step_N.pt``), leaving the last good checkpoint untouched;
-  ``resume=True`` without a checkpoint, with a corrupt one, with another ``kind``, world size or an
+  ``resume=True`` without a checkpoint, with a corrupt one, with another ``kind``, world size, dataset or an
   incompatible config raises :class:`~torchrl_frmd.engine.state.ResumeError` /
   :class:`~torchrl_frmd.checkpoint.CheckpointError`; starting fresh in a directory that has checkpoints raises
-  too (never a silent overwrite).
+  too (never a silent overwrite), and so does a ``run_dir`` this project did not write (``FileExistsError``,
+  :func:`~torchrl_frmd.engine.state.check_run_dir`). A resume whose checkpoint was written while its step's
+  evaluation was cut short runs that evaluation first, so the resumed run equals the uninterrupted one.
 
 Distributed data parallel: :mod:`torchrl_frmd.engine.distributed`.
 
@@ -92,7 +94,7 @@ from torchrl_frmd.engine.distributed import (allreduce_grads, broadcast_from_ran
                                              resolve_device)
 from torchrl_frmd.engine.history import EvalHistory, ScalarLog, make_logger
 from torchrl_frmd.engine.optim import make_ema, optimizer_groups, update_ema, warmup_cosine_schedule
-from torchrl_frmd.files import remove_orphans, writer_of
+from torchrl_frmd.files import marker, remove_orphans, writer_of
 from torchrl_frmd.interrupt import sigint_guard
 from torchrl_frmd.presets import TrainConfig, check_finite_config
 
@@ -242,6 +244,7 @@ class Engine:
         self._guard = None  # the SIGINT guard while run() runs
         self._in_step = False  # True while a step's updates are half applied
         self._saved_step: int | None = None  # the step last.pt holds, when this engine wrote or resumed it
+        self.pending_eval = False  # set by a resume whose checkpoint still owes its step's evaluation
         self._dist_stop = False  # DDP: some rank saw Ctrl-C (reduced with the gradients)
 
     # -- public helpers ------------------------------------------------------------------------------
@@ -260,12 +263,11 @@ class Engine:
         cfg, t0 = self.cfg, time.time()
         if cfg.num_threads > 0:
             torch.set_num_threads(cfg.num_threads)
+        state.check_run_dir(self.run_dir)  # a new directory, or a run this project wrote (FileExistsError)
         if resume:
             self._saved_step = state.resume(self)
         else:
-            if (self.ckpt_dir / "last.pt").exists():
-                raise state.ResumeError(f"{self.ckpt_dir} already holds checkpoints: pass resume=True (--resume) "
-                                        "to continue that run, or choose another run directory")
+            state.check_fresh(self.ckpt_dir)
             seed = cfg.seed + self.dist.rank  # different loss noise / dropout per rank
             torch.manual_seed(seed), np.random.seed(seed % 2**32), random.seed(seed)
         self.model.train()
@@ -273,7 +275,8 @@ class Engine:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             self._remove_orphans()
             atomic_write_text(self.run_dir / "config.json", json.dumps(
-                {"kind": self.kind, "config_class": type(cfg).__name__, **dataclasses.asdict(cfg)}, indent=2))
+                {**marker("run"), "kind": self.kind, "config_class": type(cfg).__name__, **dataclasses.asdict(cfg)},
+                indent=2))
             self.history.truncate(self.step if resume else -1)  # evaluations after the checkpoint run again
         self._scalars = ScalarLog(self._make_logger(resumed=resume), self.run_dir, resumed=resume)
         bar = self._make_bar()
@@ -286,6 +289,14 @@ class Engine:
                 if cfg.eval_at_start and self.step == 0 and self._eval_enabled() and not self._stop_requested():
                     self._do_eval(bar)
                     best_ckpt = self._write_checkpoint(periodic=False, best=True) or best_ckpt
+                if self.pending_eval and self._eval_enabled() and not self._stop_requested():
+                    # the evaluation the interrupted run owed at its checkpoint's step, then that checkpoint again
+                    # (now recording it): the same best.pt and eval_history.jsonl as an uninterrupted run
+                    improved = self._do_eval(bar)
+                    self.pending_eval = False
+                    written = self._write_checkpoint(periodic=True, best=improved)
+                    last_ckpt = self.ckpt_dir / "last.pt" if written else last_ckpt
+                    best_ckpt = self.ckpt_dir / "best.pt" if improved and written else best_ckpt
                 while self.step < cfg.steps:
                     if self._stop_requested():  # Ctrl-C before this step (e.g. during start-up or an evaluation)
                         self._interrupt()

@@ -23,6 +23,7 @@ import os
 import pathlib
 import random
 import shutil
+import sys
 from typing import Any
 
 import numpy as np
@@ -31,11 +32,12 @@ from torchrl.checkpoint import GlobalRNGState
 
 from torchrl_frmd.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_frmd.engine.distributed import all_gather_object
-from torchrl_frmd.files import writer_tag
+from torchrl_frmd.files import check_writable, project_contents, writer_tag
 from torchrl_frmd.presets import resume_mismatches
 
 __all__ = ["ResumeError", "sampler_generator", "rng_state", "set_rng_state", "isolated_rng", "payload",
-           "write_checkpoints", "prune", "link_or_copy", "resume"]
+           "write_checkpoints", "prune", "link_or_copy", "resume", "resume_file", "check_fresh", "dataset_fingerprint",
+           "check_run_dir"]
 
 
 class ResumeError(ValueError):
@@ -131,6 +133,7 @@ def payload(engine) -> dict:
         "best": engine.best,
         "world_size": engine.dist.world_size,
         "extra": engine.checkpoint_extra,
+        "evaluated_step": engine.last_eval["step"] if engine.last_eval else None,
     }
 
 
@@ -174,13 +177,56 @@ def write_checkpoints(ckpt_dir: pathlib.Path, step: int, data: dict, *, periodic
 # ---------------------------------------------------------------------------------------------------
 # resume
 # ---------------------------------------------------------------------------------------------------
-def resume(engine) -> int:
-    """Restore ``engine`` from ``RUN_DIR/checkpoints/last.pt`` (checks first); returns the resumed step."""
-    path = engine.ckpt_dir / "last.pt"
-    if not path.exists():
-        raise ResumeError(f"cannot resume: {path} does not exist (nothing to continue; drop --resume to "
+def dataset_fingerprint(metadata: Any) -> dict | None:
+    """What identifies the dataset a run trains on: ``{"task", "checksum"}`` of its metadata (the sha256 of its
+    ``data/``), or ``None`` when the metadata names neither (a toy data source)."""
+    md = metadata if isinstance(metadata, dict) else {}
+    checksum = md.get("checksum")
+    checksum = checksum.get("data") if isinstance(checksum, dict) else None
+    if md.get("task") is None and checksum is None:
+        return None
+    return {"task": md.get("task"), "checksum": checksum}
+
+
+def resume_file(ckpt_dir: pathlib.Path) -> pathlib.Path:
+    """The checkpoint ``--resume`` continues: ``last.pt``, or the newest ``step_*.pt`` when ``last.pt`` is gone
+    (both hold the full state; ``last.pt`` is a link of the newest step file)."""
+    last = ckpt_dir / "last.pt"
+    if last.exists():
+        return last
+    steps = sorted(ckpt_dir.glob("step_*.pt"))
+    if not steps:
+        raise ResumeError(f"cannot resume: {last} does not exist (nothing to continue; drop --resume to "
                           "start a fresh run)")
+    print(f"note: {last} is missing; resuming from the newest periodic checkpoint, {steps[-1]}", file=sys.stderr)
+    return steps[-1]
+
+
+def check_fresh(ckpt_dir: pathlib.Path) -> None:
+    """Refuse to start a fresh run over checkpoints (never a silent overwrite); say what continues them."""
+    found = [p.name for p in (ckpt_dir / "last.pt", ckpt_dir / "best.pt") if p.exists()]
+    found += [p.name for p in sorted(ckpt_dir.glob("step_*.pt"))][-3:]
+    if found:
+        raise ResumeError(f"{ckpt_dir} already holds checkpoints ({', '.join(found)}): pass resume=True (--resume) "
+                          f"to continue that run (from last.pt, or the newest step_*.pt when last.pt is gone), or "
+                          f"choose another run directory")
+
+
+def resume(engine) -> int:
+    """Restore ``engine`` from ``RUN_DIR/checkpoints/last.pt`` (checks first); returns the resumed step.
+
+    Refused (:class:`ResumeError`): no checkpoint, another kind, config class, training config, world size, or
+    another dataset (:func:`dataset_fingerprint`: a run continues only on the data it started on). The step of
+    an evaluation the checkpoint is still missing is in ``engine.pending_eval`` (the loop runs it first).
+    """
+    path = resume_file(engine.ckpt_dir)
     ckpt = load_checkpoint(path, expected_kind=engine.kind, map_location="cpu")
+    was, now = dataset_fingerprint(ckpt.get("metadata")), dataset_fingerprint(engine.metadata)
+    if was != now:
+        def name(fp):
+            return "no dataset" if fp is None else f"task {fp['task']!r}, data sha256 {str(fp['checksum'])[:12]}"
+        raise ResumeError(f"cannot resume from {path}: it was trained on another dataset ({name(was)}); this run's "
+                          f"--data has {name(now)}. Pass the dataset the run started on, or start a new run directory")
     if ckpt.get("config_class") not in (None, type(engine.cfg).__name__):
         raise ResumeError(f"cannot resume: {path} was written with a {ckpt['config_class']}, this run uses "
                           f"a {type(engine.cfg).__name__}")
@@ -212,4 +258,25 @@ def resume(engine) -> int:
     engine.step, engine.best = int(ckpt["step"]), ckpt.get("best")
     if engine.step > engine.cfg.steps:
         raise ResumeError(f"cannot resume: the checkpoint is at step {engine.step} > steps={engine.cfg.steps}")
+    cfg, step = engine.cfg, engine.step
+    due = step > 0 and ((cfg.eval_every and step % cfg.eval_every == 0) or step == cfg.steps)
+    # "evaluated_step" absent: a checkpoint of a version that did not record it (its evaluations are not redone)
+    engine.pending_eval = due and "evaluated_step" in ckpt and ckpt["evaluated_step"] != step
     return engine.step
+
+
+def check_run_dir(run_dir: str | os.PathLike, data: str | os.PathLike | None = None) -> pathlib.Path:
+    """Refuse, before any work, a run directory the engine may not write (:func:`torchrl_frmd.files.check_writable`):
+    one that is neither new nor a run this project wrote (a user's ``config.json``, a dataset, a file), or one
+    inside a dataset (``--out`` equal to, or below, ``--data``). Raises ``FileExistsError`` naming what is there."""
+    run_dir = pathlib.Path(os.path.abspath(run_dir))
+    hint = "choose a new --out directory for the run"
+    for parent in [run_dir, *run_dir.parents]:
+        if project_contents(parent) == "dataset":
+            where = "is" if parent == run_dir else f"is inside {parent}, which is"
+            raise FileExistsError(f"{run_dir} {where} a torchrl_frmd dataset: a run is never written into a "
+                                  f"dataset; {hint}")
+    if data is not None and run_dir == pathlib.Path(os.path.abspath(data)):
+        raise FileExistsError(f"--out {run_dir} is the --data directory: a run is never written into its dataset; "
+                              f"{hint}")
+    return check_writable(run_dir, "run", hint=hint)

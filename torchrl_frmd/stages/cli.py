@@ -18,7 +18,7 @@ from typing import Sequence
 
 from torchrl_frmd.checkpoint import CheckpointError
 from torchrl_frmd.engine import NonFiniteLossError, TrainingInterrupted
-from torchrl_frmd.engine.distributed import destroy_distributed, init_distributed
+from torchrl_frmd.engine.distributed import destroy_distributed, init_distributed, resolve_device
 from torchrl_frmd.interrupt import sigint_guard
 from torchrl_frmd.presets import add_config_args, check_finite_config, config_from_args
 from torchrl_frmd.registry import get_stage, stage_names
@@ -63,6 +63,7 @@ def train_cli(name: str, argv: Sequence[str], prog: str | None = None) -> int:
         base = stage.preset(args.preset) if args.preset else stage.config()
         cfg = config_from_args(base, args)
         check_finite_config(cfg)
+        resolve_device(cfg.device)  # --device cuda on a machine without one: one line, before anything starts
     except ValueError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 2
@@ -84,7 +85,8 @@ def train_cli(name: str, argv: Sequence[str], prog: str | None = None) -> int:
         except BatchTooLargeError as e:
             print(f"{prog}: error: {e}", file=sys.stderr)
             return 2
-        except (ValueError, CheckpointError, NonFiniteLossError, FileNotFoundError, ImportError) as e:
+        except (ValueError, CheckpointError, NonFiniteLossError, FileNotFoundError, FileExistsError,
+                ImportError) as e:
             if not guard.requested:
                 print(f"{prog}: error: {e}", file=sys.stderr)
                 return 1

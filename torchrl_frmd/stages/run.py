@@ -26,6 +26,7 @@ from torchrl_frmd.data.dataset import DemoDataset
 from torchrl_frmd.data.info import DatasetInfo
 from torchrl_frmd.engine import Engine, TrainResult
 from torchrl_frmd.engine.distributed import current_dist
+from torchrl_frmd.engine.state import check_run_dir
 from torchrl_frmd.envs import make_env
 from torchrl_frmd.presets import TrainConfig, check_finite_config
 from torchrl_frmd.registry import get_stage
@@ -103,12 +104,17 @@ def build_engine(name: str, data: str | os.PathLike, out: str | os.PathLike, cfg
     """Everything of :func:`run_stage` before the loop: seed, dataset, builder, evaluator, ``Engine`` (not run).
 
     Raises:
+        FileExistsError: ``out`` is neither new nor a run this project wrote, or is (inside) the dataset
+            (:func:`~torchrl_frmd.engine.state.check_run_dir`), checked before anything is loaded.
+        DatasetError: evaluation is on (``cfg.eval_episodes > 0``) but the dataset's task cannot be rolled out
+            (none, unknown, or not fitting the data: :meth:`~torchrl_frmd.data.dataset.DemoDataset.task_spec`).
         BatchTooLargeError: ``allow_large_batch=False`` and ``cfg.batch_size`` exceeds this rank's windows.
     """
     stage = get_stage(name)
     if cfg is None or isinstance(cfg, str):
         cfg = stage.preset(cfg or "cpu-small")
     check_finite_config(cfg)
+    check_run_dir(out, data)  # before any work: a new directory or a run this project wrote, never the dataset
     ctx = current_dist()
     if cfg.num_threads > 0:
         torch.set_num_threads(cfg.num_threads)
@@ -126,7 +132,9 @@ def build_engine(name: str, data: str | os.PathLike, out: str | os.PathLike, cfg
     setup = build_stage(name, dataset, cfg, **inputs)
     info = dataset.info
     evaluate = None
-    if setup.policy_factory is not None and cfg.eval_episodes > 0 and info.task:
+    if setup.policy_factory is not None and cfg.eval_episodes > 0:
+        # a dataset without a (fitting, registered) task would train without ever choosing a best.pt
+        dataset.task_spec(hint="pass --eval-episodes 0 to train without evaluation")
         evaluate = rollout_evaluator(setup.policy_factory, info.task, episodes=cfg.eval_episodes,
                                      obs_mode=info.obs_mode, frame_stack=getattr(cfg, "frame_stack", 3),
                                      image_size=info.image_shape[-1] if info.image_shape else None,
