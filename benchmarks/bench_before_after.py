@@ -35,6 +35,9 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_frmd.checkpoint import atomic_write_text
+from torchrl_frmd.files import check_writable, marker
+
 
 def import_renamed(tree: str, name: str = "torchrl_frmd_before"):
     """Import ``<tree>/torchrl_frmd`` as the package ``name`` (a renamed copy in a temporary directory)."""
@@ -97,6 +100,8 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=30)
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
+    if a.json:
+        check_writable(a.json, "evaluation", hint="give a new file name for --json")  # before the timings
     arch = {k: v for k, v in (kv.split("=") for kv in a.arch.split(","))}
     arch = {k: (v if k == "backbone" else (float(v) if k == "dt" else int(v))) for k, v in arch.items()}
     torch.set_num_threads(1)
@@ -147,7 +152,8 @@ def main(argv=None) -> int:
         print(f"| frmd_1, composed sequential() (after) | - | {q['p50_ms']:.3f} / {q['p10_ms']:.3f} | "
               f"{q['ratio_median']:.3f} [{q['ratio_q25']:.3f}, {q['ratio_q75']:.3f}] |")
         if a.json:
-            Path(a.json).write_text(json.dumps({"arch": arch, "iters": a.iters, "rows": rows}, indent=1))
+            atomic_write_text(a.json, json.dumps({**marker("evaluation"), "arch": arch, "iters": a.iters,
+                                                  "rows": rows}, indent=1))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return 0

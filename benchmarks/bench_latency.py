@@ -318,6 +318,11 @@ def main(argv=None) -> int:
     if a.worker is not None:
         print(json.dumps(worker(json.loads(a.worker))))
         return 0
+    from torchrl_frmd.checkpoint import atomic_write_text  # here, not at the top: a worker sets its threads first
+    from torchrl_frmd.files import check_writable
+
+    if a.json:  # a new file (its list of results carries no marker to prove an older one is ours)
+        check_writable(a.json, "evaluation", hint="give a new file name for --json")
     if a.warmup < 30 or a.iters < 300:
         print("note: below the protocol's 30 warm-up / 300 timed calls", file=sys.stderr)
     arch = {}
@@ -339,9 +344,7 @@ def main(argv=None) -> int:
         results.append(json.loads([ln for ln in proc.stdout.splitlines() if ln.startswith("{")][-1]))
         print(table(results[-1:], a.n_exec), flush=True)
     if a.json:
-        with open(a.json + ".tmp", "w") as f:
-            json.dump(results, f, indent=1)
-        os.replace(a.json + ".tmp", a.json)
+        atomic_write_text(a.json, json.dumps(results, indent=1))
     return 0
 
 

@@ -32,6 +32,7 @@ from torchrl_frmd import metrics as M
 from torchrl_frmd.envs import make_env
 from torchrl_frmd.eval import evaluate, load_policy, wilson_interval
 from torchrl_frmd.checkpoint import atomic_write_text
+from torchrl_frmd.files import check_writable, marker
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
 
@@ -90,6 +91,8 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     a = p.parse_args(argv)
+    if a.out:
+        check_writable(a.out, "evaluation", hint="give a new file name for --out")  # before the rollouts
     torch.set_num_threads(a.threads)
     rows = run(a.checkpoint, a.task, a.factors, a.episodes, a.split, a.exploration)
     hz = round(1 / get_task(a.task).dt)
@@ -102,7 +105,8 @@ def main(argv=None) -> int:
               f"{r['at_training_rate']['nonsmooth_robust']:.2f} | {r['at_training_rate']['ldlj']:.2f} |")
     if a.out:
         os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-        atomic_write_text(a.out, json.dumps({"checkpoint": a.checkpoint, "task": a.task, "rows": rows}, indent=1))
+        atomic_write_text(a.out, json.dumps({**marker("evaluation"), "checkpoint": a.checkpoint, "task": a.task,
+                                             "rows": rows}, indent=1))
         print(f"wrote {a.out}")
     return 0
 

@@ -18,7 +18,9 @@ import sys
 import torch
 from torchrl.envs.utils import ExplorationType
 
+from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.eval import evaluate, load_policy, wilson_interval
+from torchrl_frmd.files import check_writable, marker
 from torchrl_frmd.tasks import validation_seeds
 
 SETTINGS = [("dpmpp_2m", 1), ("dpmpp_2m", 3), ("dpmpp_2m", 10), ("euler", 10), ("heun", 10)]
@@ -31,6 +33,8 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
+    if a.out:
+        check_writable(a.out, "evaluation", hint="give a new file name for --out")  # before the rollouts
     torch.set_num_threads(1)
     seeds = validation_seeds(a.episodes)
     out = {}
@@ -47,8 +51,7 @@ def main(argv=None) -> int:
             out[key] = [s, lo, hi]
             print(f"{key}: {s}/{len(seeds)} [{lo:.2f}, {hi:.2f}]", flush=True)
     if a.out:
-        with open(a.out, "w") as f:
-            json.dump(out, f, indent=1)
+        atomic_write_text(a.out, json.dumps({**marker("evaluation"), **out}, indent=1))
     return 0
 
 

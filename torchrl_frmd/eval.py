@@ -44,6 +44,7 @@ from torchrl_frmd import keys as K
 from torchrl_frmd import metrics as M
 from torchrl_frmd.checkpoint import CheckpointError, atomic_write_text, load_checkpoint
 from torchrl_frmd.envs import make_env
+from torchrl_frmd.files import check_writable, marker
 from torchrl_frmd.registry import stage_for_kind
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
@@ -205,7 +206,8 @@ class EvalResult:
         return td
 
     def to_dict(self) -> dict:
-        return {"format_version": EVAL_FORMAT_VERSION, "summary": self.summary(), "task": self.task,
+        return {**marker("evaluation"), "format_version": EVAL_FORMAT_VERSION, "summary": self.summary(),
+                "task": self.task,
                 "seeds": list(map(int, self.seeds)), "success": [bool(s) for s in self.success],
                 "lengths": list(map(int, self.lengths)), "first_success": list(map(int, self.first_success)),
                 "paths": None if self.paths is None else [p.tolist() for p in self.paths],
@@ -215,7 +217,9 @@ class EvalResult:
                 "info": {k: v for k, v in self.info.items() if _jsonable(v)}}
 
     def to_json(self, path: str) -> str:
-        """Write :meth:`to_dict` as JSON atomically (temp file + ``os.replace``); returns ``path``."""
+        """Write :meth:`to_dict` as JSON atomically (temp file + ``os.replace``); returns ``path``. A
+        ``FileExistsError`` when ``path`` holds anything else than an evaluation result (``files.check_writable``)."""
+        check_writable(path, "evaluation")
         atomic_write_text(path, json.dumps(self.to_dict()))
         return path
 
@@ -560,6 +564,8 @@ def cli(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     try:
+        if a.out:  # before the evaluation: never a user's file, a checkpoint or a directory (results not lost)
+            check_writable(a.out, "evaluation", hint="give a new file name for --out")
         policy, ckpt = load_policy(a.checkpoint, kind=a.kind, num_steps=a.num_steps)
         if a.upsample != 1 and hasattr(policy, "set_upsample"):
             policy.set_upsample(a.upsample)  # a policy without it is refused by evaluate, naming the reason
@@ -575,7 +581,7 @@ def cli(argv: list[str] | None = None) -> int:
         res = evaluate(policy, task, a.episodes, seeds=seeds, max_steps=a.max_steps, num_envs=a.num_envs,
                        n_exec=a.n_exec * a.upsample, exploration_type=exploration, progress=not a.no_progress,
                        control_upsample=a.upsample)
-    except (CheckpointError, ValueError) as e:
+    except (CheckpointError, ValueError, FileExistsError) as e:
         print(f"frmd evaluate: error: {e}", file=sys.stderr)
         return 1
     s = res.summary()

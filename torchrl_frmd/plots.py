@@ -20,6 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from torchrl_frmd.files import remove_orphans, writer_tag  # noqa: E402
 from torchrl_frmd.metrics import nonsmooth_points_robust  # noqa: E402
 
 __all__ = ["plot_learning_curves", "plot_trajectories", "plot_latency", "METHOD_COLORS"]
@@ -34,11 +35,20 @@ def _color(name: str, i: int) -> str:
 
 
 def _save(fig, out: str | None):
+    """Write ``fig`` as PNG to ``out`` atomically: a writer-tagged temporary beside it (:mod:`torchrl_frmd.files`,
+    whose orphans of a killed writer go first), then ``os.replace``."""
     if out is not None:
-        os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-        tmp = out + ".tmp.png"
-        fig.savefig(tmp, dpi=_DPI, bbox_inches="tight")
-        os.replace(tmp, out)
+        directory, name = os.path.split(os.path.abspath(out))
+        os.makedirs(directory, exist_ok=True)
+        remove_orphans(directory, lambda n: n.startswith(f".{name}.") and n.endswith(".tmp"))
+        tmp = os.path.join(directory, f".{name}.{writer_tag()}.tmp")
+        try:
+            fig.savefig(tmp, dpi=_DPI, bbox_inches="tight", format="png")
+            os.replace(tmp, out)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
     return fig
 
 

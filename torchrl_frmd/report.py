@@ -23,6 +23,7 @@ import matplotlib.pyplot as plt
 
 from torchrl_frmd import plots
 from torchrl_frmd.checkpoint import atomic_write_text
+from torchrl_frmd.files import describe_entries
 from torchrl_frmd.eval import EvalResult, wilson_interval
 from torchrl_frmd.tasks import task_slug
 
@@ -219,8 +220,17 @@ def smoothness_table(results: Sequence[dict]) -> str:
 
 
 def write_report(out: str | os.PathLike) -> dict:
-    """(Re)build every table and plot of ``out`` from its ``*/task_result.json``; returns the file map."""
+    """(Re)build every table and plot of ``out`` from its ``*/task_result.json``; returns the file map.
+
+    Raises:
+        FileExistsError: ``out`` is not a results directory of ``frmd bench suite`` (no ``suite.json``): the
+            report's files (``report.md``, ``results.json``, ...) are written only where the suite wrote.
+    """
     out = pathlib.Path(out)
+    if not (out / "suite.json").is_file():
+        what = f"it holds {describe_entries(out)}" if out.is_dir() else "it is not a directory"
+        raise FileExistsError(f"{out} is not a results directory of `frmd bench suite` (no suite.json; {what}); the "
+                              f"report is written only into one")
     results = [json.loads(p.read_text()) for p in sorted(out.glob("*/task_result.json"))]
     files = {}
     tables = {"success_table.md": success_table(results), "latency_table.md": latency_table(results),
@@ -263,6 +273,6 @@ def write_report(out: str | os.PathLike) -> dict:
               "## Success", "", tables["success_table.md"], "", "## Latency", "", tables["latency_table.md"], "",
               "## Smoothness", "", tables["smoothness_table.md"], "", "## Plots", ""]
     report += [f"![{name}]({name})" for name in images]
-    (out / "report.md").write_text("\n".join(report) + "\n")
+    atomic_write_text(out / "report.md", "\n".join(report) + "\n")
     files["report.md"] = str(out / "report.md")
     return files

@@ -409,7 +409,12 @@ def cli(argv: list[str] | None = None) -> int:
     r.add_argument("out")
     a = p.parse_args(argv)
     if a.command == "report":
-        for name, path in write_report(a.out).items():
+        try:
+            files = write_report(a.out)
+        except FileExistsError as e:
+            print(f"frmd bench report: error: {e}", file=sys.stderr)
+            return 2
+        for name, path in files.items():
             print(f"{name}: {path}")
         return 0
     preset = SUITE_PRESETS[a.preset]
