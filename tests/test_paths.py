@@ -1,0 +1,365 @@
+"""Reliability round 2: data never executes, one rule for every path the project writes, resume only of the same
+run, and clear errors for broken metadata.
+
+One test per case of the issue; each fails on the code before it. Toy data (no simulator) and the micro presets,
+so every test takes seconds.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from tensordict import NonTensorData, NonTensorStack, TensorDict
+from torch import nn
+
+from torchrl_frmd.checkpoint import load_checkpoint, save_checkpoint
+from torchrl_frmd.data import collect as C
+from torchrl_frmd.data.dataset import DatasetError, DemoDataset, cli_fit_report
+from torchrl_frmd.engine import Engine, TrainingInterrupted
+from torchrl_frmd.engine.history import read_eval_history
+from torchrl_frmd.eval import EvalResult
+from torchrl_frmd.eval import cli as evaluate_cli
+from torchrl_frmd.files import writer_tag
+from torchrl_frmd.presets import TrainConfig
+from torchrl_frmd.stages.cli import cli_train_teacher
+from torchrl_frmd.stages.run import build_engine
+
+DEAD_PID = 2 ** 22 + 7  # above Linux's largest pid_max: never a live process
+
+
+# ------------------------------------------------------------------------------------------- fixtures
+def _episodes(lengths=(20, 25), seed=0, obs_dim=5, action_dim=2):
+    rng = np.random.default_rng(seed)
+    return [{"action": rng.uniform(-1, 1, (n, action_dim)).astype(np.float32),
+             "observation": rng.normal(size=(n, obs_dim)).astype(np.float32),
+             "next_observation": rng.normal(size=(n, obs_dim)).astype(np.float32),
+             "ee_pos": np.zeros((n, 3), np.float32), "next_ee_pos": np.zeros((n, 3), np.float32),
+             "next_success": np.ones((n, 1), bool), "next_terminated": np.zeros((n, 1), bool),
+             "next_truncated": np.zeros((n, 1), bool), "seed": s} for s, n in enumerate(lengths)]
+
+
+def _dataset(path, seed=0, task="toy", **kw) -> Path:
+    """A toy dataset written by the project (obs 5, actions 2 unless given)."""
+    return C.write_dataset(path, C.episodes_to_tensordict(_episodes(seed=seed, **kw)),
+                           {"task": task, "dt": 0.1, "tier": None})
+
+
+def _edit_metadata(ds: Path, **changes) -> None:
+    meta = json.loads((ds / "metadata.json").read_text())
+    meta.update(changes)
+    (ds / "metadata.json").write_text(json.dumps(meta))
+
+
+def _tree(path: Path) -> dict:
+    return {str(p.relative_to(path)): p.read_bytes() for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+def _train(data, out, *extra):
+    return cli_train_teacher(["--data", str(data), "--out", str(out), "--preset", "micro", "--steps", "4",
+                              "--ckpt-every", "2", "--eval-episodes", "0", *extra])
+
+
+# ------------------------------------------------------------------------ 1. data never executes
+class _Planted:
+    """Unpickling this creates ``path``: the stand-in for any code a hostile dataset would run."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return open, (self.path, "w")
+
+
+@pytest.fixture
+def planted(tmp_path):
+    """A toy dataset whose data/ carries a NonTensorStack leaf 'note' (meta.json + pickle.pkl), checksums recomputed
+    as its author would; returns (dataset, the file its unpickling would create)."""
+    ds = _dataset(tmp_path / "ds")
+    marker = tmp_path / "code_ran"
+    n = json.loads((ds / "metadata.json").read_text())["num_steps"]
+    note = NonTensorStack(*[NonTensorData(_Planted(marker)) for _ in range(n)])
+    TensorDict({"note": note}, [n]).memmap(tmp_path / "leaf")
+    os.replace(tmp_path / "leaf" / "note", ds / "data" / "note")
+    top = json.loads((ds / "data" / "meta.json").read_text())
+    top["note"] = {"type": "NonTensorStack"}
+    (ds / "data" / "meta.json").write_text(json.dumps(top))
+    assert (ds / "data" / "note" / "pickle.pkl").exists() and not marker.exists()
+    _edit_metadata(ds, checksum={"algorithm": "sha256", "data": C.content_checksum(ds / "data"),
+                                 "files": C.file_checksums(ds / "data")})
+    return ds, marker
+
+
+def test_a_dataset_never_runs_its_pickle(planted):
+    ds, marker = planted
+    with pytest.raises(DatasetError, match="note") as err:
+        DemoDataset(ds)
+    assert "never unpickled" in str(err.value)
+    assert not marker.exists()
+
+
+def test_no_loader_of_a_dataset_runs_its_pickle(planted, tmp_path, capsys):
+    ds, marker = planted
+    assert cli_fit_report(["--data", str(ds)]) == 2
+    assert _train(ds, tmp_path / "run") == 1
+    err = capsys.readouterr().err
+    assert err.count(str(ds / "data" / "note")) == 2 and "Traceback" not in err
+    assert not marker.exists() and not (tmp_path / "run").exists()
+
+
+# --------------------------------------------------------------- 2. one rule for every written path
+def test_evaluate_out_never_replaces_a_user_file_or_a_checkpoint(tmp_path, capsys):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    best = tmp_path / "run" / "checkpoints" / "best.pt"
+    save_checkpoint(best, {"kind": "teacher", "step": 3})
+    before = best.read_bytes()
+    for target in (notes, best):
+        # the checkpoint argument does not matter: --out is checked before anything is loaded
+        assert evaluate_cli([str(tmp_path / "missing"), "--out", str(target), "--no-progress"]) == 1
+        err = capsys.readouterr().err
+        assert str(target) in err and "not a torchrl_frmd evaluation result" in err
+    assert notes.read_text() == "mine" and best.read_bytes() == before
+    assert load_checkpoint(best)["step"] == 3
+
+
+def test_evaluate_out_a_directory_is_refused_before_the_evaluation(tmp_path, capsys):
+    (tmp_path / "results").mkdir()
+    assert evaluate_cli([str(tmp_path / "missing"), "--out", str(tmp_path / "results"), "--no-progress"]) == 1
+    assert "is a directory" in capsys.readouterr().err
+
+
+def _result():
+    return EvalResult(task="toy", seeds=[0], success=[True], lengths=[3], first_success=[2], paths=None,
+                      actions=[torch.zeros(3, 2)], call_times=[0.001], n_exec=1, dt=0.1)
+
+
+def test_an_evaluation_rewrites_its_own_file_and_removes_a_killed_writers_temporary(tmp_path):
+    out = tmp_path / "res.json"
+    dead = tmp_path / f".res.json.{writer_tag(DEAD_PID)}.tmp"
+    dead.write_text('{"half": ')  # a killed `frmd evaluate --out res.json`
+    live = tmp_path / f".res.json.{writer_tag()}.tmp"
+    live.write_text("being written")
+    _result().to_json(str(out))
+    _result().to_json(str(out))  # its own result: replaced
+    assert EvalResult.from_json(str(out)).success == [True]
+    assert not dead.exists() and live.exists()
+
+
+def test_train_out_never_replaces_a_users_config(tmp_path, capsys):
+    data = _dataset(tmp_path / "data")
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "config.json").write_text('{"lr": 0.1, "my": "settings"}')
+    (out / "eval_history.jsonl").write_text("my own notes\n")
+    before = _tree(out)
+    assert _train(data, out) == 1
+    err = capsys.readouterr().err
+    assert "config.json" in err and "not a torchrl_frmd training run" in err and "Traceback" not in err
+    assert _tree(out) == before
+
+
+def test_train_out_equal_to_or_inside_the_dataset_is_refused(tmp_path, capsys):
+    data = _dataset(tmp_path / "data")
+    before = _tree(data)
+    assert _train(data, data) == 1
+    assert "dataset" in capsys.readouterr().err
+    assert _train(data, data / "runs" / "r1") == 1
+    assert f"inside {data}" in capsys.readouterr().err
+    assert _tree(data) == before
+
+
+def test_a_project_run_directory_is_still_continued(tmp_path):
+    data = _dataset(tmp_path / "data")
+    assert _train(data, tmp_path / "run") == 0
+    cfg = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert cfg["written_by"] == "torchrl_frmd" and cfg["contents"] == "run"
+    assert _train(data, tmp_path / "run", "--resume") == 0
+
+
+def _collect_cli(out, *extra):
+    return C.cli(["--task", "metaworld/reach-v3", "--num-demos", "1", "--out", str(out), "--no-progress", *extra])
+
+
+def test_collect_overwrite_keeps_a_user_file_inside_data(tmp_path, capsys):
+    ds = _dataset(tmp_path / "ds")
+    (ds / "data" / "my_labels.csv").write_text("precious")
+    assert _collect_cli(ds, "--overwrite") == 2
+    err = capsys.readouterr().err
+    assert "data/my_labels.csv" in err
+    assert (ds / "data" / "my_labels.csv").read_text() == "precious"
+
+
+@pytest.mark.parametrize("marker", [{"written_by": "torchrl_frmd"},
+                                    {"written_by": "torchrl_frmd", "contents": "dataset"}], ids=["bare", "full"])
+def test_collect_overwrite_keeps_files_beside_a_hand_made_metadata(tmp_path, capsys, marker):
+    ds = tmp_path / "ds"
+    (ds / "data").mkdir(parents=True)
+    (ds / "metadata.json").write_text(json.dumps(marker))
+    (ds / "data" / "thesis.tex").write_text("precious")
+    assert _collect_cli(ds, "--overwrite") == 2
+    err = capsys.readouterr().err
+    # the bare one is no dataset of ours; the full marker is, but its checksum lists no thesis.tex
+    assert ("not a dataset written by torchrl_frmd" if len(marker) == 1 else "data/thesis.tex") in err
+    assert (ds / "data" / "thesis.tex").read_text() == "precious"
+
+
+def test_collect_out_an_empty_current_directory_is_refused(tmp_path, monkeypatch, capsys):
+    here = tmp_path / "here"
+    here.mkdir()
+    inode = here.stat().st_ino
+    monkeypatch.chdir(here)
+    assert _collect_cli(".") == 2
+    assert "current directory" in capsys.readouterr().err
+    assert here.stat().st_ino == inode and os.path.samefile(os.getcwd(), here)
+
+
+# --------------------------------------------------------------------------- 3. resume the same run
+def test_resume_on_another_dataset_is_refused_naming_both(tmp_path, capsys):
+    a, b = _dataset(tmp_path / "a", seed=0), _dataset(tmp_path / "b", seed=1)
+    assert _train(a, tmp_path / "run") == 0
+    before = _tree(tmp_path / "run")
+    assert _train(b, tmp_path / "run", "--resume") == 1
+    err = capsys.readouterr().err
+    sums = [json.loads((d / "metadata.json").read_text())["checksum"]["data"][:12] for d in (a, b)]
+    assert "another dataset" in err and all(s in err for s in sums)
+    assert _tree(tmp_path / "run") == before
+
+
+class _Net(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.lin = nn.Linear(4, 1)
+
+
+class _Loss(nn.Module):
+    def __init__(self, net):
+        super().__init__()
+        self.net = net
+
+    def forward(self, td):
+        return TensorDict(loss_mse=((self.net.lin(td["x"]) - td["y"]) ** 2).mean())
+
+
+class _Data:
+    def __init__(self):
+        self.generator = torch.Generator().manual_seed(0)
+
+    def sample(self):
+        x = torch.randn(16, 4, generator=self.generator)
+        return TensorDict(x=x, y=x.sum(-1, keepdim=True), batch_size=[16])
+
+
+def _engine(run_dir, evaluate):
+    torch.manual_seed(0)
+    net = _Net()
+    cfg = TrainConfig(steps=12, batch_size=16, lr=1e-2, warmup_steps=2, ema_decay=0.9, eval_every=4,
+                      eval_episodes=1, ckpt_every=4, log_every=1, logger="none", progress=False)
+    return Engine(_Loss(net), _Data(), cfg, model=net, run_dir=run_dir, kind="toy", evaluate=evaluate)
+
+
+def _rising(model, step):
+    """An evaluation whose result improves with training (so the final one picks best.pt)."""
+    return {"success_rate": step / 12 + 1e-3 * float(model.lin.weight.sum())}
+
+
+def test_ctrl_c_in_the_final_evaluation_then_resume_equals_the_uninterrupted_run(tmp_path):
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _engine(tmp_path / "whole", _rising).run()
+
+        def pressed(model, step):
+            if step == 12:
+                os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C during the final evaluation
+            return _rising(model, step)
+
+        with pytest.raises(TrainingInterrupted):
+            _engine(tmp_path / "cut", pressed).run()
+        assert [r["step"] for r in read_eval_history(tmp_path / "cut")] == [4, 8]
+        res = _engine(tmp_path / "cut", _rising).run(resume=True)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    assert res.best_step == 12
+    assert read_eval_history(tmp_path / "cut") == read_eval_history(tmp_path / "whole")
+    for name in ("best.pt", "last.pt"):
+        whole, cut = (load_checkpoint(tmp_path / r / "checkpoints" / name) for r in ("whole", "cut"))
+        assert cut["step"] == whole["step"] == 12 and cut["best"] == whole["best"]
+        for k in whole["ema"]:
+            assert torch.equal(cut["ema"][k], whole["ema"][k])
+
+
+def test_resume_without_last_pt_continues_the_newest_step_file(tmp_path, capsys):
+    data = _dataset(tmp_path / "data")
+    run = tmp_path / "run"
+    assert _train(data, run) == 0
+    for name in ("last.pt", "step_0000004.pt"):
+        (run / "checkpoints" / name).unlink()
+    capsys.readouterr()
+    assert _train(data, run) == 1  # a fresh run over checkpoints: refused, saying what continues them
+    err = capsys.readouterr().err
+    assert "step_0000002.pt" in err and "--resume" in err
+    assert _train(data, run, "--resume") == 0
+    assert "resuming from the newest periodic checkpoint" in capsys.readouterr().err
+    assert load_checkpoint(run, which="last")["step"] == 4
+
+
+# ------------------------------------------------------------------------------- 4. metadata cases
+@pytest.mark.parametrize("case", ["no normalizer", "normalizer list", "metadata list"])
+def test_broken_metadata_gets_a_clear_error(tmp_path, case):
+    ds = _dataset(tmp_path / "ds")
+    meta = json.loads((ds / "metadata.json").read_text())
+    if case == "no normalizer":
+        del meta["normalizer"]
+    elif case == "normalizer list":
+        meta["normalizer"] = [1, 2, 3]
+    else:
+        meta = [meta]
+    (ds / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match="normalizer" if case != "metadata list" else "JSON list"):
+        DemoDataset(ds)
+
+
+def test_a_dataset_without_task_does_not_skip_evaluation_silently(tmp_path, capsys):
+    ds = _dataset(tmp_path / "ds")
+    _edit_metadata(ds, task=None)
+    assert _train(ds, tmp_path / "run", "--eval-episodes", "2") == 1
+    err = capsys.readouterr().err
+    assert "names no task" in err and "--eval-episodes 0" in err
+    assert _train(ds, tmp_path / "run") == 0  # without evaluation, as asked
+
+
+def test_an_edited_task_that_does_not_fit_the_data_is_refused(tmp_path):
+    ds = _dataset(tmp_path / "ds")
+    _edit_metadata(ds, task="metaworld/reach-v3")
+    with pytest.raises(DatasetError, match="does not fit the data") as err:
+        build_engine("teacher", ds, tmp_path / "run", "micro")
+    assert "obs_dim: the task has 39, the data 5" in str(err.value)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_device_cuda_without_cuda_is_one_line(tmp_path, capsys):
+    data = _dataset(tmp_path / "data")
+    assert _train(data, tmp_path / "run", "--device", "cuda") == 2
+    err = capsys.readouterr().err.strip()
+    assert "no CUDA device" in err and "--device cpu" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_dataset_where_a_checkpoint_is_expected_and_back(tmp_path, capsys):
+    data = _dataset(tmp_path / "data")
+    assert evaluate_cli([str(data), "--no-progress"]) == 1
+    assert "is a dataset" in capsys.readouterr().err
+    res = tmp_path / "res.json"
+    _result().to_json(str(res))
+    assert evaluate_cli([str(res), "--no-progress"]) == 1
+    assert "is an evaluation result" in capsys.readouterr().err
+    with pytest.raises(DatasetError, match="is an evaluation result"):
+        DemoDataset(res)
+    assert _train(data, tmp_path / "run") == 0
+    with pytest.raises(DatasetError, match="training run"):
+        DemoDataset(tmp_path / "run" / "checkpoints")
