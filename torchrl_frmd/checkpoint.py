@@ -30,7 +30,8 @@ model             ``model.state_dict()``: the raw (online) weights
 ema               ``state_dict()`` of the EMA copy (same keys as ``model``): **use these for inference**
 ema_n_averaged    number of EMA updates (drives the EMA warm-up)
 normalizer        ``Normalizer.state_dict()`` (obs_loc, obs_scale, action_min, action_max)
-metadata          dataset metadata (task, dt, obs_dim, action_dim, frame_stack, control_mode, obs mode)
+metadata          dataset metadata (task, dt, obs_dim, action_dim, frame_stack, control_mode, obs mode, checksum:
+                  with the task, what a resume checks it continues on the same dataset)
 optimizer         ``optimizer.state_dict()``
 scheduler         ``scheduler.state_dict()``
 loss              ``loss_module.state_dict()`` (includes TorchRL target params ``target_*_params``)
@@ -39,6 +40,7 @@ rng               list (one entry per DDP rank) of {global: ``GlobalRNGState``, 
 best              ``{"step": int, "success_rate": float}`` of the best evaluation so far (or ``None``)
 world_size        number of DDP processes that wrote it
 extra             builder-specific entries (``checkpoint_extra``), e.g. the teacher path of a student
+evaluated_step    the step of the newest evaluation this run had finished (a resume redoes a missing one)
 ================  ==================================================================================
 
 Examples:
