@@ -363,3 +363,13 @@ def test_a_dataset_where_a_checkpoint_is_expected_and_back(tmp_path, capsys):
     assert _train(data, tmp_path / "run") == 0
     with pytest.raises(DatasetError, match="training run"):
         DemoDataset(tmp_path / "run" / "checkpoints")
+
+
+def test_bench_report_writes_only_into_a_suite_results_directory(tmp_path, capsys):
+    from torchrl_frmd.suite import cli as suite_cli
+
+    (tmp_path / "report.md").write_text("my report")
+    assert suite_cli(["report", str(tmp_path)]) == 2
+    assert "no suite.json" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report.md"] and (tmp_path / "report.md").read_text() == \
+        "my report"
