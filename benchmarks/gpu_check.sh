@@ -11,14 +11,15 @@
 #   5. ManiSkill's GPU-batched simulation (sim_backend="gpu", 64 envs, random actions): steps/s, if it starts.
 #      The project has no batched ManiSkill EnvBase yet, so this is the simulator alone.
 #
-#   bash benchmarks/gpu_check.sh [OUT_DIR]            # default runs/gpu_check; STEPS=300 DEVICE=cuda by default
-#   STEPS=5 DEVICE=cpu bash benchmarks/gpu_check.sh runs/gpu_smoke    # a smoke run of the script on a CPU
+#   bash benchmarks/gpu_check.sh [OUT_DIR]     # default runs/gpu_check; STEPS=300 ITERS=300 DEVICE=cuda by default
+#   STEPS=5 ITERS=3 DEVICE=cpu bash benchmarks/gpu_check.sh runs/gpu_smoke    # a smoke run of the script on a CPU
 #
 # OUT_DIR must be new or a folder this script made before (it holds a .gpu_check marker); nothing else is
 # replaced. Everything printed also goes to OUT_DIR/gpu_check.log.
 set -euo pipefail
 OUT=${1:-runs/gpu_check}
 STEPS=${STEPS:-300}
+ITERS=${ITERS:-300}
 DEVICE=${DEVICE:-cuda}
 PY=${PYTHON:-python}
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl} RL_WARNINGS=${RL_WARNINGS:-0}
@@ -53,20 +54,21 @@ for r in teacher frmd dp; do
 done
 
 stamp "latency at batch 1 on $DEVICE"
-$PY - "$OUT" "$DEVICE" <<'PYEOF'
+$PY - "$OUT" "$DEVICE" "$ITERS" <<'PYEOF'
 import sys
 
 import torch
 
 from torchrl_frmd.bench import hardware_string, policies_from_checkpoints, time_interleaved
 
-out, device = sys.argv[1], sys.argv[2]
+out, device, iters = sys.argv[1], sys.argv[2], int(sys.argv[3])
 specs = {"FRMD (1 step)": {"path": f"{out}/frmd/checkpoints/last.pt"},
          "MPD teacher (10 steps)": {"path": f"{out}/teacher/checkpoints/last.pt", "num_steps": 10},
          "Diffusion Policy (DDIM 10)": {"path": f"{out}/dp/checkpoints/last.pt", "num_steps": 10}}
 policies, example = policies_from_checkpoints(specs)
 policies = {k: p.to(device) for k, p in policies.items()}
-stats = time_interleaved(policies, example.to(device), warmup=30, iters=300, threads=None)
+stats = time_interleaved(policies, example.to(device), warmup=min(30, iters), iters=iters,
+                         rounds=min(10, iters), threads=None)
 print(hardware_string())
 print("| policy | NFE | p50 ms | p90 ms | ratio to FRMD (p50) |")
 print("|---|---|---|---|---|")
