@@ -68,7 +68,7 @@ specs = {"FRMD (1 step)": {"path": f"{out}/frmd/checkpoints/last.pt"},
 policies, example = policies_from_checkpoints(specs)
 policies = {k: p.to(device) for k, p in policies.items()}
 stats = time_interleaved(policies, example.to(device), warmup=min(30, iters), iters=iters,
-                         rounds=min(10, iters), threads=None)
+                         rounds=min(10, iters), threads=None if device.startswith("cuda") else 1)
 print(hardware_string())
 print("| policy | NFE | p50 ms | p90 ms | ratio to FRMD (p50) |")
 print("|---|---|---|---|---|")
