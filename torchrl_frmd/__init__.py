@@ -2,19 +2,19 @@
 
 ProDMP action-chunk decoding, an MPD teacher (diffusion over ProDMP-decoded chunks) and its one-step
 consistency-distilled student ``FRMDActor``, with MetaWorld/ManiSkill envs, demo datasets, one training
-engine and an evaluation harness. Heavy submodules load on first use, so ``import torchrl_frmd`` is cheap.
+engine and an evaluation harness. Every submodule loads on first use, so ``import torchrl_frmd`` imports no torch
+(the ``frmd`` entry point handles signals before its heavy imports, :mod:`torchrl_frmd.interrupt`).
 """
 
 from __future__ import annotations
 
 import importlib
 
-from torchrl_frmd.prodmp import ProDMPDecoder
-
 __version__ = "0.1.0"
 
 # public name -> submodule that defines it (imported lazily; keeps the import graph acyclic and fast)
 _LAZY = {
+    "ProDMPDecoder": "torchrl_frmd.prodmp",
     "Normalizer": "torchrl_frmd.normalize",
     "MPDDenoiser": "torchrl_frmd.networks",
     "MPDTeacher": "torchrl_frmd.teacher",
@@ -35,7 +35,7 @@ _LAZY = {
     "run_stage": "torchrl_frmd.stages",
 }
 
-__all__ = ["ProDMPDecoder", "__version__", *_LAZY]
+__all__ = ["__version__", *_LAZY]
 
 
 def __getattr__(name: str):

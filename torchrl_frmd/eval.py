@@ -44,6 +44,7 @@ from torchrl_frmd import keys as K
 from torchrl_frmd import metrics as M
 from torchrl_frmd.checkpoint import CheckpointError, atomic_write_text, load_checkpoint
 from torchrl_frmd.envs import make_env
+from torchrl_frmd.interrupt import signal_point
 from torchrl_frmd.registry import stage_for_kind
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
@@ -262,6 +263,7 @@ class _TimedPolicy(TensorDictModuleBase):
         t0 = time.perf_counter()
         out = self.policy(tensordict)
         self.times.append(time.perf_counter() - t0)
+        signal_point("policy-call")  # the test hook of torchrl_frmd.interrupt: mid-rollout
         return out
 
 

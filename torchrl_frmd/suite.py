@@ -60,7 +60,7 @@ from typing import Callable, Sequence
 
 import torch
 
-from torchrl_frmd import bench
+from torchrl_frmd import bench, interrupt
 from torchrl_frmd.checkpoint import FORMAT_VERSION, load_checkpoint, resolve_checkpoint
 from torchrl_frmd.data.collect import collect_demos
 from torchrl_frmd.engine.history import learning_curve
@@ -371,6 +371,8 @@ def run_suite(tasks: Sequence[str] | None, out: str | os.PathLike, preset: str |
         except KeyboardInterrupt:
             raise
         except Exception as e:  # keep going: finished tasks stay, this one resumes next time
+            if interrupt.requested():  # the error came from a signal (torchrl_frmd.interrupt): stop the suite
+                raise KeyboardInterrupt from e
             log(f"{task}: FAILED ({type(e).__name__}: {e})")
             failures.append((task, e))
         files = write_report(out)
@@ -441,6 +443,11 @@ def cli(argv: list[str] | None = None) -> int:
     except (SuiteError, ValueError) as e:
         print(f"frmd bench suite: error: {e}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt as e:  # SIGINT or SIGTERM (torchrl_frmd.interrupt)
+        where = f" ({e})" if str(e) else ""
+        print(f"frmd bench suite: interrupted{where}; the finished tasks and stages in {out} are kept (a training "
+              "stage keeps its last.pt); run the same command again to continue", file=sys.stderr)
+        return interrupt.exit_code()
     print(f"wrote {out}:")
     for name, path in files.items():
         print(f"  {name}: {path}")

@@ -35,14 +35,15 @@ What may be replaced (``overwrite=True`` / ``--overwrite``): only a dataset this
 message naming what is there; a training run directory gets its own message. Orphaned temporaries of this
 ``DIR`` (``DIR.tmp-*``/``DIR.old-*`` of a writer that is gone) are removed, and reported, before a new write.
 
-Ctrl-C: the current episode is finished (a second press abandons it), then the demos collected so far are
-written as a valid dataset with ``"interrupted": true`` when ``keep_on_interrupt`` is set (``frmd collect``
+Ctrl-C or SIGTERM: the current episode is finished (a second signal abandons it; with several workers the
+episodes in progress are abandoned at once), then the demos collected so far are written as a valid dataset with ``"interrupted": true`` when ``keep_on_interrupt`` is set (``frmd collect``
 sets it), and :class:`CollectionInterrupted` is raised either way, saying whether anything was written.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import hashlib
 import json
@@ -62,7 +63,7 @@ from torchrl_frmd.checkpoint import is_run_dir
 from torchrl_frmd.envs import make_env
 from torchrl_frmd.envs.common import stack_steps, step_record
 from torchrl_frmd.files import describe_entries, is_orphan, writer_of, writer_tag
-from torchrl_frmd.interrupt import sigint_guard
+from torchrl_frmd.interrupt import children_ignore_sigint, exit_code, signal_point, sigint_guard
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.tasks import DEMO_SEED_BASE, EVAL_SEED_BASE, TaskSpec, get_task
 
@@ -464,8 +465,8 @@ def collect_demos(task: str | TaskSpec, num_demos: int, out_dir: str | Path, *, 
 
 
 def _run_episodes(jobs: list, spec: TaskSpec, num_demos: int, workers: int, progress: bool, guard):
-    """Run expert episodes until ``num_demos`` succeed, the budget ends, or Ctrl-C (after the current episode;
-    a second press abandons it). Returns ``(episodes, failed_seeds, attempts, interrupted, t0, episode_s)``."""
+    """Run expert episodes until ``num_demos`` succeed, the budget ends, or a signal (after the current episode; a
+    second one, or any with workers, abandons it). Returns ``(episodes, failed, attempts, interrupted, t0, ep_s)``."""
     bar = None
     if progress:
         from tqdm import tqdm
@@ -473,30 +474,33 @@ def _run_episodes(jobs: list, spec: TaskSpec, num_demos: int, workers: int, prog
         bar = tqdm(total=num_demos, desc=f"collect {spec.task_id}", unit="demo", dynamic_ncols=True)
     episodes, failed, attempts, t0, ep_time = [], [], 0, time.perf_counter(), 0.0
     interrupted = False
-    pool = None
+    pool, waiting = None, contextlib.nullcontext()
     try:
         if workers == 1:
             results = map(_episode_job, jobs)
-        else:  # the workers ignore SIGINT: the terminal sends it to them too, and this process decides
-            pool = mp.get_context("spawn").Pool(workers, initializer=_ignore_sigint)
-            results = pool.imap(_episode_job, jobs, chunksize=1)
-        for seed, ep, dt_ep in results:
-            attempts += 1
-            ep_time += dt_ep
-            if ep is None:
-                failed.append(seed)
-            else:
-                episodes.append(ep)
-            if bar is not None:
-                bar.set_postfix(success=f"{len(episodes)}/{attempts}", refresh=False)
-                bar.update(0 if ep is None else 1)
-            if len(episodes) >= num_demos or guard.requested:
-                interrupted = guard.requested and len(episodes) < num_demos
-                break
+        else:  # the workers ignore SIGINT (a terminal sends it to them too): this process decides, and stops
+            with children_ignore_sigint():  # at once -- the episodes in progress run elsewhere
+                pool = mp.get_context("spawn").Pool(workers)
+            results, waiting = pool.imap(_episode_job, jobs, chunksize=1), guard.interruptible()
+        with waiting:
+            for seed, ep, dt_ep in results:
+                attempts += 1
+                ep_time += dt_ep
+                if ep is None:
+                    failed.append(seed)
+                else:
+                    episodes.append(ep)
+                if bar is not None:
+                    bar.set_postfix(success=f"{len(episodes)}/{attempts}", refresh=False)
+                    bar.update(0 if ep is None else 1)
+                signal_point("expert-episode")  # the test hook of torchrl_frmd.interrupt
+                if len(episodes) >= num_demos or guard.requested:
+                    interrupted = guard.requested and len(episodes) < num_demos
+                    break
     except BaseException:
         if not guard.requested:
             raise
-        interrupted = True  # a second press (or the first where SIGINT raised directly): episode abandoned
+        interrupted = True  # a second signal (or the first where it raised directly): episode abandoned
     finally:
         with guard.critical():
             if pool is not None:
@@ -505,12 +509,6 @@ def _run_episodes(jobs: list, spec: TaskSpec, num_demos: int, workers: int, prog
             if bar is not None:
                 bar.close()
     return episodes, failed, attempts, interrupted, t0, ep_time
-
-
-def _ignore_sigint() -> None:
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _interrupted(spec, episodes, failed, attempts, num_demos, out_dir: Path, overwrite: bool,
@@ -563,7 +561,8 @@ def _dataset(spec: TaskSpec, episodes: list, failed: list, attempts: int, num_de
 
 def cli(argv: list[str] | None = None) -> int:
     """``frmd collect``: see ``--help``. Exit code 0 on success, 3 when fewer demos than requested were kept,
-    130 on Ctrl-C (the demos so far are kept as a dataset marked ``interrupted``, or nothing is written)."""
+    130 on SIGINT, 143 on SIGTERM (the demos so far are kept as a dataset marked ``interrupted``, or nothing is
+    written)."""
     p = argparse.ArgumentParser(prog="frmd collect", description="Collect expert demonstrations into a dataset.")
     p.add_argument("--task", required=True, help="task id, e.g. metaworld/drawer-open-v3 or maniskill/PlugCharger-v1")
     p.add_argument("--num-demos", type=int, default=100)
@@ -589,11 +588,12 @@ def cli(argv: list[str] | None = None) -> int:
         print(f"frmd collect: error: {err}", file=sys.stderr)
         return 2
     except CollectionInterrupted as err:
-        print(f"frmd collect: {err}", file=sys.stderr)
-        return 130
+        nxt = "use it, or run the command again with --overwrite to replace it" if err.path else "run it again"
+        print(f"frmd collect: {err}; {nxt}", file=sys.stderr)
+        return exit_code()
     except KeyboardInterrupt:  # before the collection started
-        print(f"frmd collect: interrupted; nothing was written to {a.out}", file=sys.stderr)
-        return 130
+        print(f"frmd collect: interrupted; nothing was written to {a.out}; run the same command again", file=sys.stderr)
+        return exit_code()
     with open(Path(out) / "metadata.json") as f:
         meta = json.load(f)
     return 0 if meta["complete"] else 3

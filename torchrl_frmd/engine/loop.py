@@ -17,10 +17,10 @@ backward -> ``optimizer.step()`` -> ``updater.step()``), with what a long run ne
 * TorchRL loggers (``CSVLogger`` by default; ``train/*`` and ``eval/*`` scalars), a tqdm bar.
 * Atomic checkpoints every ``ckpt_every`` steps holding everything needed for an **exact resume**
   (:mod:`torchrl_frmd.engine.state`): the following losses are bit-identical to an uninterrupted run.
-* Ctrl-C is an expected event (:mod:`torchrl_frmd.interrupt`): the run stops at the next step boundary (an
-  evaluation in progress is abandoned, a checkpoint write is finished), writes ``last.pt`` unless it holds that
-  step already, and raises :class:`TrainingInterrupted`; ``frmd train-*`` then prints the ``--resume`` command
-  and exits 130. Orphaned temporaries of a killed run (``.<name>.<writer>.tmp``) are removed at the next start.
+* Ctrl-C and SIGTERM are expected events (:mod:`torchrl_frmd.interrupt`): the run stops at the next step boundary
+  (an evaluation in progress is abandoned, a checkpoint write is finished), writes ``last.pt`` unless it holds
+  that step already, and raises :class:`TrainingInterrupted`; ``frmd train-*`` then prints the ``--resume``
+  command and exits 130 (143 for SIGTERM). Orphaned temporaries of a killed run (``.<name>.<writer>.tmp``) are removed at the next start.
 * Failure modes: a NaN/inf loss or gradient stops the run with :class:`NonFiniteLossError` (the step, and a
   dump of the offending batch in ``RUN_DIR/nonfinite_step_N.pt``), leaving the last good checkpoint untouched;
   ``resume=True`` without a checkpoint, with a corrupt one, with another ``kind``, world size or an
@@ -93,7 +93,7 @@ from torchrl_frmd.engine.distributed import (allreduce_grads, broadcast_from_ran
 from torchrl_frmd.engine.history import EvalHistory, ScalarLog, make_logger
 from torchrl_frmd.engine.optim import make_ema, optimizer_groups, update_ema, warmup_cosine_schedule
 from torchrl_frmd.files import remove_orphans, writer_of
-from torchrl_frmd.interrupt import sigint_guard
+from torchrl_frmd.interrupt import signal_point, sigint_guard
 from torchrl_frmd.presets import TrainConfig, check_finite_config
 
 __all__ = ["Engine", "TrainResult", "NonFiniteLossError", "TrainingInterrupted"]
@@ -115,7 +115,7 @@ class NonFiniteLossError(RuntimeError):
 
 
 class TrainingInterrupted(KeyboardInterrupt):
-    """Ctrl-C stopped :meth:`Engine.run` at a step boundary.
+    """A signal (SIGINT, SIGTERM) stopped :meth:`Engine.run` at a step boundary.
 
     Attributes:
         step: optimizer steps completed.
@@ -124,13 +124,14 @@ class TrainingInterrupted(KeyboardInterrupt):
             Ctrl-C, when the step's half-applied update is not saved), or ``None``.
     """
 
-    def __init__(self, step: int, checkpoint: pathlib.Path | None, checkpoint_step: int | None):
+    def __init__(self, step: int, checkpoint: pathlib.Path | None, checkpoint_step: int | None,
+                 signal_name: str = "SIGINT"):
         self.step, self.checkpoint, self.checkpoint_step = step, checkpoint, checkpoint_step
         if checkpoint is None:
             where = "no checkpoint had been written yet"
         else:
             where = f"{checkpoint} holds step {checkpoint_step}"
-        super().__init__(f"interrupted at step {step}; {where}")
+        super().__init__(f"interrupted by {signal_name} at step {step}; {where}")
 
     def __str__(self) -> str:
         return str(self.args[0])
@@ -349,8 +350,8 @@ class Engine:
         if not self._in_step and self._saved_step != self.step and self.step > 0:
             self._write_checkpoint(periodic=True, best=False)
         last = self.ckpt_dir / "last.pt"
-        raise TrainingInterrupted(self.step, last if last.exists() else None,
-                                  self._saved_step if last.exists() else None) from None
+        raise TrainingInterrupted(self.step, last if last.exists() else None, self._saved_step if last.exists() else None,
+                                  self._guard.signal_name if self._guard is not None else "SIGINT") from None
 
     def _critical(self):
         return self._guard.critical() if self._guard is not None else contextlib.nullcontext()
@@ -382,6 +383,7 @@ class Engine:
             self._nonfinite(step, "loss", batch, loss_td)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
+        signal_point("train-step")  # the test hook of torchrl_frmd.interrupt: mid-step
         loss_value = loss.detach()
         if self.dist.enabled:
             # the Ctrl-C flag rides along with the gradients (every rank then stops at the same boundary)
@@ -430,6 +432,7 @@ class Engine:
                 else contextlib.nullcontext()
             try:
                 with cut_short, state.isolated_rng(self.device), torch.no_grad():
+                    signal_point("evaluation")
                     metrics = dict(self.evaluate_fn(model, self.step))
             finally:
                 model.train(was_training)
@@ -457,6 +460,7 @@ class Engine:
                 self._saved_step = self.step
             if not self.dist.is_main:
                 return None
+            signal_point("checkpoint-write")
             return state.write_checkpoints(self.ckpt_dir, self.step, data, periodic=periodic, best=best,
                                            keep=self.cfg.keep_checkpoints)
 

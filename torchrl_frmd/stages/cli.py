@@ -3,9 +3,10 @@
 Every flag comes from the stage: ``--preset`` from ``Stage.presets``, one ``--field-name`` per field of
 ``Stage.config`` (:func:`torchrl_frmd.presets.add_config_args`), one ``--<input>`` per ``Stage.inputs``; a new
 registered stage gets its command with no edit here. Under ``torchrun`` the process group is set up here
-(:func:`torchrl_frmd.engine.init_distributed`) and torn down at the end. Ctrl-C (:mod:`torchrl_frmd.interrupt`):
-before training it stops at once (nothing written); during training the engine stops at the next step boundary,
-writes ``last.pt`` and the command prints the ``--resume`` command line and exits 130.
+(:func:`torchrl_frmd.engine.init_distributed`) and torn down at the end. SIGINT (Ctrl-C) and SIGTERM
+(:mod:`torchrl_frmd.interrupt`): before training they stop at once (nothing written); during training the engine
+stops at the next step boundary, writes ``last.pt`` and the command prints one line with the ``--resume`` command
+and exits 130 (SIGINT) or 143 (SIGTERM).
 """
 
 from __future__ import annotations
@@ -52,8 +53,8 @@ def stage_parser(name: str, prog: str | None = None) -> argparse.ArgumentParser:
 def train_cli(name: str, argv: Sequence[str], prog: str | None = None) -> int:
     """Parse ``argv`` for stage ``name``, train it (:func:`~torchrl_frmd.stages.run.build_engine`); the exit code.
 
-    0 done, 1 an error (named), 2 a bad flag value, 130 Ctrl-C (after ``last.pt`` is written; the message gives the
-    ``--resume`` command).
+    0 done, 1 an error (named), 2 a bad flag value, 130 SIGINT / 143 SIGTERM (after ``last.pt`` is written; the
+    message gives the ``--resume`` command).
     """
     prog = prog or f"frmd train {name}"
     argv = list(argv)
@@ -71,16 +72,17 @@ def train_cli(name: str, argv: Sequence[str], prog: str | None = None) -> int:
     ctx = init_distributed(cfg.device)
     with sigint_guard() as guard:
         try:
-            with guard.interruptible():  # nothing to save yet: Ctrl-C stops here at once
+            with guard.interruptible():  # nothing to save yet: a signal stops here at once
                 engine = build_engine(name, args.data, args.out, cfg, allow_large_batch=args.allow_large_batch,
                                       **inputs)
+                if guard.requested:  # a signal that a library swallowed during the set-up
+                    raise KeyboardInterrupt
             res = engine.run(resume=args.resume)
         except TrainingInterrupted as e:
             if ctx.is_main:
-                nxt = (f"continue with:\n  {resume_cmd}" if e.checkpoint is not None else
-                       "start again with the same command")
+                nxt = f"continue with: {resume_cmd}" if e.checkpoint is not None else "start again with the same command"
                 print(f"{prog}: {e}; {nxt}", file=sys.stderr)
-            return 130
+            return guard.exit_code
         except BatchTooLargeError as e:
             print(f"{prog}: error: {e}", file=sys.stderr)
             return 2
@@ -88,13 +90,15 @@ def train_cli(name: str, argv: Sequence[str], prog: str | None = None) -> int:
             if not guard.requested:
                 print(f"{prog}: error: {e}", file=sys.stderr)
                 return 1
-            print(f"{prog}: interrupted before training started; nothing was written", file=sys.stderr)
-            return 130
+            print(f"{prog}: interrupted by {guard.signal_name} before training started; nothing was written; run the "
+                  "same command again", file=sys.stderr)
+            return guard.exit_code
         except BaseException as e:
             if not (guard.requested or isinstance(e, KeyboardInterrupt)):
                 raise
-            print(f"{prog}: interrupted before training started; nothing was written", file=sys.stderr)
-            return 130
+            print(f"{prog}: interrupted by {guard.signal_name} before training started; nothing was written; run the "
+                  "same command again", file=sys.stderr)
+            return guard.exit_code
         finally:
             destroy_distributed(ctx)
     if ctx.is_main:

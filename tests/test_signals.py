@@ -1,0 +1,266 @@
+"""SIGINT and SIGTERM at every moment of a command: exit code 130 / 143, one line, no traceback, exact resume.
+
+Each moment is hit deterministically through the test hook of :mod:`torchrl_frmd.interrupt` (``FRMD_TEST_SIGNAL``:
+the process signals itself at a named point of the code). Every point is tried 3 times (SIGINT and SIGTERM, and
+a second signal where it changes the outcome). Training, one-worker collection and evaluation run in this
+process through ``cli.main`` (torch is imported once; the signal and the handler are the real ones); start-up and
+collection with worker processes run as subprocesses, since there the processes themselves are under test. After
+an interrupted training run the test does what the message says (``--resume``, or the same command again) and
+compares the result with an uninterrupted run: checkpoint tensors, ``loss.csv``, ``eval_history.jsonl``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_frmd import cli
+from torchrl_frmd.checkpoint import load_checkpoint
+from torchrl_frmd.data.collect import collect_demos
+from torchrl_frmd.data.dataset import DemoDataset
+from torchrl_frmd.engine.history import read_eval_history
+
+ROOT = Path(__file__).resolve().parents[1]
+#: evaluations at steps 3 and 6 (the final one), checkpoints at 3 and 6, one log row per step
+TRAIN = ["--preset", "micro", "--steps", "6", "--eval-every", "3", "--eval-episodes", "1", "--eval-max-steps", "12",
+         "--ckpt-every", "3", "--log-every", "1"]
+CODE = {"SIGINT": 130, "SIGTERM": 143}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """A tiny reach-v3 dataset (2 expert demos), made once."""
+    return collect_demos("metaworld/reach-v3", 2, tmp_path_factory.mktemp("signals") / "data", progress=False)
+
+
+@pytest.fixture(scope="module")
+def reference(data):
+    """The uninterrupted run of :data:`TRAIN`."""
+    run = data.parent / "reference"
+    os.environ.pop("FRMD_TEST_SIGNAL", None)
+    assert cli.main(["train-teacher", "--data", str(data), "--out", str(run), *TRAIN]) == 0
+    return run
+
+
+@pytest.fixture
+def frmd(monkeypatch, capfd):
+    """``frmd(argv, spec)`` -> ``(rc, stderr)`` of ``cli.main(argv)`` with ``FRMD_TEST_SIGNAL=spec``, under the
+    handlers a terminal gives (Python's own SIGINT handler and the default SIGTERM, whatever pytest was started
+    with)."""
+    previous = {signal.SIGINT: signal.signal(signal.SIGINT, signal.default_int_handler),
+                signal.SIGTERM: signal.signal(signal.SIGTERM, signal.SIG_DFL)}
+
+    def run(argv, spec=None):
+        if spec:
+            monkeypatch.setenv("FRMD_TEST_SIGNAL", spec)
+        else:
+            monkeypatch.delenv("FRMD_TEST_SIGNAL", raising=False)
+        capfd.readouterr()
+        rc = cli.main([str(a) for a in argv])
+        monkeypatch.delenv("FRMD_TEST_SIGNAL", raising=False)
+        return rc, capfd.readouterr().err
+
+    yield run
+    for sig, handler in previous.items():
+        signal.signal(sig, handler)
+
+
+def _one_line(err: str, prog: str) -> str:
+    """The command's message: exactly one line naming the command, and no traceback."""
+    assert "Traceback" not in err, err
+    lines = [line for line in err.splitlines() if line.startswith(prog + ":")]
+    assert len(lines) == 1, err
+    return lines[0]
+
+
+def _result(run: Path) -> dict:
+    last = load_checkpoint(run, "teacher", which="last")
+    return {"step": last["step"], "model": last["model"], "ema": last["ema"], "best": last.get("best"),
+            "history": read_eval_history(run), "loss": (run / "logs" / "scalars" / "train" / "loss.csv").read_text()}
+
+
+def _assert_same(run: Path, reference: Path, *, history: bool = True):
+    got, ref = _result(run), _result(reference)
+    assert got["step"] == ref["step"] == 6
+    for part in ("model", "ema"):
+        assert got[part].keys() == ref[part].keys()
+        assert all(torch.equal(got[part][k], ref[part][k]) for k in ref[part]), part
+    assert got["loss"] == ref["loss"]  # every step logged once, with the same value (no duplicate row)
+    if history:
+        assert got["history"] == ref["history"] and got["best"] == ref["best"]
+
+
+# point -> the three tries: (signal, hook spec, the step the message says last.pt holds or None)
+TRAINING_POINTS = {
+    "first-step": [("SIGINT", "at=train-step@1", 1), ("SIGTERM", "at=train-step@1", 1),
+                   ("SIGTERM", "at=train-step@1 times=2", None)],  # a second signal abandons the step
+    "mid-run": [("SIGINT", "at=train-step@4", 4), ("SIGTERM", "at=train-step@5", 5),
+                ("SIGINT", "at=train-step@5 times=2", 3)],
+    "evaluation": [("SIGINT", "at=evaluation@1", 3), ("SIGTERM", "at=evaluation@1,policy-call@1", 3),
+                   ("SIGINT", "at=evaluation@1,policy-call@1 times=2", 3)],
+    "checkpoint-write": [("SIGINT", "at=checkpoint-write@1", 3), ("SIGTERM", "at=checkpoint-write@1 times=2", 3),
+                         ("SIGTERM", "at=checkpoint-write@2", "done")],  # the last write: the run is complete
+    "final-evaluation": [("SIGTERM", "at=evaluation@2", 6), ("SIGINT", "at=evaluation@2,policy-call@1", 6),
+                         ("SIGTERM", "at=evaluation@2,policy-call@1 times=2", 6)],
+}
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("point", sorted(TRAINING_POINTS))
+def test_a_signal_during_training_stops_cleanly_and_the_resume_is_exact(point, data, reference, frmd, tmp_path):
+    for i, (sig, spec, holds) in enumerate(TRAINING_POINTS[point]):
+        run = tmp_path / f"run{i}"
+        argv = ["train-teacher", "--data", data, "--out", run, *TRAIN]
+        rc, err = frmd(argv, f"{spec} sig={sig}")
+        assert rc == CODE[sig], err
+        line = _one_line(err, "frmd train-teacher")
+        assert sig in line
+        if holds == "done":  # the signal came during the last write: the work is complete, and says so
+            assert "its work is complete" in line
+        elif holds is None:
+            assert "no checkpoint had been written yet" in line and line.endswith("start again with the same command")
+            rc, err = frmd(argv)
+            assert rc == 0, err
+        else:
+            assert f"holds step {holds}" in line and line.endswith(" --resume")
+            assert load_checkpoint(run, "teacher", which="last")["step"] == holds
+            rc, err = frmd(argv + ["--resume"])
+            assert rc == 0, err
+        # where an evaluation was cut short, the history is compared by the test below
+        _assert_same(run, reference, history=point not in EVALUATION_POINTS)
+
+
+EVALUATION_POINTS = ("evaluation", "final-evaluation")
+
+
+@pytest.mark.xfail(strict=True, reason="a resume does not yet run the evaluation its checkpoint owes (issue 18, "
+                                       "the resume part: the other branch); remove this mark when both are merged")
+@pytest.mark.parametrize("point", EVALUATION_POINTS)
+def test_the_resume_after_a_cut_evaluation_has_the_same_evaluation_history(point, data, reference, frmd, tmp_path):
+    sig, spec, _ = TRAINING_POINTS[point][0]
+    argv = ["train-teacher", "--data", data, "--out", tmp_path / "run", *TRAIN]
+    assert frmd(argv, f"{spec} sig={sig}")[0] == CODE[sig]
+    assert frmd(argv + ["--resume"])[0] == 0
+    _assert_same(tmp_path / "run", reference)
+
+
+def _spawn(argv, spec=None, **kw):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1")
+    env.pop("FRMD_TEST_SIGNAL", None)
+    if spec:
+        env["FRMD_TEST_SIGNAL"] = spec
+    return subprocess.Popen([sys.executable, "-m", "torchrl_frmd.cli", *map(str, argv)], env=env, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, **kw)
+
+
+def _finish(proc, timeout=240):
+    try:
+        _, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        raise
+    return proc.returncode, err
+
+
+# every command, signalled 0.4 s after the entry point started: in the middle of its imports
+STARTUP = [("SIGINT", ["train-teacher", "--data", "{data}", "--out", "{out}", "--preset", "micro"]),
+           ("SIGTERM", ["distill", "--teacher", "{run}", "--data", "{data}", "--out", "{out}", "--preset", "micro"]),
+           ("SIGINT", ["train-dp", "--data", "{data}", "--out", "{out}", "--preset", "micro"]),
+           ("SIGTERM", ["collect", "--task", "metaworld/reach-v3", "--num-demos", "1", "--out", "{out}"]),
+           ("SIGINT", ["evaluate", "{run}", "--episodes", "1", "--out", "{out}"]),
+           ("SIGTERM", ["bench", "suite", "--preset", "micro", "--tasks", "metaworld/reach-v3", "--out", "{out}"]),
+           ("SIGTERM", ["fit-report", "--data", "{data}"])]
+
+
+@pytest.mark.timeout(240)
+def test_a_signal_during_the_start_up_of_every_command_stops_it_at_once(data, reference, tmp_path):
+    procs = []
+    for i, (sig, argv) in enumerate(STARTUP):  # all at once: each spends its life importing
+        out = tmp_path / f"out{i}"
+        argv = [a.format(data=data, run=reference, out=out) for a in argv]
+        procs.append((sig, argv, out, _spawn(argv, f"at=startup sig={sig} delay=0.4")))
+    for sig, argv, out, proc in procs:
+        rc, err = _finish(proc)
+        assert rc == CODE[sig], (argv, err)
+        line = _one_line(err, f"frmd {argv[0]}")
+        assert sig in line and "nothing was written" in line and "run the same command again" in line
+        assert not out.exists()
+
+
+def _torch_loaded(pid: int) -> bool:
+    try:
+        return "libtorch" in Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return False
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_while_torch_is_imported_gives_no_traceback(sig, data, tmp_path):
+    """No test hook: the signal comes from outside, the moment torch's libraries are mapped (mid-import)."""
+    proc = _spawn(["train-teacher", "--data", data, "--out", tmp_path / "run", "--preset", "micro"])
+    deadline = time.monotonic() + 120
+    while not _torch_loaded(proc.pid) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(getattr(signal, sig))
+    rc, err = _finish(proc)
+    assert rc == CODE[sig], err
+    assert sig in _one_line(err, "frmd train-teacher") and not (tmp_path / "run").exists()
+
+
+@pytest.mark.timeout(180)
+def test_a_signal_during_collection_keeps_the_demos_so_far(frmd, tmp_path):
+    tries = [("SIGINT", "at=expert-episode@1", 1), ("SIGTERM", "at=expert-episode@2", 2),
+             ("SIGTERM", "at=expert-episode@1 times=2", 1)]
+    for i, (sig, spec, kept) in enumerate(tries):
+        out = tmp_path / f"ds{i}"
+        rc, err = frmd(["collect", "--task", "metaworld/reach-v3", "--num-demos", "3", "--out", out,
+                        "--no-progress"], f"{spec} sig={sig}")
+        assert rc == CODE[sig], err
+        assert f"the {kept} demo(s) collected so far were written" in _one_line(err, "frmd collect")
+        meta = json.loads((out / "metadata.json").read_text())
+        assert meta["interrupted"] is True and meta["num_episodes"] == kept
+        assert len(DemoDataset(out, batch_size=4)) > 0  # a valid dataset
+
+
+@pytest.mark.timeout(240)
+def test_a_terminal_signal_to_collect_and_its_workers_gives_no_traceback(tmp_path):
+    """``--workers 2``: the signal goes to the whole process group, as a terminal's Ctrl-C does."""
+    procs = []
+    for sig in ("SIGINT", "SIGTERM"):
+        out = tmp_path / sig
+        argv = ["collect", "--task", "metaworld/reach-v3", "--num-demos", "6", "--workers", "2", "--out", out,
+                "--no-progress"]
+        procs.append((sig, out, _spawn(argv, f"at=expert-episode@1 sig={sig} group=1")))
+    for sig, out, proc in procs:
+        rc, err = _finish(proc)
+        assert rc == CODE[sig], err
+        assert "collected so far were written" in _one_line(err, "frmd collect")
+        assert json.loads((out / "metadata.json").read_text())["interrupted"] is True
+
+
+@pytest.mark.timeout(180)
+def test_a_signal_during_evaluate_writes_nothing(reference, frmd, tmp_path):
+    for i, (sig, spec) in enumerate([("SIGINT", "at=policy-call@1"), ("SIGTERM", "at=policy-call@2"),
+                                     ("SIGTERM", "at=policy-call@1 times=2")]):
+        out = tmp_path / f"eval{i}.json"
+        rc, err = frmd(["evaluate", reference, "--episodes", "2", "--max-steps", "24", "--no-progress", "--out", out],
+                       f"{spec} sig={sig}")
+        assert rc == CODE[sig], err
+        line = _one_line(err, "frmd evaluate")
+        assert sig in line and "nothing was written" in line and not out.exists()
+        assert not list(tmp_path.glob(".*"))  # no temporary either
+
+
+def test_an_unreadable_rl_warnings_is_named_before_torchrl_reads_it(frmd, monkeypatch):
+    monkeypatch.setenv("RL_WARNINGS", "banana")
+    rc, err = frmd(["fit-report", "--data", "nowhere"])
+    assert rc == 2 and "RL_WARNINGS='banana'" in _one_line(err, "frmd") and "Traceback" not in err
