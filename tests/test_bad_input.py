@@ -432,7 +432,7 @@ def test_ctrl_c_of_the_cli_prints_the_resume_command_and_exits_130(tmp_path):
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=240)
     assert proc.returncode == 130, err
-    assert "Traceback" not in err and "--resume" in err and "interrupted at step" in err
+    assert "Traceback" not in err and "--resume" in err and "interrupted by SIGINT at step" in err
     step = load_checkpoint(out, "teacher", which="last")["step"]
     assert f"holds step {step}" in err and step >= 3
 

@@ -262,5 +262,5 @@ def test_a_signal_during_evaluate_writes_nothing(reference, frmd, tmp_path):
 
 def test_an_unreadable_rl_warnings_is_named_before_torchrl_reads_it(frmd, monkeypatch):
     monkeypatch.setenv("RL_WARNINGS", "banana")
-    rc, err = frmd(["fit-report", "--data", "nowhere"])
+    rc, err = frmd(["evaluate", "nowhere"])  # evaluate imports torchrl
     assert rc == 2 and "RL_WARNINGS='banana'" in _one_line(err, "frmd") and "Traceback" not in err

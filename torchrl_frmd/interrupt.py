@@ -189,7 +189,8 @@ def sigint_guard() -> Iterator[InterruptGuard]:
 
 def command_guard() -> contextlib.AbstractContextManager[InterruptGuard]:
     """The guard of a whole command (the ``frmd`` entry point): the first signal raises ``KeyboardInterrupt`` at
-    once except where a job's :func:`sigint_guard` defers it; the command maps it to :attr:`~InterruptGuard.exit_code`."""
+    once except where a job's :func:`sigint_guard` defers it; the command exits with its
+    :attr:`~InterruptGuard.exit_code`."""
     return _entered(InterruptGuard(immediate=True))
 
 

@@ -35,9 +35,9 @@ What may be replaced (``overwrite=True`` / ``--overwrite``): only a dataset this
 message naming what is there; a training run directory gets its own message. Orphaned temporaries of this
 ``DIR`` (``DIR.tmp-*``/``DIR.old-*`` of a writer that is gone) are removed, and reported, before a new write.
 
-Ctrl-C or SIGTERM: the current episode is finished (a second signal abandons it; with several workers the
-episodes in progress are abandoned at once), then the demos collected so far are written as a valid dataset with ``"interrupted": true`` when ``keep_on_interrupt`` is set (``frmd collect``
-sets it), and :class:`CollectionInterrupted` is raised either way, saying whether anything was written.
+Ctrl-C or SIGTERM: the current episode is finished (a second signal, or any with several workers, abandons the
+episodes in progress), then the demos so far are written as a valid dataset with ``"interrupted": true`` when
+``keep_on_interrupt`` is set (``frmd collect`` does); :class:`CollectionInterrupted` says whether anything was.
 """
 
 from __future__ import annotations

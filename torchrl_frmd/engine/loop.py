@@ -20,7 +20,8 @@ backward -> ``optimizer.step()`` -> ``updater.step()``), with what a long run ne
 * Ctrl-C and SIGTERM are expected events (:mod:`torchrl_frmd.interrupt`): the run stops at the next step boundary
   (an evaluation in progress is abandoned, a checkpoint write is finished), writes ``last.pt`` unless it holds
   that step already, and raises :class:`TrainingInterrupted`; ``frmd train-*`` then prints the ``--resume``
-  command and exits 130 (143 for SIGTERM). Orphaned temporaries of a killed run (``.<name>.<writer>.tmp``) are removed at the next start.
+  command and exits 130 (143 for SIGTERM). Orphaned temporaries of a killed run (``.<name>.<writer>.tmp``) are
+  removed at the next start.
 * Failure modes: a NaN/inf loss or gradient stops the run with :class:`NonFiniteLossError` (the step, and a
   dump of the offending batch in ``RUN_DIR/nonfinite_step_N.pt``), leaving the last good checkpoint untouched;
   ``resume=True`` without a checkpoint, with a corrupt one, with another ``kind``, world size or an
@@ -350,7 +351,8 @@ class Engine:
         if not self._in_step and self._saved_step != self.step and self.step > 0:
             self._write_checkpoint(periodic=True, best=False)
         last = self.ckpt_dir / "last.pt"
-        raise TrainingInterrupted(self.step, last if last.exists() else None, self._saved_step if last.exists() else None,
+        kept = last.exists()
+        raise TrainingInterrupted(self.step, last if kept else None, self._saved_step if kept else None,
                                   self._guard.signal_name if self._guard is not None else "SIGINT") from None
 
     def _critical(self):

@@ -80,7 +80,7 @@ def train_cli(name: str, argv: Sequence[str], prog: str | None = None) -> int:
             res = engine.run(resume=args.resume)
         except TrainingInterrupted as e:
             if ctx.is_main:
-                nxt = f"continue with: {resume_cmd}" if e.checkpoint is not None else "start again with the same command"
+                nxt = "start again with the same command" if e.checkpoint is None else f"continue with: {resume_cmd}"
                 print(f"{prog}: {e}; {nxt}", file=sys.stderr)
             return guard.exit_code
         except BatchTooLargeError as e:
