@@ -231,20 +231,27 @@ def test_a_signal_during_collection_keeps_the_demos_so_far(frmd, tmp_path):
         assert len(DemoDataset(out, batch_size=4)) > 0  # a valid dataset
 
 
-@pytest.mark.timeout(240)
-def test_a_terminal_signal_to_collect_and_its_workers_gives_no_traceback(tmp_path):
-    """``--workers 2``: the signal goes to the whole process group, as a terminal's Ctrl-C does."""
+@pytest.mark.timeout(300)
+def test_a_terminal_signal_to_a_command_and_its_workers_gives_no_traceback(reference, tmp_path):
+    """``collect --workers 2`` and ``evaluate --num-envs 2``: the signal goes to the whole process group, as a
+    terminal's Ctrl-C does (the worker processes are then mid-episode)."""
     procs = []
     for sig in ("SIGINT", "SIGTERM"):
         out = tmp_path / sig
         argv = ["collect", "--task", "metaworld/reach-v3", "--num-demos", "6", "--workers", "2", "--out", out,
                 "--no-progress"]
         procs.append((sig, out, _spawn(argv, f"at=expert-episode@1 sig={sig} group=1")))
+        argv = ["evaluate", reference, "--episodes", "2", "--num-envs", "2", "--max-steps", "24", "--no-progress",
+                "--out", out.with_suffix(".json")]
+        procs.append((sig, out.with_suffix(".json"), _spawn(argv, f"at=policy-call@1 sig={sig} group=1")))
     for sig, out, proc in procs:
         rc, err = _finish(proc)
         assert rc == CODE[sig], err
-        assert "collected so far were written" in _one_line(err, "frmd collect")
-        assert json.loads((out / "metadata.json").read_text())["interrupted"] is True
+        if out.suffix == ".json":
+            assert "nothing was written" in _one_line(err, "frmd evaluate") and not out.exists()
+        else:
+            assert "collected so far were written" in _one_line(err, "frmd collect")
+            assert json.loads((out / "metadata.json").read_text())["interrupted"] is True
 
 
 @pytest.mark.timeout(180)

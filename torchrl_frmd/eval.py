@@ -44,7 +44,7 @@ from torchrl_frmd import keys as K
 from torchrl_frmd import metrics as M
 from torchrl_frmd.checkpoint import CheckpointError, atomic_write_text, load_checkpoint
 from torchrl_frmd.envs import make_env
-from torchrl_frmd.interrupt import signal_point
+from torchrl_frmd.interrupt import children_ignore_sigint, signal_point
 from torchrl_frmd.registry import stage_for_kind
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
@@ -301,7 +301,10 @@ def _make_batched(factory: Callable[..., EnvBase], starts: list[int], stride: in
     if parallel and len(fns) > 1:
         # use_buffers=False: the shared-buffer path drops non-spec keys between steps, i.e. the
         # MultiStepActorWrapper cache ("action_chunk", "counter"), and fails with "partial is_init signal"
-        return ParallelEnv(len(fns), fns, use_buffers=False)
+        env = ParallelEnv(len(fns), fns, use_buffers=False)
+        with children_ignore_sigint():  # a terminal's Ctrl-C reaches only this process (torchrl_frmd.interrupt)
+            env.start()
+        return env
     return SerialEnv(len(fns), fns)
 
 
