@@ -225,25 +225,28 @@ def test_a_signal_during_collection_keeps_the_demos_so_far(frmd, tmp_path):
         rc, err = frmd(["collect", "--task", "metaworld/reach-v3", "--num-demos", "3", "--out", out,
                         "--no-progress"], f"{spec} sig={sig}")
         assert rc == CODE[sig], err
-        assert f"the {kept} demo(s) collected so far were written" in _one_line(err, "frmd collect")
+        line = _one_line(err, "frmd collect")
+        assert f"interrupted by {sig}; the {kept} demo(s) collected so far were written" in line
         meta = json.loads((out / "metadata.json").read_text())
         assert meta["interrupted"] is True and meta["num_episodes"] == kept
         assert len(DemoDataset(out, batch_size=4)) > 0  # a valid dataset
 
 
-@pytest.mark.timeout(300)
+@pytest.mark.timeout(420)
 def test_a_terminal_signal_to_a_command_and_its_workers_gives_no_traceback(reference, tmp_path):
     """``collect --workers 2`` and ``evaluate --num-envs 2``: the signal goes to the whole process group, as a
-    terminal's Ctrl-C does (the worker processes are then mid-episode)."""
+    terminal's Ctrl-C does (the worker processes are then mid-episode). The slowest test here: each worker
+    imports torch and the simulator."""
     procs = []
     for sig in ("SIGINT", "SIGTERM"):
         out = tmp_path / sig
-        argv = ["collect", "--task", "metaworld/reach-v3", "--num-demos", "6", "--workers", "2", "--out", out,
+        argv = ["collect", "--task", "metaworld/reach-v3", "--num-demos", "3", "--workers", "2", "--out", out,
                 "--no-progress"]
         procs.append((sig, out, _spawn(argv, f"at=expert-episode@1 sig={sig} group=1")))
-        argv = ["evaluate", reference, "--episodes", "2", "--num-envs", "2", "--max-steps", "24", "--no-progress",
-                "--out", out.with_suffix(".json")]
-        procs.append((sig, out.with_suffix(".json"), _spawn(argv, f"at=policy-call@1 sig={sig} group=1")))
+    out = tmp_path / "eval.json"  # its SIGTERM is tested in this process (test_a_signal_during_evaluate...)
+    argv = ["evaluate", reference, "--episodes", "2", "--num-envs", "2", "--max-steps", "24", "--no-progress",
+            "--out", out]
+    procs.append(("SIGINT", out, _spawn(argv, "at=policy-call@1 sig=SIGINT group=1")))
     for sig, out, proc in procs:
         rc, err = _finish(proc)
         assert rc == CODE[sig], err

@@ -47,12 +47,12 @@ _BOOLEANS = ("y", "yes", "t", "true", "on", "1", "n", "no", "f", "false", "off",
 
 def main(argv: list[str] | None = None) -> int:
     """Run ``frmd <command> [options]``; the command's exit code (module docstring: signals)."""
-    with interrupt.command_guard() as guard:
+    with interrupt.command_guard() as guard:  # from here on a signal is recorded
         interrupt.signal_point("startup")
         argv = list(sys.argv[1:] if argv is None else argv)
         prog = "frmd" + (f" {argv[0]}" if argv and argv[0] in COMMANDS else "")
         try:
-            rc = _dispatch(argv)
+            rc = guard.call(_dispatch, argv)  # it raises inside; what follows is never cut short
         except SystemExit:
             raise
         except BaseException as e:

@@ -66,7 +66,7 @@ import signal
 import threading
 from typing import Iterator
 
-__all__ = ["SIGNALS", "InterruptGuard", "sigint_guard", "command_guard", "requested", "exit_code",
+__all__ = ["SIGNALS", "InterruptGuard", "sigint_guard", "command_guard", "requested", "exit_code", "signal_name",
            "children_ignore_sigint", "signal_point"]
 
 #: the signals a guard handles
@@ -76,12 +76,11 @@ _RAISE, _DEFER, _CRITICAL = "raise", "defer", "critical"
 
 class InterruptGuard:
     """Signal handler state: how many signals arrived, the first one's number, and what the current section
-    does with one (``immediate``: raise at once outside any section, as before a job has a safe point)."""
+    does with one."""
 
-    def __init__(self, immediate: bool = False):
+    def __init__(self):
         self.presses = 0
         self.signum: int | None = None
-        self._base = _RAISE if immediate else _DEFER
         self._modes: list[str] = []
         self._previous: dict = {}
         self.installed = False
@@ -116,7 +115,7 @@ class InterruptGuard:
         self._record(signum)
         if _CRITICAL in self._modes:
             return
-        if (self._modes[-1] if self._modes else self._base) == _RAISE or self.presses >= 2:
+        if (self._modes and self._modes[-1] == _RAISE) or self.presses >= 2:
             raise KeyboardInterrupt
 
     @contextlib.contextmanager
@@ -143,6 +142,18 @@ class InterruptGuard:
         """A section where the first signal is only recorded (the job stops at its next safe point)."""
         return self._mode(_DEFER)
 
+    def call(self, fn, *args):
+        """``fn(*args)`` (a whole command) with the first signal raising ``KeyboardInterrupt`` at once outside its
+        jobs' own sections, also one recorded before the call. After it (returned or raised) no signal raises any
+        more: what the caller does next, reporting the outcome, is never cut short."""
+        try:
+            with self._mode(_RAISE):
+                if self.requested:
+                    raise KeyboardInterrupt
+                return fn(*args)
+        finally:
+            self._modes.append(_CRITICAL)
+
     def __enter__(self) -> "InterruptGuard":
         if threading.current_thread() is threading.main_thread():
             for sig in SIGNALS:
@@ -154,6 +165,7 @@ class InterruptGuard:
         return self
 
     def __exit__(self, *exc) -> bool:
+        self._modes.clear()
         for sig, previous in self._previous.items():
             signal.signal(sig, previous)
         self._previous.clear()
@@ -188,10 +200,9 @@ def sigint_guard() -> Iterator[InterruptGuard]:
 
 
 def command_guard() -> contextlib.AbstractContextManager[InterruptGuard]:
-    """The guard of a whole command (the ``frmd`` entry point): the first signal raises ``KeyboardInterrupt`` at
-    once except where a job's :func:`sigint_guard` defers it; the command exits with its
-    :attr:`~InterruptGuard.exit_code`."""
-    return _entered(InterruptGuard(immediate=True))
+    """The guard of a whole command (the ``frmd`` entry point), which runs the command through
+    :meth:`InterruptGuard.call` and exits with its :attr:`~InterruptGuard.exit_code` when a signal came."""
+    return _entered(InterruptGuard())
 
 
 def requested() -> bool:
@@ -203,6 +214,11 @@ def requested() -> bool:
 def exit_code() -> int:
     """130 or 143: the exit code for the last signal any guard of this process received (130 when none came)."""
     return 128 + int(_LAST_SIGNAL or signal.SIGINT)
+
+
+def signal_name() -> str:
+    """``"SIGINT"`` or ``"SIGTERM"``: the last signal any guard of this process received (SIGINT when none came)."""
+    return signal.Signals(_LAST_SIGNAL or signal.SIGINT).name
 
 
 @contextlib.contextmanager

@@ -444,9 +444,9 @@ def cli(argv: list[str] | None = None) -> int:
         print(f"frmd bench suite: error: {e}", file=sys.stderr)
         return 1
     except KeyboardInterrupt as e:  # SIGINT or SIGTERM (torchrl_frmd.interrupt)
-        where = f" ({e})" if str(e) else ""
-        print(f"frmd bench suite: interrupted{where}; the finished tasks and stages in {out} are kept (a training "
-              "stage keeps its last.pt); run the same command again to continue", file=sys.stderr)
+        what = str(e) or f"interrupted by {interrupt.signal_name()}"
+        print(f"frmd bench suite: {what}; the finished tasks and stages in {out} are kept (a training stage keeps "
+              "its last.pt); run the same command again to continue", file=sys.stderr)
         return interrupt.exit_code()
     print(f"wrote {out}:")
     for name, path in files.items():

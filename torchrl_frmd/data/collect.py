@@ -519,16 +519,16 @@ def _interrupted(spec, episodes, failed, attempts, num_demos, out_dir: Path, ove
               f"{out_dir} already holds a dataset, which an interrupted collection does not replace" if had_dataset
               else None if keep else "keep_on_interrupt=False")
     if reason is not None:
-        raise CollectionInterrupted(f"{spec.task_id}: interrupted after {len(episodes)} demo(s) in {attempts} "
-                                    f"attempt(s); nothing was written to {out_dir} ({reason})", None, len(episodes),
-                                    attempts)
+        raise CollectionInterrupted(f"{spec.task_id}: interrupted by {guard.signal_name} after {len(episodes)} demo(s) "
+                                    f"in {attempts} attempt(s); nothing was written to {out_dir} ({reason})", None,
+                                    len(episodes), attempts)
     data, meta = _dataset(spec, episodes, failed, attempts, num_demos, info)
     meta["interrupted"] = True
     with guard.critical():
         write_dataset(out_dir, data, meta, overwrite=overwrite)
-    raise CollectionInterrupted(f"{spec.task_id}: interrupted; the {len(episodes)} demo(s) collected so far were "
-                                f"written to {out_dir} (metadata: interrupted=true, complete=false; "
-                                f"{len(episodes)}/{num_demos} demos)", out_dir, len(episodes), attempts)
+    raise CollectionInterrupted(f"{spec.task_id}: interrupted by {guard.signal_name}; the {len(episodes)} demo(s) "
+                                f"collected so far were written to {out_dir} (metadata: interrupted=true, "
+                                f"complete=false; {len(episodes)}/{num_demos} demos)", out_dir, len(episodes), attempts)
 
 
 def _dataset(spec: TaskSpec, episodes: list, failed: list, attempts: int, num_demos: int, info: dict):
