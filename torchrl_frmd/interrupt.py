@@ -3,8 +3,9 @@
 Both signals are handled alike; only the exit code says which one came (:func:`exit_code`: 130 for SIGINT, 143
 for SIGTERM, the shell's 128 + signal number). The ``frmd`` entry point enters :func:`command_guard` on its
 first line, before any heavy import (this module imports nothing but the standard library, and ``import
-torchrl_frmd`` is lazy), so a signal at any moment of a command is seen; there the first signal stops the
-command at once (nothing has been written yet) until a job enters its own :func:`sigint_guard`.
+torchrl_frmd`` is lazy), so a signal at any moment of a command is seen. It runs the command through
+:meth:`InterruptGuard.call`: there the first signal stops the command at once (nothing has been written yet)
+except inside a job's own :func:`sigint_guard`, and the command's closing report is never cut short.
 
 Training and collection run inside :func:`sigint_guard`. The first signal only records a request
 (:attr:`InterruptGuard.requested`); the job finishes what it is doing -- a training step, an expert episode --
