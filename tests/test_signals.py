@@ -87,15 +87,14 @@ def _result(run: Path) -> dict:
             "history": read_eval_history(run), "loss": (run / "logs" / "scalars" / "train" / "loss.csv").read_text()}
 
 
-def _assert_same(run: Path, reference: Path, *, history: bool = True):
+def _assert_same(run: Path, reference: Path):
     got, ref = _result(run), _result(reference)
     assert got["step"] == ref["step"] == 6
     for part in ("model", "ema"):
         assert got[part].keys() == ref[part].keys()
         assert all(torch.equal(got[part][k], ref[part][k]) for k in ref[part]), part
     assert got["loss"] == ref["loss"]  # every step logged once, with the same value (no duplicate row)
-    if history:
-        assert got["history"] == ref["history"] and got["best"] == ref["best"]
+    assert got["history"] == ref["history"] and got["best"] == ref["best"]
 
 
 # point -> the three tries: (signal, hook spec, the step the message says last.pt holds or None)
@@ -134,22 +133,7 @@ def test_a_signal_during_training_stops_cleanly_and_the_resume_is_exact(point, d
             assert load_checkpoint(run, "teacher", which="last")["step"] == holds
             rc, err = frmd(argv + ["--resume"])
             assert rc == 0, err
-        # where an evaluation was cut short, the history is compared by the test below
-        _assert_same(run, reference, history=point not in EVALUATION_POINTS)
-
-
-EVALUATION_POINTS = ("evaluation", "final-evaluation")
-
-
-@pytest.mark.xfail(strict=True, reason="a resume does not yet run the evaluation its checkpoint owes (issue 18, "
-                                       "the resume part: the other branch); remove this mark when both are merged")
-@pytest.mark.parametrize("point", EVALUATION_POINTS)
-def test_the_resume_after_a_cut_evaluation_has_the_same_evaluation_history(point, data, reference, frmd, tmp_path):
-    sig, spec, _ = TRAINING_POINTS[point][0]
-    argv = ["train-teacher", "--data", data, "--out", tmp_path / "run", *TRAIN]
-    assert frmd(argv, f"{spec} sig={sig}")[0] == CODE[sig]
-    assert frmd(argv + ["--resume"])[0] == 0
-    _assert_same(tmp_path / "run", reference)
+        _assert_same(run, reference)  # a cut evaluation included: the resume runs it first
 
 
 def _spawn(argv, spec=None, **kw):

@@ -30,7 +30,8 @@ model             ``model.state_dict()``: the raw (online) weights
 ema               ``state_dict()`` of the EMA copy (same keys as ``model``): **use these for inference**
 ema_n_averaged    number of EMA updates (drives the EMA warm-up)
 normalizer        ``Normalizer.state_dict()`` (obs_loc, obs_scale, action_min, action_max)
-metadata          dataset metadata (task, dt, obs_dim, action_dim, frame_stack, control_mode, obs mode)
+metadata          dataset metadata (task, dt, obs_dim, action_dim, frame_stack, control_mode, obs mode, checksum:
+                  with the task, what a resume checks it continues on the same dataset)
 optimizer         ``optimizer.state_dict()``
 scheduler         ``scheduler.state_dict()``
 loss              ``loss_module.state_dict()`` (includes TorchRL target params ``target_*_params``)
@@ -39,6 +40,7 @@ rng               list (one entry per DDP rank) of {global: ``GlobalRNGState``, 
 best              ``{"step": int, "success_rate": float}`` of the best evaluation so far (or ``None``)
 world_size        number of DDP processes that wrote it
 extra             builder-specific entries (``checkpoint_extra``), e.g. the teacher path of a student
+evaluated_step    the step of the newest evaluation this run had finished (a resume redoes a missing one)
 ================  ==================================================================================
 
 Examples:
@@ -67,7 +69,7 @@ from typing import Any, Mapping
 
 import torch
 
-from torchrl_frmd.files import writer_tag
+from torchrl_frmd.files import project_contents, remove_orphans, writer_tag
 
 __all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "resolve_checkpoint",
            "atomic_torch_save", "atomic_write_text", "to_plain", "CHECKPOINT_DIR", "is_run_dir"]
@@ -120,9 +122,12 @@ def to_plain(obj: Any) -> Any:
 
 def _atomic_write(path: str | os.PathLike, mode: str, write) -> pathlib.Path:
     """Open a temp file ``.<name>.<writer>.tmp`` beside ``path`` (``mode`` "wb"/"w"), ``write(f)``, fsync and
-    ``os.replace`` it onto ``path``; the temp file is removed on any failure, Ctrl-C included."""
+    ``os.replace`` it onto ``path``; the temp file is removed on any failure, Ctrl-C included. The orphaned
+    temporaries of ``path`` that killed writers left (:func:`torchrl_frmd.files.remove_orphans`) go first."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    prefix = f".{path.name}."
+    remove_orphans(path.parent, lambda n: n.startswith(prefix) and n.endswith(".tmp"))
     tmp = path.parent / f".{path.name}.{writer_tag()}.tmp"
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)  # the usual permissions (umask applies)
     try:
@@ -194,9 +199,15 @@ def resolve_checkpoint(path: str | os.PathLike, which: str = "best") -> pathlib.
         which: for directories, ``"best"`` (falls back to ``"last"`` when no evaluation ran) or ``"last"``.
 
     Raises:
-        CheckpointError: nothing to load at ``path``.
+        CheckpointError: nothing to load at ``path``, or a dataset or an evaluation result (its own message).
     """
     p = pathlib.Path(path)
+    found = project_contents(p)  # a dataset or an evaluation result where a checkpoint belongs: its own message
+    if found in ("dataset", "evaluation"):
+        what = ("a dataset (the --out of `frmd collect`)" if found == "dataset" else
+                "an evaluation result (the --out of `frmd evaluate`)")
+        raise CheckpointError(f"{p} is {what}, not a checkpoint: pass a training run directory or one of its .pt "
+                              f"files (the --out of `frmd train-*`)")
     if p.is_file():
         return p
     if not p.exists():

@@ -40,10 +40,10 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_frmd import keys as K
-from torchrl_frmd import metrics as M
+from torchrl_frmd import keys as K, metrics as M
 from torchrl_frmd.checkpoint import CheckpointError, atomic_write_text, load_checkpoint
 from torchrl_frmd.envs import make_env
+from torchrl_frmd.files import check_writable, marker
 from torchrl_frmd.interrupt import children_ignore_sigint, signal_point
 from torchrl_frmd.registry import stage_for_kind
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
@@ -206,7 +206,8 @@ class EvalResult:
         return td
 
     def to_dict(self) -> dict:
-        return {"format_version": EVAL_FORMAT_VERSION, "summary": self.summary(), "task": self.task,
+        return {**marker("evaluation"), "format_version": EVAL_FORMAT_VERSION, "summary": self.summary(),
+                "task": self.task,
                 "seeds": list(map(int, self.seeds)), "success": [bool(s) for s in self.success],
                 "lengths": list(map(int, self.lengths)), "first_success": list(map(int, self.first_success)),
                 "paths": None if self.paths is None else [p.tolist() for p in self.paths],
@@ -216,7 +217,9 @@ class EvalResult:
                 "info": {k: v for k, v in self.info.items() if _jsonable(v)}}
 
     def to_json(self, path: str) -> str:
-        """Write :meth:`to_dict` as JSON atomically (temp file + ``os.replace``); returns ``path``."""
+        """Write :meth:`to_dict` as JSON atomically (temp file + ``os.replace``); returns ``path``. A
+        ``FileExistsError`` when ``path`` holds anything else than an evaluation result (``files.check_writable``)."""
+        check_writable(path, "evaluation")
         atomic_write_text(path, json.dumps(self.to_dict()))
         return path
 
@@ -255,8 +258,7 @@ class _TimedPolicy(TensorDictModuleBase):
     def __init__(self, policy: TensorDictModuleBase):
         super().__init__()
         self.policy = policy
-        self.in_keys = list(policy.in_keys)
-        self.out_keys = list(policy.out_keys)
+        self.in_keys, self.out_keys = list(policy.in_keys), list(policy.out_keys)
         self.times: list[float] = []
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -540,10 +542,8 @@ def _ckpt_task(ckpt) -> str | None:
 def cli(argv: list[str] | None = None) -> int:
     """``frmd evaluate CHECKPOINT [--task T] [--episodes 20] [--out results.json]``."""
     p = argparse.ArgumentParser(prog="frmd evaluate", description=cli.__doc__)
-    p.add_argument("checkpoint", help="a .pt checkpoint or a run directory (of any registered stage: teacher, "
-                                      "student, dp, ...)")
-    p.add_argument("--kind", default=None, help="expected checkpoint kind, e.g. teacher, student, dp (error if "
-                                                "it differs)")
+    p.add_argument("checkpoint", help="a .pt checkpoint or a run directory (of any registered stage: teacher, ...)")
+    p.add_argument("--kind", default=None, help="expected checkpoint kind, e.g. teacher, student, dp (else an error)")
     p.add_argument("--task", default=None, help="task (default: the task the checkpoint was trained on)")
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (seeds 100000, 100001, ...)")
     p.add_argument("--split", choices=["test", "validation"], default="test",
@@ -565,6 +565,8 @@ def cli(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     torch.set_num_threads(a.threads)
     try:
+        if a.out:  # before the evaluation: never a user's file, a checkpoint or a directory (results not lost)
+            check_writable(a.out, "evaluation", hint="give a new file name for --out")
         policy, ckpt = load_policy(a.checkpoint, kind=a.kind, num_steps=a.num_steps)
         if a.upsample != 1 and hasattr(policy, "set_upsample"):
             policy.set_upsample(a.upsample)  # a policy without it is refused by evaluate, naming the reason
@@ -580,7 +582,7 @@ def cli(argv: list[str] | None = None) -> int:
         res = evaluate(policy, task, a.episodes, seeds=seeds, max_steps=a.max_steps, num_envs=a.num_envs,
                        n_exec=a.n_exec * a.upsample, exploration_type=exploration, progress=not a.no_progress,
                        control_upsample=a.upsample)
-    except (CheckpointError, ValueError) as e:
+    except (CheckpointError, ValueError, FileExistsError) as e:
         print(f"frmd evaluate: error: {e}", file=sys.stderr)
         return 1
     s = res.summary()
