@@ -40,11 +40,11 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from torchrl_frmd import keys as K
-from torchrl_frmd import metrics as M
+from torchrl_frmd import keys as K, metrics as M
 from torchrl_frmd.checkpoint import CheckpointError, atomic_write_text, load_checkpoint
 from torchrl_frmd.envs import make_env
 from torchrl_frmd.files import check_writable, marker
+from torchrl_frmd.interrupt import children_ignore_sigint, signal_point
 from torchrl_frmd.registry import stage_for_kind
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
@@ -258,14 +258,14 @@ class _TimedPolicy(TensorDictModuleBase):
     def __init__(self, policy: TensorDictModuleBase):
         super().__init__()
         self.policy = policy
-        self.in_keys = list(policy.in_keys)
-        self.out_keys = list(policy.out_keys)
+        self.in_keys, self.out_keys = list(policy.in_keys), list(policy.out_keys)
         self.times: list[float] = []
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         t0 = time.perf_counter()
         out = self.policy(tensordict)
         self.times.append(time.perf_counter() - t0)
+        signal_point("policy-call")  # the test hook of torchrl_frmd.interrupt: mid-rollout
         return out
 
 
@@ -303,7 +303,10 @@ def _make_batched(factory: Callable[..., EnvBase], starts: list[int], stride: in
     if parallel and len(fns) > 1:
         # use_buffers=False: the shared-buffer path drops non-spec keys between steps, i.e. the
         # MultiStepActorWrapper cache ("action_chunk", "counter"), and fails with "partial is_init signal"
-        return ParallelEnv(len(fns), fns, use_buffers=False)
+        env = ParallelEnv(len(fns), fns, use_buffers=False)
+        with children_ignore_sigint():  # a terminal's Ctrl-C reaches only this process (torchrl_frmd.interrupt)
+            env.start()
+        return env
     return SerialEnv(len(fns), fns)
 
 
@@ -539,10 +542,8 @@ def _ckpt_task(ckpt) -> str | None:
 def cli(argv: list[str] | None = None) -> int:
     """``frmd evaluate CHECKPOINT [--task T] [--episodes 20] [--out results.json]``."""
     p = argparse.ArgumentParser(prog="frmd evaluate", description=cli.__doc__)
-    p.add_argument("checkpoint", help="a .pt checkpoint or a run directory (of any registered stage: teacher, "
-                                      "student, dp, ...)")
-    p.add_argument("--kind", default=None, help="expected checkpoint kind, e.g. teacher, student, dp (error if "
-                                                "it differs)")
+    p.add_argument("checkpoint", help="a .pt checkpoint or a run directory (of any registered stage: teacher, ...)")
+    p.add_argument("--kind", default=None, help="expected checkpoint kind, e.g. teacher, student, dp (else an error)")
     p.add_argument("--task", default=None, help="task (default: the task the checkpoint was trained on)")
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (seeds 100000, 100001, ...)")
     p.add_argument("--split", choices=["test", "validation"], default="test",
