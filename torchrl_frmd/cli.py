@@ -14,6 +14,7 @@ import sys
 COMMANDS = {
     "demo-prodmp": ("torchrl_frmd.prodmp:cli_demo", "decode a random ProDMP chunk and print its boundary errors"),
     "collect": ("torchrl_frmd.data.collect:cli", "collect expert demonstrations into a dataset directory"),
+    "import-demos": ("torchrl_frmd.data.importers:cli", "write ManiSkill/Minari/LeRobot/robomimic demos as a dataset"),
     "fit-report": ("torchrl_frmd.data.dataset:cli_fit_report", "ProDMP fit error of a dataset's chunks per num_basis"),
     "train": ("torchrl_frmd.stages.cli:cli_train", "train any registered stage: frmd train STAGE --data ... --out ..."),
     "train-teacher": ("torchrl_frmd.stages.cli:cli_train_teacher", "train the MPD teacher on a demo dataset"),

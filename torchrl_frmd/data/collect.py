@@ -71,7 +71,7 @@ from torchrl_frmd.tasks import DEMO_SEED_BASE, EVAL_SEED_BASE, TaskSpec, get_tas
 
 __all__ = ["collect_demos", "cli", "FORMAT_VERSION", "content_checksum", "file_checksums", "write_dataset",
            "run_expert_episode", "CollectionShortfall", "CollectionInterrupted", "is_project_dataset",
-           "check_out_dir", "foreign_entries", "WRITTEN_BY"]
+           "check_out_dir", "foreign_entries", "WRITTEN_BY", "package_versions", "table_metadata"]
 
 FORMAT_VERSION = 1
 #: the only entries of a dataset directory
@@ -217,7 +217,8 @@ def file_checksums(data_dir: str | Path) -> dict[str, str]:
     return out
 
 
-def _versions() -> dict:
+def package_versions() -> dict:
+    """Versions of Python and of the packages a dataset depends on (its ``metadata["versions"]``)."""
     import importlib.metadata as md
 
     out = {"python": sys.version.split()[0]}
@@ -228,6 +229,14 @@ def _versions() -> dict:
         except md.PackageNotFoundError:
             pass
     return out
+
+
+def table_metadata(data: TensorDict, metadata: dict) -> dict:
+    """``metadata`` plus what the table fixes: normaliser, step count, format version, dataset marker (no checksum)."""
+    obs = data["observation"] if "observation" in data.keys() else torch.zeros(data.shape[0], 1)
+    norm = Normalizer.from_data(obs, data["action"])
+    return {**metadata, "normalizer": {k: v.tolist() for k, v in norm.state_dict().items()},
+            "num_steps": int(data.shape[0]), "format_version": FORMAT_VERSION, **marker("dataset")}
 
 
 def write_dataset(out_dir: str | Path, data: TensorDict, metadata: dict, *, overwrite: bool = False) -> Path:
@@ -248,16 +257,7 @@ def write_dataset(out_dir: str | Path, data: TensorDict, metadata: dict, *, over
     try:
         tmp.mkdir()
         data.memmap(tmp / "data")
-        meta = dict(metadata)
-        if "observation" in data.keys():
-            obs = data["observation"]
-        else:  # pixel-only: no state statistics
-            obs = torch.zeros(data.shape[0], 1)
-        norm = Normalizer.from_data(obs, data["action"])
-        meta["normalizer"] = {k: v.tolist() for k, v in norm.state_dict().items()}
-        meta["num_steps"] = int(data.shape[0])
-        meta["format_version"] = FORMAT_VERSION
-        meta.update(marker("dataset"))  # what --overwrite may replace (torchrl_frmd.files)
+        meta = table_metadata(data, metadata)
         meta["checksum"] = {"algorithm": "sha256", "data": content_checksum(tmp / "data"),
                             "files": file_checksums(tmp / "data")}
         with open(tmp / "metadata.json", "w") as f:
@@ -557,7 +557,7 @@ def _dataset(spec: TaskSpec, episodes: list, failed: list, attempts: int, num_de
         "collection": {"workers": info["workers"], "wall_s": round(info["wall"], 3),
                        "episode_s_sum": round(info["ep_time"], 3),
                        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")},
-        "versions": _versions(),
+        "versions": package_versions(),
     }
     return data, meta
 

@@ -21,21 +21,23 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import sys
 from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import ImmutableDatasetWriter, TensorStorage
 from torchrl.data.datasets.common import BaseDatasetExperienceReplay
 from torchrl.data.replay_buffers.samplers import Sampler
 
 from torchrl_frmd import keys as K
 from torchrl_frmd.checkpoint import CHECKPOINT_DIR, is_run_dir
-from torchrl_frmd.data.collect import FORMAT_VERSION, content_checksum, file_checksums
+from torchrl_frmd.data.collect import FORMAT_VERSION, content_checksum, file_checksums, table_metadata, write_dataset
 from torchrl_frmd.data.info import DatasetInfo
+from torchrl_frmd.data.steps import steps_metadata, steps_to_table
 from torchrl_frmd.files import describe_entries, describe_path, project_contents
 from torchrl_frmd.normalize import Normalizer, init_conditions
 from torchrl_frmd.prodmp import ProDMPDecoder
@@ -43,6 +45,11 @@ from torchrl_frmd.tasks import TaskSpec, get_task
 
 __all__ = ["DemoDataset", "ShardSampler", "load_demos", "window_indices", "DatasetError", "cli_fit_report",
            "check_tensors_only"]
+
+
+#: keywords of :meth:`DemoDataset.from_tensordict` that go to the dataset, not into the metadata
+_WINDOW_ARGS = frozenset({"batch_size", "horizon", "frame_stack", "sampler", "rank", "world_size", "seed", "verify",
+                          "normalizer", "use_pixels", "transform", "prefetch", "pin_memory"})
 
 
 class DatasetError(ValueError):
@@ -255,7 +262,8 @@ class DemoDataset(BaseDatasetExperienceReplay):
     """Training windows of a collected demo dataset (module docstring), as a TorchRL replay buffer.
 
     Args:
-        path: dataset directory written by ``frmd collect``.
+        path: dataset directory written by ``frmd collect`` (or ``frmd import-demos``); steps held in memory (a
+            TensorDict, a replay buffer's ``rb[:]``) go through :meth:`from_tensordict`.
         batch_size: windows per :meth:`sample`.
         horizon: chunk length H.
         frame_stack: observation history m.
@@ -295,10 +303,65 @@ class DemoDataset(BaseDatasetExperienceReplay):
                  sampler: Sampler | None = None, rank: int = 0, world_size: int = 1, seed: int | None = None,
                  verify: bool = True, normalizer: Normalizer | None = None, use_pixels: bool | None = None,
                  transform=None, prefetch: int | None = None, pin_memory: bool = False):
-        if horizon < 1 or frame_stack < 1:
-            raise ValueError(f"horizon and frame_stack must be >= 1, got {horizon}, {frame_stack}")
+        if not isinstance(path, (str, os.PathLike)):
+            raise TypeError(f"DemoDataset(path) reads a dataset directory (frmd collect --out DIR), got a "
+                            f"{type(path).__name__}; for a TensorDict of steps use DemoDataset.from_tensordict(steps, "
+                            f"task=...) (a replay buffer: DemoDataset.from_tensordict(rb[:], task=...))")
         self.root = Path(path)
         raw, meta = load_demos(self.root, verify=verify)
+        self._setup(raw, meta, batch_size=batch_size, horizon=horizon, frame_stack=frame_stack, sampler=sampler,
+                    rank=rank, world_size=world_size, seed=seed, normalizer=normalizer, use_pixels=use_pixels,
+                    transform=transform, prefetch=prefetch, pin_memory=pin_memory)
+
+    @classmethod
+    def from_tensordict(cls, steps: TensorDictBase, *, task: str, out: str | Path | None = None,
+                        overwrite: bool = False, **kwargs) -> "DemoDataset":
+        """A dataset of a flat TensorDict of steps with TorchRL keys (:mod:`torchrl_frmd.data.steps`).
+
+        The steps become the table ``frmd collect`` writes, with its metadata and normaliser, so the windows are
+        those of a collected dataset of the same steps. With ``out`` the table is written there in the on-disk
+        format (atomically, :func:`~torchrl_frmd.data.collect.write_dataset`; ``overwrite`` as in ``frmd
+        collect``) and loaded back, checksum included; without it the dataset stays in memory (``root`` is
+        ``None`` and its metadata has no checksum, there being no files to check).
+
+        Args:
+            steps: flat ``[T]`` TensorDict: ``"action"``, ``"observation"`` and/or ``"pixels"``, and episode ids
+                (``"episode"`` or ``("collector", "traj_ids")``) or ``("next", "done")``.
+            task: task id; a registered one gives dt and the task facts, any other needs ``dt=``.
+            out: dataset directory to write, or ``None`` (in memory).
+            kwargs: the window and sampler arguments of :class:`DemoDataset` (``batch_size``, ``horizon``,
+                ``frame_stack``, ``seed``, ...); every other keyword is a metadata fact (``dt=``, ``source=``,
+                ``expert=``, ...; :func:`~torchrl_frmd.data.steps.steps_metadata`).
+
+        Raises:
+            ValueError: steps or facts that cannot make a dataset (the message names the key).
+            FileExistsError: ``out`` cannot receive a dataset (``frmd collect``'s rules).
+
+        Examples:
+            >>> steps = TensorDict({"observation": torch.randn(20, 5), "action": torch.randn(20, 2),
+            ...                     "episode": torch.arange(2).repeat_interleave(10)}, [20])
+            >>> ds = DemoDataset.from_tensordict(steps, task="toy/line", dt=0.1, batch_size=4, seed=0)
+            >>> ds.sample()["action_chunk"].shape, ds.num_episodes, ds.root
+            (torch.Size([4, 12, 2]), 2, None)
+        """
+        window_kw = {k: kwargs.pop(k) for k in _WINDOW_ARGS & set(kwargs)}
+        table, ignored = steps_to_table(steps)
+        meta = table_metadata(table, steps_metadata(table, task, kwargs, ignored=ignored))
+        if out is not None:
+            return cls(write_dataset(out, table, meta, overwrite=overwrite), **window_kw)
+        self = cls.__new__(cls)
+        self.root = None
+        window_kw.pop("verify", None)
+        self._setup(table, meta, **window_kw)
+        return self
+
+    def _setup(self, raw: TensorDict, meta: dict, *, batch_size: int = 256, horizon: int = 12,
+               frame_stack: int = 3, sampler: Sampler | None = None, rank: int = 0, world_size: int = 1,
+               seed: int | None = None, normalizer: Normalizer | None = None, use_pixels: bool | None = None,
+               transform=None, prefetch: int | None = None, pin_memory: bool = False) -> None:
+        """Precompute the windows of the table ``raw`` and build the replay buffer on them."""
+        if horizon < 1 or frame_stack < 1:
+            raise ValueError(f"horizon and frame_stack must be >= 1, got {horizon}, {frame_stack}")
         self._raw, self._meta = raw, meta
         self.horizon, self.frame_stack = horizon, frame_stack
         self.dt = float(meta["dt"])
@@ -308,7 +371,7 @@ class DemoDataset(BaseDatasetExperienceReplay):
         has_state = "observation" in raw.keys()
         has_pixels = "pixels" in raw.keys()
         if use_pixels and not has_pixels:
-            raise DatasetError(f"{self.root} has no pixels (collected with obs={meta.get('obs_mode')!r})")
+            raise DatasetError(f"{self.root or 'the steps'} has no pixels (obs_mode {meta.get('obs_mode')!r})")
         self.use_pixels = has_pixels if use_pixels is None else bool(use_pixels)
         self._pixels = raw["pixels"] if self.use_pixels else None
 
@@ -337,15 +400,15 @@ class DemoDataset(BaseDatasetExperienceReplay):
 
     # -- BaseDatasetExperienceReplay --------------------------------------------------------------------
     @property
-    def data_path(self) -> Path:
-        return self.root / "data"
+    def data_path(self) -> Path | None:
+        return None if self.root is None else self.root / "data"
 
     @property
-    def data_path_root(self) -> Path:
+    def data_path_root(self) -> Path | None:
         return self.root
 
     def _is_downloaded(self) -> bool:
-        return (self.root / "metadata.json").exists()
+        return self.root is None or (self.root / "metadata.json").exists()
 
     # -- sampling ---------------------------------------------------------------------------------------
     def sample(self, batch_size: int | None = None, return_info: bool = False, **kwargs):
@@ -371,7 +434,8 @@ class DemoDataset(BaseDatasetExperienceReplay):
                 observation/action sizes, the metadata's ``simulator``/``name``, ``dt``): an edited
                 ``metadata.json``. ``hint`` is appended (e.g. how to train without evaluation).
         """
-        meta_file, task = self.root / "metadata.json", self._meta.get("task")
+        meta_file = "the metadata of the steps" if self.root is None else self.root / "metadata.json"
+        task = self._meta.get("task")
         tail = f"; {hint}" if hint else ""
         if task is None:
             raise DatasetError(f"{meta_file} names no task, so nothing can be evaluated on this dataset{tail}")

@@ -1,0 +1,330 @@
+"""Demos from anywhere (issue 19, item 5): ``DemoDataset.from_tensordict`` and the importers of
+``torchrl_frmd.data.importers``, each on a tiny file the test writes itself."""
+
+import json
+import os
+
+os.environ.setdefault("MUJOCO_GL", "osmesa")
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+import torch  # noqa: E402
+from tensordict import TensorDict  # noqa: E402
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer  # noqa: E402
+
+from torchrl_frmd import keys as K  # noqa: E402
+from torchrl_frmd.cli import main as frmd  # noqa: E402
+from torchrl_frmd.data import collect as C  # noqa: E402
+from torchrl_frmd.data.dataset import DemoDataset  # noqa: E402
+from torchrl_frmd.data.steps import DERIVED_FACTS  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+def _has(module: str) -> bool:
+    try:
+        __import__(module)
+        return True
+    except ImportError:
+        return False
+
+
+def _assert_td_equal(a: TensorDict, b: TensorDict):
+    keys_a = sorted(a.keys(include_nested=True, leaves_only=True), key=str)
+    assert keys_a == sorted(b.keys(include_nested=True, leaves_only=True), key=str)
+    for k in keys_a:
+        assert a[k].dtype == b[k].dtype, k
+        torch.testing.assert_close(a[k], b[k], rtol=0, atol=0, msg=str(k))
+
+
+def _meta(path):
+    with open(os.path.join(path, "metadata.json")) as f:
+        return json.load(f)
+
+
+@pytest.fixture(scope="module")
+def mw_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("mw") / "reach"
+    return C.collect_demos("metaworld/reach-v3", 2, out, progress=False, seed_base=5)
+
+
+# ---------------------------------------------------------------------------------------- from_tensordict
+def test_from_tensordict_of_collected_steps_equals_the_collected_dataset(mw_dir, tmp_path):
+    col = DemoDataset(mw_dir, batch_size=8, seed=0)
+    meta = _meta(mw_dir)
+    facts = {k: v for k, v in meta.items() if k not in DERIVED_FACTS and k != "task"}
+    made = DemoDataset.from_tensordict(col.raw, task=meta["task"], out=tmp_path / "made", batch_size=8, seed=0,
+                                       **facts)
+    assert _meta(made.root) == meta  # normaliser, checksum (the very same files), every fact
+    _assert_td_equal(made.raw.to_tensordict(), col.raw.to_tensordict())
+    _assert_td_equal(made.windows(), col.windows())
+    _assert_td_equal(made.sample(), col.sample())
+    # in memory: the same windows, normaliser and metadata, less the checksum of files there are none of
+    mem = DemoDataset.from_tensordict(col.raw, task=meta["task"], batch_size=8, seed=0, **facts)
+    assert mem.root is None and "checksum" not in mem.metadata
+    assert {k: v for k, v in mem.metadata.items()} == {k: v for k, v in col.metadata.items() if k != "checksum"}
+    _assert_td_equal(mem.windows(), col.windows())
+    assert mem.normalizer.state_dict().keys() == col.normalizer.state_dict().keys()
+    for k, v in col.normalizer.state_dict().items():
+        torch.testing.assert_close(mem.normalizer.state_dict()[k], v, rtol=0, atol=0)
+
+
+def test_from_tensordict_with_torchrl_keys_only(mw_dir):
+    """Only observation, action and ("next", "done") (or collector trajectory ids): the task gives the facts."""
+    col = DemoDataset(mw_dir, batch_size=4, seed=0)
+    raw = col.raw
+    base = {"observation": raw["observation"], "action": raw["action"], "reward": torch.zeros(raw.shape[0], 1)}
+    by_done = TensorDict({**base, ("next", "done"): raw["next", "done"]}, raw.shape)
+    by_ids = TensorDict({**base, ("collector", "traj_ids"): raw["episode"] + 7}, raw.shape)
+    for steps in (by_done, by_ids):
+        ds = DemoDataset.from_tensordict(steps, task="reach-v3", batch_size=4, seed=0)
+        _assert_td_equal(ds.windows(), col.windows())
+        meta = ds.metadata
+        assert (meta["task"], meta["dt"], meta["max_steps"]) == ("metaworld/reach-v3", col.dt, 500)
+        assert meta["episode_lengths"] == col.metadata["episode_lengths"] and meta["ignored_keys"] == ["reward"]
+        assert meta["normalizer"] == col.metadata["normalizer"] and meta["expert"] is None
+
+
+def test_demo_dataset_of_a_tensordict_or_replay_buffer_points_at_from_tensordict(mw_dir):
+    raw = DemoDataset(mw_dir, batch_size=4).raw.to_tensordict()
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(raw.shape[0]))
+    rb.extend(raw)
+    for thing in (raw, rb):
+        with pytest.raises(TypeError, match=r"DemoDataset\.from_tensordict\(.*task="):
+            DemoDataset(thing)
+    ds = DemoDataset.from_tensordict(rb[:], task="metaworld/reach-v3", batch_size=4)  # what the message says
+    assert ds.num_episodes == 2
+
+
+def _toy(n=10):
+    return {"observation": torch.randn(n, 3), "action": torch.randn(n, 2),
+            "episode": torch.tensor([0] * (n // 2) + [1] * (n - n // 2))}
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda d: d.pop("action"), "no 'action' entry"),
+    (lambda d: d.update(episode=torch.tensor([0, 0, 1, 1, 0, 0, 2, 2, 2, 2])), "episode id 0 are not contiguous"),
+    (lambda d: d.update({("next", "done"): torch.tensor([0, 1, 0, 0, 0, 0, 0, 0, 0, 1]).bool()}),
+     r"\('next', 'done'\) is set at row 1, inside an episode"),
+    (lambda d: d.update(observation=torch.randn(10, 3, 3)), "frame-stacked"),
+    (lambda d: d["action"].__setitem__((4, 1), float("nan")), "'action' has NaN or inf values \\(first at row 4\\)"),
+    (lambda d: d.pop("episode"), "no episode boundaries"),
+    (lambda d: d.update(pixels=torch.rand(10, 3, 4, 4)), "'pixels' must be uint8"),
+])
+def test_from_tensordict_refuses_bad_steps_by_name(change, message):
+    d = _toy()
+    change(d)
+    with pytest.raises(ValueError, match=message):
+        DemoDataset.from_tensordict(TensorDict(d, [10]), task="toy/line", dt=0.1)
+
+
+def test_from_tensordict_refuses_bad_facts(tmp_path):
+    steps = TensorDict(_toy(), [10])
+    with pytest.raises(ValueError, match="give its control period, dt="):
+        DemoDataset.from_tensordict(steps, task="toy/line")
+    with pytest.raises(ValueError, match=r"\['num_steps'\] are determined by the steps"):
+        DemoDataset.from_tensordict(steps, task="toy/line", dt=0.1, num_steps=3)
+    with pytest.raises(TypeError, match="fact source=.*cannot be stored in metadata.json"):
+        DemoDataset.from_tensordict(steps, task="toy/line", dt=0.1, source=object())
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    with pytest.raises(FileExistsError, match="not a dataset written by torchrl_frmd"):
+        DemoDataset.from_tensordict(steps, task="toy/line", dt=0.1, out=tmp_path / "mine", overwrite=True)
+    assert (tmp_path / "mine" / "notes.txt").read_text() == "keep"
+
+
+# ---------------------------------------------------------------------------------------------- ManiSkill
+@pytest.fixture(scope="module")
+def maniskill_h5(tmp_path_factory):
+    """Two short random PushCube episodes recorded by ManiSkill's own RecordEpisode (CPU, obs_mode state)."""
+    pytest.importorskip("mani_skill", reason="mani-skill not installed (pip install torchrl-frmd[maniskill])")
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (registers the envs)
+    from mani_skill.utils.wrappers import RecordEpisode
+
+    out = tmp_path_factory.mktemp("ms")
+    env = gym.make("PushCube-v1", obs_mode="state", sim_backend="cpu", num_envs=1, control_mode="pd_joint_pos")
+    env = RecordEpisode(env, output_dir=str(out), trajectory_name="trajectory", save_video=False)
+    env.action_space.seed(0)
+    states = []
+    for seed, n in ((3, 5), (8, 7)):
+        env.reset(seed=seed)
+        states.append(env.unwrapped.get_state().numpy().reshape(-1))
+        for _ in range(n):
+            env.step(env.action_space.sample())
+    env.close()
+    return out / "trajectory.h5", states
+
+
+def test_import_maniskill_trajectory(maniskill_h5, tmp_path):
+    import h5py
+
+    h5, reset_states = maniskill_h5
+    assert frmd(["import-demos", "maniskill", str(h5), "--out", str(tmp_path / "ds")]) == 0
+    ds = DemoDataset(tmp_path / "ds", batch_size=4, seed=0)
+    meta = ds.metadata
+    assert (meta["task"], meta["control_mode"], meta["dt"]) == ("maniskill/PushCube-v1", "pd_joint_pos", 0.05)
+    assert meta["episode_lengths"] == [5, 7] and meta["seeds"]["demo"] == [3, 8]
+    assert meta["source"]["format"] == "maniskill-trajectory" and str(h5.resolve()) in meta["source"]["files"]
+    with h5py.File(h5, "r") as f:
+        ids = meta["source"]["episode_ids"]
+        obs = np.concatenate([f[f"traj_{i}/obs"][:-1] for i in ids])
+        act = np.concatenate([f[f"traj_{i}/actions"][:] for i in ids])
+    np.testing.assert_array_equal(ds.raw["observation"].numpy(), obs)
+    np.testing.assert_array_equal(ds.raw["action"].numpy(), act)
+    for e, state in enumerate(reset_states):  # env_state = env.unwrapped.get_state() before each action
+        np.testing.assert_array_equal(ds.episode(e)["env_state"][0].numpy(), state)
+    assert ds.sample()[K.ACTION_CHUNK].shape == (4, 12, 8)
+
+
+def test_import_maniskill_refuses_bad_files(maniskill_h5, tmp_path, capsys):
+    import shutil
+
+    h5, _ = maniskill_h5
+    lone = tmp_path / "lone.h5"
+    shutil.copy(h5, lone)
+    assert frmd(["import-demos", "maniskill", str(lone), "--out", str(tmp_path / "ds")]) == 2
+    assert "lone.json is missing" in capsys.readouterr().err
+    info = json.loads(h5.with_suffix(".json").read_text())
+    info["episodes"][1]["episode_id"] = 9
+    (tmp_path / "lone.json").write_text(json.dumps(info))
+    assert frmd(["import-demos", "maniskill", str(lone), "--out", str(tmp_path / "ds")]) == 2
+    assert "lone.h5:traj_9: listed in lone.json but missing from the file" in capsys.readouterr().err
+    assert not (tmp_path / "ds").exists()
+
+
+# ------------------------------------------------------------------------------------------------- Minari
+@pytest.fixture(scope="module")
+def minari_dir(tmp_path_factory):
+    """A two-episode Minari dataset of Pendulum-v1, written by minari's DataCollector."""
+    if not (_has("minari") and _has("jax")):
+        pytest.skip("minari[create] is not installed (pip install torchrl-frmd[importers])")
+    import gymnasium as gym
+    from minari import DataCollector
+
+    root = tmp_path_factory.mktemp("minari")
+    old = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    try:
+        env = DataCollector(gym.make("Pendulum-v1", max_episode_steps=6))
+        env.action_space.seed(0)
+        for seed in (1, 2):
+            env.reset(seed=seed)
+            for _ in range(6):
+                env.step(env.action_space.sample())
+        with pytest.warns(UserWarning):  # minari asks for an author, a description, ...
+            env.create_dataset(dataset_id="frmd/pendulum-v0", algorithm_name="random")
+    finally:
+        if old is None:
+            os.environ.pop("MINARI_DATASETS_PATH")
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = old
+    return root / "frmd" / "pendulum-v0"
+
+
+def test_import_minari_dataset(minari_dir, tmp_path):
+    import minari
+
+    assert frmd(["import-demos", "minari", str(minari_dir), "--dt", "0.05", "--out", str(tmp_path / "ds")]) == 0
+    ds = DemoDataset(tmp_path / "ds", batch_size=4, seed=0)
+    meta = ds.metadata
+    assert (meta["task"], meta["dt"], meta["max_steps"], meta["obs_dim"]) == ("minari/frmd/pendulum-v0", 0.05, 6, 3)
+    assert meta["episode_lengths"] == [6, 6] and meta["seeds"]["demo"] == [1, 2]
+    assert meta["source"]["format"] == "minari" and meta["source"]["dataset_id"] == "frmd/pendulum-v0"
+    src = minari.MinariDataset(minari_dir / "data")
+    for e, ep in enumerate(src.iterate_episodes()):
+        np.testing.assert_array_equal(ds.episode(e)["observation"].numpy(), ep.observations[:-1])
+        np.testing.assert_array_equal(ds.episode(e)["next", "observation"].numpy(), ep.observations[1:])
+        np.testing.assert_array_equal(ds.episode(e)["action"].numpy(), ep.actions)
+
+
+def test_import_minari_needs_dt_and_a_dataset(minari_dir, tmp_path, capsys):
+    assert frmd(["import-demos", "minari", str(minari_dir), "--out", str(tmp_path / "ds")]) == 2
+    assert "give its control period, dt=" in capsys.readouterr().err
+    assert frmd(["import-demos", "minari", str(tmp_path), "--dt", "0.05", "--out", str(tmp_path / "ds")]) == 2
+    assert f"{tmp_path}: not a Minari dataset" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------------ LeRobot
+def _write_lerobot(root, lengths=(4, 6), fps=10, shuffle_frames=False):
+    """A LeRobot v2.1-layout dataset: meta/info.json and one parquet file per episode."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rng = np.random.default_rng(0)
+    (root / "meta").mkdir(parents=True)
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    features = {"observation.state": {"dtype": "float32", "shape": [4]}, "action": {"dtype": "float32", "shape": [2]},
+                "observation.images.top": {"dtype": "video", "shape": [3, 8, 8]},
+                "episode_index": {"dtype": "int64", "shape": [1]}, "frame_index": {"dtype": "int64", "shape": [1]},
+                "timestamp": {"dtype": "float32", "shape": [1]}, "next.done": {"dtype": "bool", "shape": [1]}}
+    info = {"codebase_version": "v2.1", "robot_type": "toy", "fps": fps, "total_episodes": len(lengths),
+            "features": features, "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"}
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    states, actions = [], []
+    for e, n in enumerate(lengths):
+        s, a = rng.standard_normal((n, 4)).astype(np.float32), rng.standard_normal((n, 2)).astype(np.float32)
+        frames = list(range(n))
+        if shuffle_frames:
+            frames[1], frames[2] = frames[2], frames[1]
+        pq.write_table(pa.table({"observation.state": s.tolist(), "action": a.tolist(), "episode_index": [e] * n,
+                                 "frame_index": frames, "timestamp": [t / fps for t in range(n)],
+                                 "next.done": [t == n - 1 for t in range(n)]}),
+                       root / "data" / "chunk-000" / f"episode_{e:06d}.parquet")
+        states.append(s)
+        actions.append(a)
+    return np.concatenate(states), np.concatenate(actions)
+
+
+@pytest.mark.skipif(not _has("pyarrow"), reason="pyarrow is not installed (pip install torchrl-frmd[importers])")
+def test_import_lerobot_layout(tmp_path, capsys):
+    states, actions = _write_lerobot(tmp_path / "toy_lerobot")
+    assert frmd(["import-demos", "lerobot", str(tmp_path / "toy_lerobot"), "--out", str(tmp_path / "ds")]) == 0
+    ds = DemoDataset(tmp_path / "ds", batch_size=4, seed=0)
+    meta = ds.metadata
+    assert (meta["task"], meta["dt"], meta["episode_lengths"]) == ("lerobot/toy_lerobot", 0.1, [4, 6])
+    assert meta["source"]["format"] == "lerobot" and meta["source"]["skipped_features"] == ["observation.images.top"]
+    np.testing.assert_array_equal(ds.raw["observation"].numpy(), states)
+    np.testing.assert_array_equal(ds.raw["action"].numpy(), actions)
+    _write_lerobot(tmp_path / "shuffled", shuffle_frames=True)
+    assert frmd(["import-demos", "lerobot", str(tmp_path / "shuffled"), "--out", str(tmp_path / "ds2")]) == 2
+    assert "frame_index jumps from 0 to 2 inside episode 0" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------- robomimic
+def _write_robomimic(path, lengths=(5, 8)):
+    import h5py
+
+    rng = np.random.default_rng(1)
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["env_args"] = json.dumps({"env_name": "Lift", "env_kwargs": {"control_freq": 20}})
+        for k, n in enumerate(lengths):
+            g = data.create_group(f"demo_{k}")
+            g.create_dataset("actions", data=rng.standard_normal((n, 7)))
+            g.create_dataset("dones", data=np.arange(n) == n - 1)
+            g.create_dataset("states", data=rng.standard_normal((n, 9)))
+            for key, dim in (("robot0_eef_pos", 3), ("object", 5)):
+                g.create_dataset(f"obs/{key}", data=rng.standard_normal((n, dim)))
+                g.create_dataset(f"next_obs/{key}", data=rng.standard_normal((n, dim)))
+            g.create_dataset("obs/agentview_image", data=np.zeros((n, 8, 8, 3), np.uint8))
+
+
+@pytest.mark.skipif(not _has("h5py"), reason="h5py is not installed")
+def test_import_robomimic_hdf5(tmp_path, capsys):
+    import h5py
+
+    _write_robomimic(tmp_path / "lift.hdf5")
+    assert frmd(["import-demos", "robomimic", str(tmp_path / "lift.hdf5"), "--obs-keys", "robot0_eef_pos",
+                 "object", "--out", str(tmp_path / "ds")]) == 0
+    ds = DemoDataset(tmp_path / "ds", batch_size=4, seed=0)
+    meta = ds.metadata
+    assert (meta["task"], meta["dt"], meta["obs_dim"], meta["episode_lengths"]) == ("robomimic/Lift", 0.05, 8, [5, 8])
+    assert meta["source"]["obs_keys"] == ["robot0_eef_pos", "object"]
+    with h5py.File(tmp_path / "lift.hdf5", "r") as f:
+        want = np.concatenate([f["data/demo_1/obs/robot0_eef_pos"][()], f["data/demo_1/obs/object"][()]], -1)
+    np.testing.assert_array_equal(ds.episode(1)["observation"].numpy(), want.astype(np.float32))
+    assert frmd(["import-demos", "robomimic", str(tmp_path / "lift.hdf5"), "--obs-keys", "eef",
+                 "--out", str(tmp_path / "ds2")]) == 2
+    assert "lift.hdf5:data/demo_0/obs: no observation keys ['eef']" in capsys.readouterr().err
