@@ -292,6 +292,19 @@ def test_import_lerobot_layout(tmp_path, capsys):
     assert "frame_index jumps from 0 to 2 inside episode 0" in capsys.readouterr().err
 
 
+def test_from_tensordict_of_a_torchrl_lerobot_replay_buffer():
+    from torchrl.data.datasets import LeRobotExperienceReplay
+
+    columns = {"observation.state": torch.randn(10, 4), "action": torch.randn(10, 2),
+               "episode_index": torch.tensor([0] * 4 + [1] * 6), "task": ["push"] * 10}
+    td = LeRobotExperienceReplay.from_columns(columns, batch_size=4)[:]
+    steps = TensorDict({"observation": td["observation", "state"], "action": td["action"], "episode": td["episode"]},
+                       td.shape)
+    ds = DemoDataset.from_tensordict(steps, task="lerobot/toy", dt=0.1, batch_size=4, seed=0)
+    assert ds.metadata["episode_lengths"] == [4, 6]
+    torch.testing.assert_close(ds.windows()["action"], ds.normalizer.normalize_action(columns["action"]))
+
+
 # ---------------------------------------------------------------------------------------------- robomimic
 def _write_robomimic(path, lengths=(5, 8)):
     import h5py
