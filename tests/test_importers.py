@@ -3,6 +3,7 @@
 
 import json
 import os
+import sys
 
 os.environ.setdefault("MUJOCO_GL", "osmesa")
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
@@ -341,3 +342,42 @@ def test_import_robomimic_hdf5(tmp_path, capsys):
     assert frmd(["import-demos", "robomimic", str(tmp_path / "lift.hdf5"), "--obs-keys", "eef",
                  "--out", str(tmp_path / "ds2")]) == 2
     assert "lift.hdf5:data/demo_0/obs: no observation keys ['eef']" in capsys.readouterr().err
+
+
+class _Trap:
+    """Unpickling this creates ``path``: a reader that unpickled the file would leave it behind."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return os.mkdir, (self.path,)
+
+
+def test_importers_never_unpickle_and_name_the_file(tmp_path, capsys):
+    import pickle
+
+    marker = tmp_path / "unpickled"
+    payload = pickle.dumps({"data": _Trap(marker)})
+    (tmp_path / "trajectory.h5").write_bytes(payload)
+    (tmp_path / "trajectory.json").write_text(json.dumps({"env_info": {"env_id": "PushCube-v1"}, "episodes": []}))
+    (tmp_path / "lift.hdf5").write_bytes(payload)
+    cases = [("robomimic", tmp_path / "lift.hdf5", "lift.hdf5: not an hdf5 file")]
+    if _has("mani_skill"):
+        cases.append(("maniskill", tmp_path / "trajectory.h5", "trajectory.h5: not an hdf5 file"))
+    if _has("pyarrow"):
+        _write_lerobot(tmp_path / "lr", lengths=(3,))
+        (tmp_path / "lr" / "data" / "chunk-000" / "episode_000000.parquet").write_bytes(payload)
+        cases.append(("lerobot", tmp_path / "lr", "episode_000000.parquet: not a parquet file"))
+    for fmt, src, message in cases:
+        assert frmd(["import-demos", fmt, str(src), "--out", str(tmp_path / f"ds_{fmt}")]) == 2
+        assert message in capsys.readouterr().err
+        assert not (tmp_path / f"ds_{fmt}").exists()
+    assert not marker.exists()
+
+
+def test_a_missing_package_names_the_extra(monkeypatch, tmp_path, capsys):
+    monkeypatch.setitem(sys.modules, "minari", None)  # import minari now raises ImportError
+    assert frmd(["import-demos", "minari", str(tmp_path), "--dt", "0.1", "--out", str(tmp_path / "ds")]) == 2
+    err = capsys.readouterr().err
+    assert "minari is not installed" in err and "pip install torchrl-frmd[importers]" in err

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import importlib
 import json
 import sys
 from pathlib import Path
@@ -36,6 +37,15 @@ from tensordict import TensorDict
 from torchrl_frmd.data.dataset import DatasetError, DemoDataset
 
 __all__ = ["READERS", "read_maniskill", "read_minari", "read_lerobot", "read_robomimic", "import_demos", "cli"]
+
+
+def _require(module: str, extra: str):
+    """Import an optional package when its reader runs (``frmd --help`` and the other readers do without it)."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as err:
+        raise ImportError(f"{module.split('.')[0]} is not installed ({err}): pip install torchrl-frmd[{extra}]") \
+            from err
 
 
 def _sha256(path: Path) -> str:
@@ -81,9 +91,9 @@ def _stack(episodes: list[dict], where: str) -> TensorDict:
 # ------------------------------------------------------------------------------------------------ ManiSkill
 def read_maniskill(path: str | Path) -> tuple[TensorDict, str, dict]:
     """ManiSkill's ``trajectory.h5`` (and the ``.json`` beside it): one episode per ``traj_<id>``."""
-    import h5py  # lazy: the ManiSkill extra
-    from mani_skill.trajectory.dataset import load_h5_data  # lazy: the ManiSkill extra
-    from mani_skill.utils.io_utils import load_json  # lazy: the ManiSkill extra
+    h5py = _require("h5py", "maniskill")
+    load_h5_data = _require("mani_skill.trajectory.dataset", "maniskill").load_h5_data
+    load_json = _require("mani_skill.utils.io_utils", "maniskill").load_json
 
     path = _existing(path, "ManiSkill trajectory file")
     json_path = path.with_suffix(".json")
@@ -148,15 +158,13 @@ def _flatten(tree: dict) -> np.ndarray:
 # --------------------------------------------------------------------------------------------------- Minari
 def read_minari(source: str | Path) -> tuple[TensorDict, str, dict]:
     """A Minari dataset: its directory (holding ``data/``), its ``data/`` directory, or a local dataset id."""
-    import minari  # lazy: the importers extra
+    minari = _require("minari", "importers")
 
     path = Path(source)
     if path.exists():
         data_dir = path / "data" if (path / "data").is_dir() else path
     else:
-        from minari.storage import get_dataset_path  # lazy: the importers extra
-
-        data_dir = Path(get_dataset_path(str(source))) / "data"
+        data_dir = Path(_require("minari.storage", "importers").get_dataset_path(str(source))) / "data"
         if not data_dir.is_dir():
             raise FileNotFoundError(f"Minari dataset {source!r}: neither a directory nor a local dataset id "
                                     f"(looked in {data_dir}); nothing is downloaded")
@@ -191,7 +199,7 @@ def read_minari(source: str | Path) -> tuple[TensorDict, str, dict]:
 def read_lerobot(root: str | Path) -> tuple[TensorDict, str, dict]:
     """A local LeRobot-layout dataset: ``meta/info.json`` and ``data/**/*.parquet`` (v2.x one file per episode,
     v3 several episodes per file), through torchrl's ``lerobot_columns_to_tensordict``."""
-    import pyarrow.parquet as pq  # lazy: the importers extra
+    pq = _require("pyarrow.parquet", "importers")
     from torchrl.data.datasets.lerobot import lerobot_columns_to_tensordict
 
     root = _existing(root, "LeRobot dataset directory")
@@ -211,13 +219,16 @@ def read_lerobot(root: str | Path) -> tuple[TensorDict, str, dict]:
     numeric = [k for k, v in features.items() if v.get("dtype") not in ("image", "video", "string")]
     columns: dict = {}
     for file in files:
-        table = pq.read_table(file)
+        try:
+            table = pq.read_table(file)
+        except (OSError, ValueError) as err:  # pyarrow's ArrowInvalid is a ValueError
+            raise DatasetError(f"{file}: not a parquet file ({type(err).__name__}: {err})") from err
         for key in numeric:
             if key not in table.column_names:
                 raise DatasetError(f"{file}: no column {key!r} (info.json lists it)")
             values = table.column(key).to_pylist()
-            columns.setdefault(key, []).append(np.asarray(values, dtype=np.float32 if features[key]["dtype"]
-                                                          .startswith("float") else None))
+            is_float = str(features[key].get("dtype", "")).startswith("float")
+            columns.setdefault(key, []).append(np.asarray(values, dtype=np.float32 if is_float else None))
     cols = {k: torch.from_numpy(np.concatenate(v)) for k, v in columns.items()}
     td = lerobot_columns_to_tensordict(cols)
     n = td.shape[0]
@@ -242,7 +253,7 @@ def read_lerobot(root: str | Path) -> tuple[TensorDict, str, dict]:
 # ------------------------------------------------------------------------------------------------ robomimic
 def read_robomimic(path: str | Path, obs_keys: list[str] | None = None) -> tuple[TensorDict, str, dict]:
     """robomimic-style hdf5: ``data/demo_<k>`` groups (sorted by k) with ``obs/<key>``, ``actions``, ``dones``."""
-    import h5py  # lazy: comes with the ManiSkill extra
+    h5py = _require("h5py", "maniskill")
 
     path = _existing(path, "robomimic hdf5 file")
     try:
