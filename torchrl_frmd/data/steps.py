@@ -36,8 +36,8 @@ _FLOAT = {"action", "ee_pos", ("next", "ee_pos"), "observation", ("next", "obser
 _FLAGS = {("next", "success"), ("next", "done"), ("next", "terminated"), ("next", "truncated")}
 _EPISODE_KEYS = ("episode", ("collector", "traj_ids"))
 #: metadata entries the table fixes; a fact may not override them
-DERIVED_FACTS = frozenset({"obs_keys", "shapes", "obs_dim", "action_dim", "num_episodes", "episode_lengths",
-                           "normalizer", "num_steps", "format_version", "written_by", "checksum"})
+DERIVED_FACTS = ("action_dim", "checksum", "episode_lengths", "format_version", "normalizer", "num_episodes",
+                 "num_steps", "obs_dim", "obs_keys", "shapes", "written_by")
 
 
 def _name(key) -> str:
@@ -169,7 +169,7 @@ def steps_metadata(table: TensorDict, task: str, facts: dict, *, ignored: list[s
         TypeError: a fact that JSON cannot store.
     """
     facts = {k: _json_fact(k, v) for k, v in facts.items()}
-    fixed = sorted(DERIVED_FACTS & set(facts))
+    fixed = sorted(set(DERIVED_FACTS) & set(facts))
     if fixed:
         raise ValueError(f"facts {fixed} are determined by the steps themselves and cannot be given")
     namespace = task.split("/", 1)[0].lower() if "/" in task else None
