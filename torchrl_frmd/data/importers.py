@@ -36,7 +36,7 @@ from tensordict import TensorDict
 
 from torchrl_frmd.data.dataset import DatasetError, DemoDataset
 
-__all__ = ["READERS", "read_maniskill", "read_minari", "read_lerobot", "read_robomimic", "import_demos", "cli"]
+__all__ = ["FORMATS", "read_maniskill", "read_minari", "read_lerobot", "read_robomimic", "import_demos", "cli"]
 
 
 def _require(module: str, extra: str):
@@ -303,20 +303,22 @@ def read_robomimic(path: str | Path, obs_keys: list[str] | None = None) -> tuple
     return _stack(out, str(path)), f"robomimic/{env_args.get('env_name') or path.stem}", facts
 
 
-READERS = {"maniskill": read_maniskill, "minari": read_minari, "lerobot": read_lerobot, "robomimic": read_robomimic}
+_READERS = {"maniskill": read_maniskill, "minari": read_minari, "lerobot": read_lerobot, "robomimic": read_robomimic}
+#: the formats of :func:`import_demos` and ``frmd import-demos``
+FORMATS = tuple(sorted(_READERS))
 
 
 def import_demos(fmt: str, source: str | Path, out: str | Path | None = None, *, task: str | None = None,
                  overwrite: bool = False, **kwargs) -> DemoDataset:
-    """Read ``source`` in format ``fmt`` (:data:`READERS`) into a :class:`DemoDataset` (written to ``out``).
+    """Read ``source`` in format ``fmt`` (:data:`FORMATS`) into a :class:`DemoDataset` (written to ``out``).
 
     ``task`` replaces the task id the reader derives; ``kwargs`` are facts (``dt=``, ...) over the reader's,
     or :class:`DemoDataset` arguments, as in :meth:`DemoDataset.from_tensordict`.
     """
-    if fmt not in READERS:
-        raise ValueError(f"unknown demo format {fmt!r}; expected one of {sorted(READERS)}")
+    if fmt not in _READERS:
+        raise ValueError(f"unknown demo format {fmt!r}; expected one of {FORMATS}")
     reader_kw = {"obs_keys": kwargs.pop("obs_keys")} if fmt == "robomimic" and "obs_keys" in kwargs else {}
-    steps, derived_task, facts = READERS[fmt](source, **reader_kw)
+    steps, derived_task, facts = _READERS[fmt](source, **reader_kw)
     facts.update(kwargs)
     return DemoDataset.from_tensordict(steps, task=task or derived_task, out=out, overwrite=overwrite, **facts)
 
@@ -324,7 +326,7 @@ def import_demos(fmt: str, source: str | Path, out: str | Path | None = None, *,
 def cli(argv: list[str] | None = None) -> int:
     """``frmd import-demos FORMAT SOURCE --out DIR``: write demonstrations of another format as a dataset."""
     p = argparse.ArgumentParser(prog="frmd import-demos", description=cli.__doc__)
-    p.add_argument("format", choices=sorted(READERS))
+    p.add_argument("format", choices=FORMATS)
     p.add_argument("source", help="trajectory.h5 (maniskill), dataset dir or id (minari), dataset root (lerobot), "
                                   "hdf5 file (robomimic)")
     p.add_argument("--out", required=True, help="output dataset directory")
