@@ -36,8 +36,8 @@ _FLOAT = {"action", "ee_pos", ("next", "ee_pos"), "observation", ("next", "obser
 _FLAGS = {("next", "success"), ("next", "done"), ("next", "terminated"), ("next", "truncated")}
 _EPISODE_KEYS = ("episode", ("collector", "traj_ids"))
 #: metadata entries the table fixes; a fact may not override them
-DERIVED_FACTS = ("action_dim", "checksum", "episode_lengths", "format_version", "normalizer", "num_episodes",
-                 "num_steps", "obs_dim", "obs_keys", "shapes", "written_by")
+DERIVED_FACTS = ("action_dim", "checksum", "contents", "episode_lengths", "format_version", "normalizer",
+                 "num_episodes", "num_steps", "obs_dim", "obs_keys", "shapes", "written_by")
 
 
 def _name(key) -> str:
