@@ -64,7 +64,7 @@ def make_policy(frames: int, obs_dim: int, act_dim: int, dt: float, *, hidden: i
     else:
         raise ValueError(f"dist must be 'tanh_normal' or 'normal', got {dist!r}")
     policy = TensorDictSequential(PolicyInputs(norm, prev_dt=dt, use_state=True), actor,
-                                  ProDMPDecoderModule(decoder), ChunkOutput(norm))
+                                  ProDMPDecoderModule(decoder), ChunkOutput(norm, horizon=decoder.traj_steps))
     return policy, decoder
 
 

@@ -259,7 +259,7 @@ def test_missing_keys_and_wrong_widths_name_the_key_and_shape(kind):
         assert repr(key) in str(err.value) and expect in str(err.value)
     td = _td()
     td["mp", "prev_action"] = torch.zeros(4, 2, 3)
-    with pytest.raises(ValueError, match=r"'prev_action'\) has shape \(4, 2, 3\).*expected \(B, 2, 2\)"):
+    with pytest.raises(ValueError, match=r"'prev_action'\) has shape \(4, 2, 3\).*expected \(\*B, 2, 2\)"):
         pol(td)
 
 

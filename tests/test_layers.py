@@ -17,7 +17,7 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "torchrl_frmd"
 FLOORS = [
     ("foundations", ["keys", "prodmp", "edm", "normalize", "metrics", "tasks", "files", "interrupt", "screen",
                      "checkpoint", "presets", "registry"]),
-    ("models", ["encoders", "networks", "policy", "modules", "teacher", "actor", "baselines"]),
+    ("models", ["encoders", "networks", "fastpath", "policy", "modules", "teacher", "actor", "baselines"]),
     ("losses", ["losses"]),
     ("envs", ["envs"]),
     ("data", ["data"]),

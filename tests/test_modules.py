@@ -221,10 +221,10 @@ def test_policy_upsample_keeps_the_chunk_and_refuses_without_prodmp():
 
 def test_chunk_output_and_latent():
     norm = _normalizer()
-    out = ChunkOutput(norm)(TensorDict({("mp", "positions"): torch.full((2, H, D), 5.0)}, [2]))
+    out = ChunkOutput(norm, horizon=H)(TensorDict({("mp", "positions"): torch.full((2, H, D), 5.0)}, [2]))
     assert bool((out["action_chunk"] == norm.action_max).all())  # clipped to the demo range
     with pytest.raises(ValueError, match="NaN"):
-        ChunkOutput(norm)(TensorDict({("mp", "positions"): torch.full((2, H, D), float("nan"))}, [2]))
+        ChunkOutput(norm, horizon=H)(TensorDict({("mp", "positions"): torch.full((2, H, D), float("nan"))}, [2]))
     lat = InitialLatent((H, D), 10.0)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         a, b = lat(TensorDict({}, [3]))["mp", "latent"], lat(TensorDict({}, [3]))["mp", "latent"]

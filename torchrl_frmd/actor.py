@@ -38,7 +38,7 @@ from tensordict.nn import InteractionType, TensorDictSequential
 from torchrl_frmd.modules import ConsistencyHead, policy_sequential
 from torchrl_frmd.networks import ConsistencyModel, conditioned_denoiser
 from torchrl_frmd.normalize import Normalizer
-from torchrl_frmd.policy import ChunkPolicy
+from torchrl_frmd.policy import FAR_OBSERVATION, ChunkPolicy
 
 __all__ = ["ConsistencyModel", "FRMDActor", "multistep_sigmas"]
 
@@ -115,6 +115,8 @@ class FRMDActor(ChunkPolicy):
             is NaN/inf (:class:`~torchrl_frmd.policy.ChunkPolicy`).
         upsample: emit ``upsample * H`` positions at ``dt / upsample`` for an env that steps that much faster
             (:meth:`~torchrl_frmd.policy.ChunkPolicy.set_upsample`).
+        far_observation: warn when an observation lies more than this many normalised units out of the demo
+            range (default ``FAR_OBSERVATION``; ``None``: off; :class:`~torchrl_frmd.policy.ChunkPolicy`).
 
     Examples:
         >>> import torch
@@ -140,11 +142,12 @@ class FRMDActor(ChunkPolicy):
                  num_steps: int = 1, sigma_max: float | None = None, sigmas: Sequence[float] | None = None,
                  horizon: int | None = None, use_pixels: bool | None = None, use_state: bool | None = None,
                  clip: bool = True, default_interaction_type: InteractionType = InteractionType.RANDOM,
-                 on_nonfinite: str = "raise", upsample: int = 1):
+                 on_nonfinite: str = "raise", upsample: int = 1, far_observation: float | None = FAR_OBSERVATION):
         use_pixels = bool(getattr(consistency_model, "uses_pixels", False)) if use_pixels is None else bool(use_pixels)
         use_state = bool(getattr(consistency_model, "uses_state", True)) if use_state is None else bool(use_state)
         super().__init__(normalizer, dt, use_state=use_state, use_pixels=use_pixels, clip=clip,
-                         default_interaction_type=default_interaction_type, on_nonfinite=on_nonfinite)
+                         default_interaction_type=default_interaction_type, on_nonfinite=on_nonfinite,
+                         far_observation=far_observation)
         if not isinstance(consistency_model, ConsistencyModel):
             raise TypeError(f"consistency_model must be a ConsistencyModel, got {type(consistency_model).__name__}")
         self.consistency_model = consistency_model
@@ -162,6 +165,7 @@ class FRMDActor(ChunkPolicy):
         self.horizon = horizon if horizon is not None else _infer_horizon(consistency_model.denoiser)
         if self.horizon is None:
             raise ValueError("cannot infer the chunk length from the denoiser; pass horizon=")
+        self.obs_frames = getattr(consistency_model.denoiser, "obs_frames", None)
         self.set_upsample(upsample)
 
     def prodmp_decoder(self):

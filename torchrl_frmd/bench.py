@@ -45,7 +45,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl_frmd import keys as K
 from torchrl_frmd.envs import make_env
 from torchrl_frmd.eval import load_policy
-from torchrl_frmd.policy import present_inputs, trace_frozen
+from torchrl_frmd.fastpath import present_inputs, trace_frozen
 from torchrl_frmd.registry import register_stage, stage_names
 
 __all__ = ["TracedNetwork", "LatencyStats", "time_policy", "time_interleaved", "count_flops", "set_threads",

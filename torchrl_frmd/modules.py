@@ -27,15 +27,17 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase, TensorDictSequential
 from torch import nn
+from torchrl.data import Bounded, Composite, Unbounded
 
 from torchrl_frmd import edm
 from torchrl_frmd import keys as K
 from torchrl_frmd.normalize import Normalizer
-from torchrl_frmd.policy import initial_noise, normalize_inputs
+from torchrl_frmd.policy import FAR_OBSERVATION, POLICY_KEYS, cached_chunk_space, initial_noise, normalize_inputs
 from torchrl_frmd.prodmp import ProDMPDecoder, check_factor
+from torchrl_frmd.screen import chunk_report, input_report, read_inputs, refusal, screen_passes, screen_values
 
 __all__ = ["PolicyInputs", "ObservationEncoderModule", "InitialLatent", "ConsistencyHead", "DenoisingSampler",
-           "ProDMPDecoderModule", "ChunkOutput", "policy_sequential", "upsample_factor"]
+           "ProDMPDecoderModule", "ChunkOutput", "PolicySequential", "policy_sequential", "upsample_factor"]
 
 EMBEDDING = ("mp", "embedding")
 LATENT = ("mp", "latent")
@@ -102,11 +104,18 @@ class PolicyInputs(_KeyedModule):
     ``init_pos = a_(t-1)`` and ``init_vel = (a_(t-1) - a_(t-2)) / prev_dt`` in normalised action units, zero where
     ``("mp","num_prev")`` (or ``"is_init"``, when present) says the actions do not exist.
 
+    The input checks of every policy path live here (:mod:`torchrl_frmd.screen`, the functions the single
+    module calls too): a missing key or a wrong shape, a NaN/inf input and a ``num_prev`` that is not an integer in
+    [0, 2] raise a ``ValueError`` naming the key (and the batch elements); an observation more than
+    ``far_observation`` normalised units out warns.
+
     Args:
         normalizer: the dataset's :class:`~torchrl_frmd.normalize.Normalizer`.
         prev_dt: the time between the two previous actions: the training ``dt``, or ``dt / k`` in an env
             stepping ``k`` times faster (``upsample``).
         use_state: read and normalise ``"observation"``.
+        obs_frames: the history length m the network reads (``None``: any).
+        far_observation: the far-observation warning threshold in normalised units (``None``: off).
 
     Examples:
         >>> import torch
@@ -119,34 +128,37 @@ class PolicyInputs(_KeyedModule):
         (torch.Size([4, 3, 5]), [1.0, 1.0], [0.0, 0.0])
     """
 
-    default_keys = {"observation": K.OBSERVATION, "prev_action": K.PREV_ACTION, "num_prev": K.NUM_PREV,
-                    "is_init": K.IS_INIT, "observation_n": OBSERVATION_N, "init_pos": K.INIT_POS,
+    default_keys = {"observation": POLICY_KEYS["observation"], "prev_action": POLICY_KEYS["prev_action"],
+                    "num_prev": POLICY_KEYS["num_prev"], "is_init": POLICY_KEYS["is_init"],
+                    "observation_n": OBSERVATION_N, "init_pos": K.INIT_POS,
                     "init_vel": K.INIT_VEL}
     output_names = ("observation_n", "init_pos", "init_vel")
 
-    def __init__(self, normalizer: Normalizer, prev_dt: float, *, use_state: bool = True):
+    def __init__(self, normalizer: Normalizer, prev_dt: float, *, use_state: bool = True, obs_frames: int | None = None,
+                 far_observation: float | None = FAR_OBSERVATION):
         names = (["observation"] if use_state else []) + ["prev_action", "num_prev"] + (
             ["observation_n"] if use_state else []) + ["init_pos", "init_vel"]
         super().__init__(names)
         if prev_dt <= 0:
             raise ValueError(f"prev_dt must be > 0, got {prev_dt}")
         self.normalizer, self.prev_dt, self.use_state = normalizer, float(prev_dt), bool(use_state)
+        self.obs_frames = obs_frames
+        self.far_observation = None if far_observation is None else float(far_observation)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        batch = tensordict.batch_size
-        obs = None
+        obs, _, prev, num_prev, is_init, batch = read_inputs(
+            tensordict, self._keys, obs_dim=self.normalizer.obs_dim, action_dim=self.normalizer.action_dim,
+            frames=self.obs_frames, use_state=self.use_state, use_pixels=False)
+        obs_n, init_pos, init_vel = normalize_inputs(self.normalizer, self.prev_dt, obs, prev, num_prev, is_init)
+        ok, far = screen_passes(screen_values(obs_n, prev, num_prev), self.far_observation)
+        if not ok or far:
+            _, parts = input_report(obs, obs_n, prev, num_prev, batch, self._keys, self.far_observation)
+            if parts:
+                raise ValueError(refusal(parts))
+        tensordict.set(self._keys["init_pos"], _unflat(init_pos, batch))
+        tensordict.set(self._keys["init_vel"], _unflat(init_vel, batch))
         if self.use_state:
-            obs = self._get(tensordict, "observation")
-            if obs.ndim == len(batch) + 1:  # a single frame (*B, S) -> (*B, 1, S)
-                obs = obs.unsqueeze(-2)
-        obs, init_pos, init_vel = normalize_inputs(self.normalizer, self.prev_dt, obs,
-                                                   self._get(tensordict, "prev_action"),
-                                                   self._get(tensordict, "num_prev"),
-                                                   tensordict.get(self._keys["is_init"], None))
-        tensordict.set(self._keys["init_pos"], init_pos)
-        tensordict.set(self._keys["init_vel"], init_vel)
-        if self.use_state:
-            tensordict.set(self._keys["observation_n"], obs)
+            tensordict.set(self._keys["observation_n"], _unflat(obs_n, batch))
         return tensordict
 
 
@@ -344,6 +356,9 @@ class ProDMPDecoderModule(_KeyedModule):
             :meth:`~torchrl_frmd.prodmp.ProDMPDecoder.decode_upsampled`).
         dt: the same as a period instead of a factor; must divide ``decoder.dt``.
         velocities: also write the velocities (Eq. 3).
+        bounds: ``(low, high)`` of the positions (scalars or (D,)), e.g. the normalised demo range (-1, 1) inside a
+            policy; the :attr:`spec` is then ``Bounded``, else ``Unbounded``. Descriptive: the module does not clip
+            (:class:`ChunkOutput` projects the env-scale chunk).
 
     Examples:
         >>> import torch
@@ -354,6 +369,8 @@ class ProDMPDecoderModule(_KeyedModule):
         >>> out = dec(td)
         >>> dec.upsample, out["mp", "positions"].shape, out["mp", "velocities"].shape
         (5, torch.Size([3, 60, 2]), torch.Size([3, 60, 2]))
+        >>> dec.spec["mp", "positions"].shape
+        torch.Size([60, 2])
         >>> dec.set_keys(positions="action_chunk").out_keys
         ['action_chunk', ('mp', 'velocities')]
     """
@@ -363,10 +380,24 @@ class ProDMPDecoderModule(_KeyedModule):
     output_names = ("positions", "velocities")
 
     def __init__(self, decoder: ProDMPDecoder, *, upsample: int | None = None, dt: float | None = None,
-                 velocities: bool = False):
+                 velocities: bool = False, bounds: tuple | None = None):
         super().__init__(["params", "init_pos", "init_vel", "positions"] + (["velocities"] if velocities else []))
-        self.decoder, self.velocities = decoder, bool(velocities)
+        self.decoder, self.velocities, self.bounds = decoder, bool(velocities), bounds
         self.upsample = upsample_factor(decoder.dt, upsample=upsample, dt=dt)
+
+    @property
+    def spec(self) -> Composite:
+        """``Composite`` of the positions (and velocities) key: (k·H, D), ``Bounded`` by ``bounds`` when given."""
+        shape = (self.upsample * self.decoder.traj_steps, self.decoder.num_dof)
+        if self.bounds is None:
+            pos = Unbounded(shape)
+        else:
+            low, high = (torch.as_tensor(b, dtype=torch.float32).expand(shape).clone() for b in self.bounds)
+            pos = Bounded(low=low, high=high, shape=shape, dtype=torch.float32)
+        spec = Composite({self._keys["positions"]: pos})
+        if self.velocities:
+            spec[self._keys["velocities"]] = Unbounded(shape)
+        return spec
 
     @property
     def dt(self) -> float:
@@ -400,37 +431,67 @@ def upsample_factor(base_dt: float, *, upsample: int | None = None, dt: float | 
 
 
 class ChunkOutput(_KeyedModule):
-    """Normalised positions -> the env-scale ``"action_chunk"`` (un-normalised, clipped to the demo range), and with
-    ``velocities=True`` the normalised velocities -> ``("mp","chunk_velocity")`` in env units per second.
+    """Normalised positions -> the env-scale ``"action_chunk"`` (un-normalised, projected onto :attr:`spec`: the
+    demo range), and with ``velocities=True`` the normalised velocities -> ``("mp","chunk_velocity")`` in env units
+    per second.
 
-    Refuses a non-finite chunk with a ``ValueError`` (an action is never NaN; the policies' ``on_nonfinite="hold"``
-    lives in their single-module path).
+    Refuses a non-finite chunk with the single module's ``ValueError`` (:func:`~torchrl_frmd.screen.chunk_report`:
+    the batch elements, and the largest |observation| when the raw ``"observation"`` is in the tensordict); the
+    policies' ``on_nonfinite="hold"`` lives in their single-module path.
+
+    Args:
+        normalizer: the dataset's normaliser (its action range is the spec's bounds).
+        horizon: the chunk length (k·H when upsampled).
+        clip: project the chunk onto the spec.
+        velocities: also write the env-scale velocities.
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
         >>> td = TensorDict({("mp", "positions"): torch.full((1, 12, 2), 3.0)}, [1])
-        >>> out = ChunkOutput(Normalizer.identity(5, 2))(td)
-        >>> out["action_chunk"][0, 0].tolist()  # un-normalised to the demo range [-1, 1], then clipped
+        >>> out = ChunkOutput(Normalizer.identity(5, 2), horizon=12)
+        >>> out(td)["action_chunk"][0, 0].tolist()  # un-normalised to the demo range [-1, 1], then clipped
         [1.0, 1.0]
+        >>> out.spec["action_chunk"].shape, out.set_keys(action_chunk="a").out_keys
+        (torch.Size([12, 2]), ['a'])
     """
 
-    default_keys = {"positions": POSITIONS, "velocities": VELOCITIES, "action_chunk": K.ACTION_CHUNK,
-                    "chunk_velocity": CHUNK_VELOCITY}
+    default_keys = {"positions": POSITIONS, "velocities": VELOCITIES, "action_chunk": POLICY_KEYS["action_chunk"],
+                    "chunk_velocity": CHUNK_VELOCITY, "observation": POLICY_KEYS["observation"]}
     output_names = ("action_chunk", "chunk_velocity")
 
-    def __init__(self, normalizer: Normalizer, *, clip: bool = True, velocities: bool = False):
+    def __init__(self, normalizer: Normalizer, *, horizon: int, clip: bool = True, velocities: bool = False):
         names = ["positions"] + (["velocities"] if velocities else []) + ["action_chunk"] + (
             ["chunk_velocity"] if velocities else [])
-        super().__init__(names)
-        self.normalizer, self.clip, self.velocities = normalizer, bool(clip), bool(velocities)
+        super().__init__(names)  # "observation" is read only to explain a refused chunk: not an input
+        self.normalizer, self.horizon = normalizer, int(horizon)
+        self.clip, self.velocities = bool(clip), bool(velocities)
+
+    @property
+    def spec(self) -> Composite:
+        """``Composite({action_chunk key: Bounded((H, D))})`` by the demo range
+        (:func:`~torchrl_frmd.policy.chunk_spec`)."""
+        return cached_chunk_space(self, self._keys["action_chunk"], self.horizon, self.normalizer)[0]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        chunk = self.normalizer.unnormalize_action(self._get(tensordict, "positions"))
-        if self.clip:
-            chunk = torch.clamp(chunk, self.normalizer.action_min, self.normalizer.action_max)
-        if not bool(torch.isfinite(chunk).all()):
-            raise ValueError(f"{type(self).__name__} refuses to emit a NaN/inf action chunk (check the inputs)")
+        positions = self._get(tensordict, "positions")
+        expected = (self.horizon, self.normalizer.action_dim)
+        if tuple(positions.shape[-2:]) != expected:
+            raise ValueError(f"{self._keys['positions']!r} has shape {tuple(positions.shape)}, expected (*B, "
+                             f"{expected[0]}, {expected[1]}): the chunk this output was built for")
+        chunk = self.normalizer.unnormalize_action(positions)
+        if self.clip:  # Bounded.project of the spec (a clamp to the demo range)
+            _, low, high = cached_chunk_space(self, self._keys["action_chunk"], self.horizon, self.normalizer)
+            chunk = torch.clamp(chunk, low, high)
+        if not bool(torch.isfinite(chunk.sum())):
+            batch = tensordict.batch_size
+            obs = tensordict.get(self._keys["observation"], None)
+            flat = _flat(chunk, batch) if len(batch) != 1 else chunk
+            if obs is not None:
+                obs = _flat(obs, batch) if len(batch) != 1 else obs
+            _, parts = chunk_report(flat, obs, batch)
+            if parts:
+                raise ValueError(refusal(parts))
         tensordict.set(self._keys["action_chunk"], chunk)
         if self.velocities:  # env units per second, not clipped
             tensordict.set(self._keys["chunk_velocity"],
@@ -438,17 +499,82 @@ class ChunkOutput(_KeyedModule):
         return tensordict
 
 
+class PolicySequential(TensorDictSequential):
+    """A chunk policy's parts (:func:`policy_sequential`) whose ``in_keys`` / ``out_keys`` always follow the parts.
+
+    A part renamed after construction (``seq[-1].set_keys(action_chunk="my_chunk")``) is seen at once, and
+    :meth:`set_keys` renames a policy entry in every part that reads or writes it, with the names of
+    :meth:`~torchrl_frmd.policy.ChunkPolicy.set_keys`. :attr:`spec` is the chunk's (the last part's).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_frmd.networks import MPDDenoiser
+        >>> from torchrl_frmd.teacher import MPDTeacher
+        >>> t = MPDTeacher(MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32), Normalizer.identity(5, 2), dt=0.1)
+        >>> seq = t.sequential()
+        >>> seq[-1].set_keys(action_chunk="my_chunk") is seq[-1], "my_chunk" in seq.out_keys
+        (True, True)
+        >>> seq.set_keys(observation="obs").in_keys[0], list(seq.spec.keys())
+        ('obs', ['my_chunk'])
+    """
+
+    #: policy entry -> the parts (by type) whose entry of that name it is
+    ROUTES = {"observation": (PolicyInputs, ChunkOutput), "pixels": (ObservationEncoderModule,),
+              "prev_action": (PolicyInputs,), "num_prev": (PolicyInputs,), "is_init": (PolicyInputs,),
+              "action_chunk": (ChunkOutput,), "params": (ConsistencyHead, DenoisingSampler, ProDMPDecoderModule)}
+
+    @property
+    def in_keys(self):
+        if "module" not in self._modules:  # during TensorDictSequential.__init__
+            return self.__dict__.get("_in_keys", [])
+        return self._compute_in_and_out_keys(list(self._module_iter()))[0]
+
+    @in_keys.setter
+    def in_keys(self, value) -> None:
+        self.__dict__["_in_keys"] = list(value)  # TensorDictSequential.__init__; the parts' keys win afterwards
+
+    @property
+    def out_keys(self):
+        if "module" not in self._modules:
+            return self.__dict__.get("_out_keys_init", [])
+        return self._compute_in_and_out_keys(list(self._module_iter()))[1]
+
+    @out_keys.setter
+    def out_keys(self, value) -> None:
+        self.__dict__["_out_keys_init"] = list(value)
+
+    @property
+    def spec(self) -> Composite:
+        """The emitted chunk's space (:attr:`ChunkOutput.spec`)."""
+        return self[-1].spec
+
+    def set_keys(self, **keys) -> "PolicySequential":
+        """Rename policy entries (``observation``, ``pixels``, ``prev_action``, ``num_prev``, ``is_init``,
+        ``action_chunk``, ``params``; ``None`` restores the default) in every part that uses them; returns ``self``."""
+        unknown = set(keys) - set(self.ROUTES)
+        if unknown:
+            raise ValueError(f"a policy sequential has no entries {sorted(unknown)}; its entries are "
+                             f"{sorted(self.ROUTES)}")
+        for name, key in keys.items():
+            for part in self._module_iter():
+                if isinstance(part, self.ROUTES[name]):
+                    part.set_keys(**{name: part.default_keys[name] if key is None else key})
+        return self
+
+
 def policy_sequential(policy, head: TensorDictModuleBase, encoder: nn.Module, decoder: ProDMPDecoder,
                       latent_shape: Sequence[int], sigma_max: float, *, velocities: bool = False
-                      ) -> TensorDictSequential:
-    """A chunk policy's parts as one ``TensorDictSequential`` (module docstring), sharing its weights.
+                      ) -> PolicySequential:
+    """A chunk policy's parts as one :class:`PolicySequential` (module docstring), sharing its weights.
 
-    ``policy`` gives the normaliser, ``dt``, ``upsample``, which inputs it reads, its clipping and its
-    deterministic latent; ``head`` maps ``latent, embedding, init conditions -> params``. ``velocities`` also
-    writes the chunk's velocities (``("mp","velocities")`` normalised, ``("mp","chunk_velocity")`` env scale).
+    ``policy`` gives the normaliser, ``dt``, ``upsample``, which inputs it reads, its keys (``set_keys``), its
+    observation frames and far-observation threshold, its clipping and its deterministic latent; ``head`` maps
+    ``latent, embedding, init conditions -> params``. ``velocities`` also writes the chunk's velocities
+    (``("mp","velocities")`` normalised, ``("mp","chunk_velocity")`` env scale).
     """
     k = int(getattr(policy, "upsample", 1))
-    inputs = PolicyInputs(policy.normalizer, policy.dt / k, use_state=policy.use_state)
+    inputs = PolicyInputs(policy.normalizer, policy.dt / k, use_state=policy.use_state, obs_frames=policy.obs_frames,
+                          far_observation=policy.far_observation)
     enc = ObservationEncoderModule(encoder, use_state=policy.use_state, use_pixels=policy.use_pixels)
     if policy.use_state:
         enc.set_keys(observation=OBSERVATION_N)
@@ -456,7 +582,9 @@ def policy_sequential(policy, head: TensorDictModuleBase, encoder: nn.Module, de
                            default_interaction_type=policy.default_interaction_type)
     if policy.generator is not None:
         latent.generator = policy.generator
-    seq = TensorDictSequential(inputs, enc, latent, head,
-                               ProDMPDecoderModule(decoder, upsample=k, velocities=velocities),
-                               ChunkOutput(policy.normalizer, clip=policy.clip, velocities=velocities))
+    seq = PolicySequential(inputs, enc, latent, head,
+                           ProDMPDecoderModule(decoder, upsample=k, velocities=velocities, bounds=(-1.0, 1.0)),
+                           ChunkOutput(policy.normalizer, horizon=k * int(latent_shape[0]), clip=policy.clip,
+                                       velocities=velocities))
+    seq.set_keys(**{name: policy.key(name) for name in PolicySequential.ROUTES})
     return seq.train(policy.training)

@@ -28,15 +28,20 @@ side. Random draws stay outside the graph: the graph takes unit-variance latents
 latent under ``DETERMINISTIC``), drawn eagerly by :func:`initial_noise`, so exploration types and :meth:`set_seed`
 behave exactly as in eager mode. What stays eager is the TensorDict wiring (a few ``get``/``set``).
 
-Input and output checks (never a NaN action): a missing key or a wrong width raises a ``KeyError`` /
-``ValueError`` naming the key and the expected shape; a NaN or inf in ``"observation"`` or
-``("mp","prev_action")``, a ``("mp","num_prev")`` outside [0, 2], or a non-finite chunk (e.g. from a finite but
-absurd observation such as 1e30) raises a ``ValueError`` naming the key and the batch elements. With
-``on_nonfinite="hold"`` (deployment) the affected elements instead repeat their last commanded action
-``prev_action[..., -1, :]`` over the chunk, with a :class:`NonFiniteActionWarning`. The check is one cheap
-screen per call (one sum over every input and the chunk, and the range of the counts) -- inside the compiled
-graph too, which returns the screen's values beside the chunk, since a data-dependent ``raise`` cannot live in a
-traced graph -- and only a failed screen pays for the per-element diagnosis (``docs/benchmarks.md``: its cost).
+Keys, spec and checks. ``in_keys`` / ``out_keys`` are the truth: :meth:`ChunkPolicy.set_keys` renames the entries
+(as ``LossModule.set_keys`` does) and the policy reads and writes the renamed keys. :attr:`ChunkPolicy.spec` is a
+``Composite`` holding the chunk key, ``Bounded`` (k·H, D) by the demo action range; clipping projects onto it.
+Every input check lives in :mod:`torchrl_frmd.screen`, shared with the parts of :mod:`torchrl_frmd.modules`, so
+the single module, its compiled graph and its ``sequential()`` refuse the same inputs with the same messages: a
+missing key or a wrong shape names the key and the expected shape; a NaN/inf input, a ``num_prev`` that is not
+an integer in [0, 2], or a non-finite chunk (e.g. from a finite but absurd observation such as 1e30) raises a
+``ValueError`` naming the key and the batch elements; an observation more than ``far_observation`` normalised
+units out of the demo range warns (:class:`~torchrl_frmd.screen.FarObservationWarning`). With
+``on_nonfinite="hold"`` (deployment) the non-finite elements instead repeat their last commanded action
+``prev_action[..., -1, :]`` over the chunk, with a :class:`NonFiniteActionWarning`. The hot path pays one cheap
+screen per call (:func:`~torchrl_frmd.screen.screen_values`, inside the compiled graph too, which returns the
+screen's values beside the chunk, since a data-dependent ``raise`` cannot live in a traced graph); only a failed
+screen pays for the per-element diagnosis (``docs/benchmarks.md``: its cost).
 """
 
 from __future__ import annotations
@@ -50,16 +55,26 @@ from torch import nn
 from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase
 from tensordict.nn.probabilistic import interaction_type
+from torchrl.data import Bounded, Composite
 
 from torchrl_frmd import keys as K
 from torchrl_frmd.checkpoint import load_checkpoint
+from torchrl_frmd.fastpath import CompiledCall
 from torchrl_frmd.normalize import Normalizer, init_conditions
 from torchrl_frmd.prodmp import check_factor
-from torchrl_frmd.screen import nonfinite_rows, require, screen_passes, screen_values, where
+from torchrl_frmd.screen import (chunk_report, input_report, nonfinite_rows, read_inputs, refusal, screen_passes,
+                                 screen_values, where)
 
 __all__ = ["ChunkPolicy", "initial_noise", "fixed_latent", "DETERMINISTIC_LATENTS", "NonFiniteActionWarning",
-           "ON_NONFINITE", "ZERO_NOISE_TYPES", "trace_frozen", "present_inputs", "checkpoint_weights",
-           "checkpoint_dt", "normalize_inputs"]
+           "ON_NONFINITE", "ZERO_NOISE_TYPES", "checkpoint_weights",
+           "checkpoint_dt", "normalize_inputs", "chunk_spec", "cached_chunk_space", "POLICY_KEYS", "FAR_OBSERVATION"]
+
+#: the entries of a policy's tensordict, name -> default key (:meth:`ChunkPolicy.set_keys` renames them)
+POLICY_KEYS = {"observation": K.OBSERVATION, "pixels": K.PIXELS, "prev_action": K.PREV_ACTION,
+               "num_prev": K.NUM_PREV, "is_init": K.IS_INIT, "action_chunk": K.ACTION_CHUNK, "params": K.MP_PARAMS}
+#: default far-observation threshold, in normalised units ((obs - loc) / scale: demo standard deviations, or the
+#: normaliser's std floor): ordinary states lie within tens of them, a wrong unit or a glitch far beyond
+FAR_OBSERVATION = 1000.0
 
 #: what a policy does when an input or its output chunk is not finite: raise a ValueError, or hold the last
 #: commanded action (with a NonFiniteActionWarning)
@@ -145,6 +160,40 @@ def normalize_inputs(normalizer: Normalizer, prev_dt: float, obs: torch.Tensor |
     return obs, init_pos, init_vel
 
 
+def chunk_spec(key, horizon: int, normalizer: Normalizer) -> Composite:
+    """The space of an env-scale chunk: ``Composite({key: Bounded((H, D))})`` bounded by the demo action range
+    (``normalizer.action_min/max``), the bounds :meth:`ChunkPolicy.forward` and
+    :class:`~torchrl_frmd.modules.ChunkOutput` clip to (``Bounded``'s projection).
+
+    Examples:
+        >>> spec = chunk_spec("action_chunk", 12, Normalizer.identity(5, 2))
+        >>> spec["action_chunk"].shape, spec["action_chunk"].space.high[0].tolist()
+        (torch.Size([12, 2]), [1.0, 1.0])
+        >>> bool(spec["action_chunk"].is_in(torch.zeros(12, 2))), bool(spec["action_chunk"].is_in(torch.full((12, 2), 2.)))
+        (True, False)
+    """
+    lo, hi = normalizer.action_min.float(), normalizer.action_max.float()
+    shape = (int(horizon), normalizer.action_dim)
+    return Composite({key: Bounded(low=lo.expand(shape).clone(), high=hi.expand(shape).clone(), shape=shape,
+                                   dtype=torch.float32, device=lo.device)})
+
+
+def cached_chunk_space(owner: nn.Module, key, horizon: int, normalizer: Normalizer):
+    """``(spec, low, high)``: :func:`chunk_spec` and its bounds, cached on ``owner`` and rebuilt only when the key,
+    the horizon or the normaliser's bounds (their storage or an in-place write, e.g. ``load_state_dict``) change."""
+    cached = owner.__dict__.get("_space")
+    if cached is not None and torch.compiler.is_compiling():  # built by the eager recording pass (fastpath)
+        return cached[1:]
+    lo, hi = normalizer.action_min, normalizer.action_max
+    sig = (key, horizon, lo.data_ptr(), hi.data_ptr(), lo._version, hi._version)
+    if cached is None or cached[0] != sig:
+        spec = chunk_spec(key, horizon, normalizer)
+        space = spec[key].space
+        cached = (sig, spec, space.low, space.high)
+        object.__setattr__(owner, "_space", cached)
+    return cached[1:]
+
+
 class ChunkPolicy(TensorDictModuleBase):
     """Base class: raw env tensordict in, env-scale ``"action_chunk"`` out.
 
@@ -160,32 +209,84 @@ class ChunkPolicy(TensorDictModuleBase):
         default_interaction_type: what ``interaction_type() is None`` means for the initial noise.
         on_nonfinite: ``"raise"`` (default) a ``ValueError`` for a NaN/inf input or chunk, or ``"hold"``: repeat
             the last commanded action for the affected batch elements and warn (module docstring).
+        far_observation: warn (:class:`~torchrl_frmd.screen.FarObservationWarning`) when an observation lies more
+            than this many normalised units out (default :data:`FAR_OBSERVATION`); ``None`` turns it off.
 
     Attributes:
         deterministic_latent: the initial latent under ``DETERMINISTIC``: ``"fixed"`` (default, a typical draw,
             :func:`fixed_latent`) or ``"zero"`` (the prior's mode; the behaviour before 2026-12-15). Set it with
             :meth:`set_deterministic_latent`.
+        obs_frames: the observation history length m the network was built for (``None``: any); a ``(*B, S)``
+            observation is a single frame, accepted only when m = 1.
         check_finite: screen every call's inputs and chunk (default True). Turning it off exists only to measure
             what the screen costs (``benchmarks/bench_latency.py --check-cost``); a policy without it can emit NaN.
     """
 
     deterministic_latent: str = "fixed"
     check_finite: bool = True
+    obs_frames: int | None = None
+    horizon: int
 
     def __init__(self, normalizer: Normalizer, dt: float, *, use_state: bool = True, use_pixels: bool = False,
                  clip: bool = True, default_interaction_type: InteractionType = InteractionType.RANDOM,
-                 writes_params: bool = True, on_nonfinite: str = "raise"):
+                 writes_params: bool = True, on_nonfinite: str = "raise",
+                 far_observation: float | None = FAR_OBSERVATION):
         super().__init__()
         self.on_nonfinite = on_nonfinite
+        self.far_observation = None if far_observation is None else float(far_observation)
         self.upsample = 1
         self.normalizer = normalizer
         self.dt = float(dt)
         self.use_state, self.use_pixels, self.clip = use_state, use_pixels, clip
         self.default_interaction_type = default_interaction_type
         self.generator: torch.Generator | None = None
-        self.in_keys = ([K.OBSERVATION] if use_state else []) + ([K.PIXELS] if use_pixels else []) + [
-            K.PREV_ACTION, K.NUM_PREV]
-        self.out_keys = [K.ACTION_CHUNK] + ([K.MP_PARAMS] if writes_params else [])
+        self.writes_params = writes_params
+        self._keys = dict(POLICY_KEYS)
+        self._refresh_keys()
+
+    def _refresh_keys(self) -> None:
+        k = self._keys
+        self.in_keys = ([k["observation"]] if self.use_state else []) + ([k["pixels"]] if self.use_pixels else []) + [
+            k["prev_action"], k["num_prev"]]
+        self.out_keys = [k["action_chunk"]] + ([k["params"]] if self.writes_params else [])
+
+    def set_keys(self, **keys) -> "ChunkPolicy":
+        """Rename entries (``observation``, ``pixels``, ``prev_action``, ``num_prev``, ``is_init``, ``action_chunk``,
+        ``params``) as ``LossModule.set_keys`` does: ``None`` restores the default, an unknown name raises a
+        ``ValueError``; ``in_keys``, ``out_keys``, :attr:`spec` and :meth:`sequential` follow. Returns ``self``.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_frmd.networks import MPDDenoiser
+            >>> from torchrl_frmd.teacher import MPDTeacher
+            >>> t = MPDTeacher(MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32), Normalizer.identity(5, 2), dt=0.1)
+            >>> t.set_keys(observation="obs", action_chunk="my_chunk").in_keys[0], t.out_keys[0]
+            ('obs', 'my_chunk')
+            >>> list(t.spec.keys()), t.set_keys(observation=None).in_keys[0]
+            (['my_chunk'], 'observation')
+        """
+        unknown = set(keys) - set(POLICY_KEYS)
+        if unknown:
+            raise ValueError(f"{type(self).__name__} has no entries {sorted(unknown)}; its entries are "
+                             f"{sorted(POLICY_KEYS)}")
+        self._keys.update({n: POLICY_KEYS[n] if v is None else v for n, v in keys.items()})
+        self._refresh_keys()
+        return self
+
+    def key(self, name: str):
+        """The key of the entry ``name`` (:meth:`set_keys`)."""
+        return self._keys[name]
+
+    @property
+    def spec(self) -> Composite:
+        """``Composite({action_chunk key: Bounded((k·H, D))})`` by the demo action range (:func:`chunk_spec`), the
+        space the emitted chunk is projected onto when ``clip`` is on."""
+        return self._chunk_space()[0]
+
+    def _chunk_space(self):
+        """``(spec, low, high)`` of :func:`cached_chunk_space`."""
+        return cached_chunk_space(self, self._keys["action_chunk"], self.upsample * int(self.horizon),
+                                  self.normalizer)
 
     @property
     def on_nonfinite(self) -> str:
@@ -237,6 +338,19 @@ class ChunkPolicy(TensorDictModuleBase):
         self.generator = torch.Generator().manual_seed(int(seed))
         return self
 
+    def deterministic_now(self) -> bool:
+        """Whether the current interaction type draws no noise (:data:`ZERO_NOISE_TYPES`; no context means
+        ``default_interaction_type``)."""
+        mode = interaction_type()
+        return (self.default_interaction_type if mode is None else mode) in ZERO_NOISE_TYPES
+
+    def unit_latents(self, shapes, device, *, seeded: bool = True) -> tuple:
+        """Unit latents of ``shapes``, drawn as :func:`initial_noise` draws them now (from :meth:`set_seed`'s
+        generator when ``seeded``): the random inputs of the compiled graph."""
+        gen = self.generator if seeded else None
+        return tuple(initial_noise(s, 1.0, device=device, generator=gen, default=self.default_interaction_type,
+                                   deterministic=self.deterministic_latent) for s in shapes)
+
     def noise(self, shape, sigma_max: float, like: torch.Tensor) -> torch.Tensor:
         """Every random draw of a call goes through here: ``sigma_max`` times a unit latent of ``shape``."""
         feed = self._latent_feed
@@ -248,36 +362,14 @@ class ChunkPolicy(TensorDictModuleBase):
     # -- wiring --------------------------------------------------------------------------------------
     def raw_inputs(self, tensordict: TensorDictBase):
         """Raw ``(observation (B, m, S), pixels, prev_action (B, 2, D), num_prev (B, 1), is_init (B, 1) or None,
-        batch)``, batch dims flattened to one.
+        batch)``, batch dims flattened to one, read from the policy's keys.
 
-        Validates what needs no arithmetic: every key is present, and every width is the trained one (a
-        ``KeyError`` / ``ValueError`` naming the key and the expected shape). Values are screened later.
+        Validates what needs no arithmetic (:func:`~torchrl_frmd.screen.read_inputs`, the check every path shares):
+        every key is present, and every shape is the trained one. Values are screened later.
         """
-        batch = tensordict.batch_size
-        flat = tensordict.reshape(-1) if len(batch) != 1 else tensordict
-        S, D = self.normalizer.obs_dim, self.normalizer.action_dim
-        obs = pix = None
-        if self.use_state:
-            obs = require(flat, K.OBSERVATION, f"(*B, m, {S}) raw state observations (the env's CatFrames "
-                                                "history)")
-            if obs.ndim not in (2, 3) or obs.shape[-1] != S:
-                raise ValueError(f"{K.OBSERVATION!r} has shape {tuple(obs.shape)} (batch dims flattened), expected "
-                                 f"(B, m, {S}) or (B, {S}): the policy was trained on {S} observation features")
-            if obs.ndim == 2:  # (B, S) -> a single frame
-                obs = obs.unsqueeze(1)
-        if self.use_pixels:
-            pix = require(flat, K.PIXELS, "(*B, m, 3, h, w) uint8 images")
-        prev = require(flat, K.PREV_ACTION, f"(*B, 2, {D}) env-scale [a_(t-2), a_(t-1)]: build the env with "
-                                             "torchrl_frmd.envs.make_env (its PreviousActions transform records "
-                                             "the commanded actions)")
-        if prev.ndim != 3 or prev.shape[1:] != (2, D):
-            raise ValueError(f"{K.PREV_ACTION!r} has shape {tuple(prev.shape)} (batch dims flattened), expected "
-                             f"(B, 2, {D}): the last two commanded actions of the {D}-dim action space")
-        num_prev = require(flat, K.NUM_PREV, "(*B, 1) int64 count of valid previous actions in [0, 2]")
-        if num_prev.numel() != prev.shape[0] or num_prev.is_complex() or num_prev.dtype == torch.bool:
-            raise ValueError(f"{K.NUM_PREV!r} has shape {tuple(num_prev.shape)} and dtype {num_prev.dtype}, expected "
-                             f"({prev.shape[0]}, 1) integer counts in [0, 2]")
-        return obs, pix, prev, num_prev, flat.get(K.IS_INIT, None), batch
+        return read_inputs(tensordict, self._keys, obs_dim=self.normalizer.obs_dim,
+                           action_dim=self.normalizer.action_dim, frames=self.obs_frames, use_state=self.use_state,
+                           use_pixels=self.use_pixels)
 
     def _normalize(self, obs, pix, prev, num_prev, is_init=None):
         """Raw tensors -> normalised ``(observation, pixels, init_pos, init_vel)`` (:func:`normalize_inputs`)."""
@@ -292,7 +384,8 @@ class ChunkPolicy(TensorDictModuleBase):
         return (*self._normalize(obs, pix, prev, num_prev, is_init), batch)
 
     def chunk_from_raw(self, obs, pix, prev, num_prev, is_init=None):
-        """The whole tensor path: raw inputs -> (env-scale, clipped chunk (B, H, D), ProDMP params or None).
+        """The whole tensor path: raw inputs -> (env-scale chunk (B, H, D) projected onto :attr:`spec`, ProDMP params
+        or None, the normalised observation or None).
 
         This is what :meth:`compile` turns into one graph; random draws come from :meth:`noise`.
         """
@@ -303,55 +396,49 @@ class ChunkPolicy(TensorDictModuleBase):
             chunk_n, _ = self.prodmp_decoder().decode_upsampled(params, init_pos, init_vel, self.upsample,
                                                                 velocities=False)
         chunk = self.normalizer.unnormalize_action(chunk_n)
-        if self.clip:
-            chunk = torch.clamp(chunk, self.normalizer.action_min, self.normalizer.action_max)
-        return chunk, params
+        if self.clip:  # Bounded.project of the spec (a clamp to the demo range)
+            _, low, high = self._chunk_space()
+            chunk = torch.clamp(chunk, low, high)
+        return chunk, params, obs_n
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         obs, pix, prev, num_prev, is_init, batch = self.raw_inputs(tensordict)
         fast = self._fast
         if fast is not None:
-            chunk, params, screen = fast(self, obs, pix, prev, num_prev, is_init)  # screen: None when not checked
+            chunk, params, obs_n, screen = fast(self, obs, pix, prev, num_prev, is_init)  # screen: None if unchecked
         else:
-            chunk, params = self.chunk_from_raw(obs, pix, prev, num_prev, is_init)
-            screen = screen_values(obs, prev, num_prev, chunk) if self.check_finite else None
-        ok = screen is None or screen_passes(*screen)
-        if not ok:  # something is NaN/inf or out of range: name it, then raise or hold
-            chunk = self._refuse_or_hold(obs, prev, num_prev, is_init, chunk, batch)
+            chunk, params, obs_n = self.chunk_from_raw(obs, pix, prev, num_prev, is_init)
+            screen = screen_values(obs_n, prev, num_prev, chunk) if self.check_finite else None
+        if screen is not None:
+            ok, far = screen_passes(screen, self.far_observation)
+            if not ok or far:  # something is NaN/inf, out of range or far out: name it, then warn, raise or hold
+                chunk = self._refuse_or_hold(obs, obs_n, prev, num_prev, is_init, chunk, batch)
         if len(batch) != 1:  # the batch dims were flattened to one
             chunk = chunk.reshape(*batch, *chunk.shape[1:])
             params = None if params is None else params.reshape(*batch, *params.shape[1:])
-        tensordict.set(K.ACTION_CHUNK, chunk)
-        if params is not None and K.MP_PARAMS in self.out_keys:
-            tensordict.set(K.MP_PARAMS, params)
+        tensordict.set(self._keys["action_chunk"], chunk)
+        if params is not None and self.writes_params:
+            tensordict.set(self._keys["params"], params)
         return tensordict
 
-    def _refuse_or_hold(self, obs, prev, num_prev, is_init, chunk, batch) -> torch.Tensor:
-        """The slow path of a failed screen: find the bad batch elements exactly, then raise or hold."""
-        n = prev.shape[0]
-        count = num_prev.reshape(n)
-        bad_count = ~((count >= 0) & (count <= 2))  # NaN counts included
-        if bad_count.any():  # a bug upstream, not a sensor glitch: never held
-            raise ValueError(f"{K.NUM_PREV!r} must count the valid previous actions, an integer in [0, 2] "
-                             f"(PreviousActions caps it at 2); got {count[bad_count].tolist()} at batch elements "
-                             f"{where(bad_count, batch)}")
-        bad = {K.OBSERVATION: nonfinite_rows(obs), K.PREV_ACTION: nonfinite_rows(prev)}
-        bad_in = bad[K.PREV_ACTION] if obs is None else bad[K.OBSERVATION] | bad[K.PREV_ACTION]
-        bad_out = nonfinite_rows(chunk) & ~bad_in
-        rows = bad_in | bad_out
-        if not rows.any():  # the screen's sum overflowed on huge but finite values: nothing is wrong
+    def _refuse_or_hold(self, obs, obs_n, prev, num_prev, is_init, chunk, batch) -> torch.Tensor:
+        """The slow path of a failed screen: the shared diagnosis (:func:`~torchrl_frmd.screen.input_report`, then
+        :func:`~torchrl_frmd.screen.chunk_report`), then raise (:func:`~torchrl_frmd.screen.refusal`) or hold."""
+        bad_in, parts = input_report(obs, obs_n, prev, num_prev, batch, self._keys, self.far_observation)
+        hold = self.on_nonfinite == "hold"
+        if parts and not hold:  # the inputs are named first, as PolicyInputs does before any chunk exists
+            raise ValueError(refusal(parts))
+        bad_out, out_parts = chunk_report(chunk, obs, batch, bad_in)
+        parts = parts + out_parts
+        if not parts:  # far but finite, or the screen's sum overflowed on huge finite values
             return chunk
-        parts = [f"{key!r} is NaN or inf at batch elements {where(mask, batch)}"
-                 for key, mask in bad.items() if mask is not None and mask.any()]
-        if bad_out.any():
-            big = "" if obs is None else f": its largest |observation| is {obs[bad_out].abs().max().item():.3g}"
-            parts.append(f"the chunk it computed from finite inputs is NaN or inf at batch elements "
-                         f"{where(bad_out, batch)} (an input far outside the training data{big})")
+        if not hold:
+            raise ValueError(refusal(parts))
+        rows = bad_out if bad_in is None else (bad_in if bad_out is None else bad_in | bad_out)
         what = "; ".join(parts)
-        if self.on_nonfinite == "raise":
-            raise ValueError(f"{type(self).__name__} refuses to emit an action: {what}. Fix the input, or build the "
-                             "policy with on_nonfinite='hold' to hold the last commanded action instead")
+        n = prev.shape[0]
         held = prev[:, -1]  # (B, D) env scale: the last commanded action
+        count = num_prev.reshape(n)
         fresh = count < 1 if is_init is None else (count < 1) | is_init.reshape(n).bool()
         cannot = rows & (fresh | nonfinite_rows(held))
         if cannot.any():
@@ -413,7 +500,7 @@ class ChunkPolicy(TensorDictModuleBase):
         return {}
 
     # -- deployment fast path ------------------------------------------------------------------------
-    _fast = None  # the compiled whole call (_CompiledCall), or None (eager); never a submodule/state_dict entry
+    _fast = None  # the compiled whole call (fastpath.CompiledCall), or None (eager); never a submodule/state_dict entry
     _latent_feed = None  # set only while the compiled graph runs or is traced
 
     def compile(self, backend: str | None = None, **compile_kwargs) -> "ChunkPolicy":
@@ -451,7 +538,7 @@ class ChunkPolicy(TensorDictModuleBase):
         if backend is None:
             param = next(iter(self.parameters()), None)
             backend = "jit" if param is None or param.device.type == "cpu" else "inductor"
-        object.__setattr__(self, "_fast", _CompiledCall(backend, compile_kwargs))
+        object.__setattr__(self, "_fast", CompiledCall(backend, compile_kwargs))
         return self
 
     def eager(self) -> "ChunkPolicy":
@@ -460,126 +547,9 @@ class ChunkPolicy(TensorDictModuleBase):
         return self
 
 
-class _LatentFeed:
-    """Hands out the graph's latent inputs in order (or, when recording, zeros of the requested shapes)."""
-
-    def __init__(self, latents=None, device=None):
-        self.latents, self.device, self.shapes, self.i = latents, device, [], 0
-
-    def take(self, shape) -> torch.Tensor:
-        shape = tuple(int(n) for n in shape)
-        if self.latents is None:  # recording pass: remember the shape, return a placeholder
-            self.shapes.append(shape)
-            return torch.zeros(shape, device=self.device)
-        z = self.latents[self.i]
-        if tuple(z.shape) != shape:
-            raise RuntimeError(f"latent {self.i} has shape {tuple(z.shape)}, the graph asks for {shape}")
-        self.i += 1
-        return z
-
-
-class _WholeCall(nn.Module):
-    """``chunk_from_raw`` with positional tensor inputs and the latents as explicit inputs (traceable).
-
-    Returns ``(chunk, total, lo, hi, params)``, leaving out the screen's values
-    (:func:`~torchrl_frmd.screen.screen_values`) when the policy's ``check_finite`` is off and ``params`` when
-    the policy has none: a graph cannot raise on data, so the values come out and the caller raises or holds.
-    """
-
-    def __init__(self, policy: ChunkPolicy, layout: tuple[bool, bool, bool], check: bool):
-        super().__init__()
-        self.policy = policy  # a submodule here (the tracer needs the weights as parameters); this wrapper
-        # itself lives outside the policy's module tree (ChunkPolicy._fast), so state_dict() is unchanged
-        self.layout, self.check = layout, check
-
-    def forward(self, *flat):
-        it = iter(flat)
-        obs = next(it) if self.layout[0] else None
-        pix = next(it) if self.layout[1] else None
-        prev, num_prev = next(it), next(it)
-        is_init = next(it) if self.layout[2] else None
-        latents = list(it)
-        policy = self.policy
-        object.__setattr__(policy, "_latent_feed", _LatentFeed(latents))
-        try:
-            chunk, params = policy.chunk_from_raw(obs, pix, prev, num_prev, is_init)
-        finally:
-            object.__setattr__(policy, "_latent_feed", None)
-        out = (chunk, *screen_values(obs, prev, num_prev, chunk)) if self.check else (chunk,)
-        return out + ((params,) if params is not None else ())
-
-
-class _CompiledCall:
-    """One compiled graph of :class:`_WholeCall` per input-shape signature, plus its latent shapes."""
-
-    def __init__(self, backend: str, compile_kwargs: dict):
-        self.backend, self.compile_kwargs = backend, dict(compile_kwargs)
-        self._cache: dict = {}
-
-    def _build(self, policy: ChunkPolicy, obs, pix, prev, num_prev, is_init, check: bool):
-        feed = _LatentFeed(device=prev.device)  # recording pass: which random draws does one call make?
-        object.__setattr__(policy, "_latent_feed", feed)
-        try:
-            with torch.no_grad():
-                policy.chunk_from_raw(obs, pix, prev, num_prev, is_init)
-        finally:
-            object.__setattr__(policy, "_latent_feed", None)
-        shapes = feed.shapes
-        module = _WholeCall(policy, (obs is not None, pix is not None, is_init is not None), check).eval()
-        example = present_inputs(obs, pix, prev, num_prev, is_init) + tuple(torch.zeros(s, device=prev.device)
-                                                                      for s in shapes)
-        if self.backend == "jit":
-            fn = trace_frozen(module, example)
-        else:
-            kw = {"dynamic": False, **self.compile_kwargs}
-            fn = torch.compile(module, backend=self.backend, **kw)
-        return fn, shapes
-
-    def __call__(self, policy: ChunkPolicy, obs, pix, prev, num_prev, is_init=None):
-        """``(chunk, params or None, the screen's values or None)`` of one call."""
-        mode = interaction_type()
-        zero = (policy.default_interaction_type if mode is None else mode) in ZERO_NOISE_TYPES
-        check = bool(policy.check_finite)
-        # the number of draws may depend on the exploration type (e.g. DDPM injects noise only when random);
-        # the key is built from shapes/dtypes directly: this runs on every call, so it stays a few microseconds
-        key = (None if obs is None else (obs.shape, obs.dtype), None if pix is None else (pix.shape, pix.dtype),
-               prev.shape, prev.dtype, prev.device, num_prev.shape, num_prev.dtype,
-               None if is_init is None else is_init.shape, zero, zero and policy.deterministic_latent, check,
-               policy.upsample)
-        entry = self._cache.get(key)
-        if entry is None:
-            fn, shapes = self._build(policy, obs, pix, prev, num_prev, is_init, check)
-            fixed = tuple(initial_noise(s, 1.0, device=prev.device, default=policy.default_interaction_type,
-                                        deterministic=policy.deterministic_latent)
-                          for s in shapes) if zero else None  # reused: the graph never writes into its inputs
-            entry = self._cache[key] = (fn, shapes, fixed)
-        fn, shapes, latents = entry
-        if latents is None:
-            latents = tuple(initial_noise(s, 1.0, device=prev.device, generator=policy.generator,
-                                          default=policy.default_interaction_type,
-                                          deterministic=policy.deterministic_latent) for s in shapes)
-        out = fn(*present_inputs(obs, pix, prev, num_prev, is_init), *latents)
-        screen = tuple(out[1:4]) if check else None  # (total, lo, hi)
-        rest = out[4:] if check else out[1:]
-        return out[0], (rest[0] if rest else None), screen
-
-
-def trace_frozen(module: nn.Module, example: tuple):
-    """``torch.jit.freeze(torch.jit.trace(module, example))`` without autograd. The tracer's warnings are
-    silenced: python-float constants and shape checks are baked in, and callers re-trace per input signature."""
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore", torch.jit.TracerWarning)
-        return torch.jit.freeze(torch.jit.trace(module, example, check_trace=False))
-
-
 def _like(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     """``t`` reshaped to ``ref``'s shape, without a reshape op when it already has it."""
     return t if t.shape == ref.shape else t.reshape(ref.shape)
-
-
-def present_inputs(*tensors) -> tuple:
-    """The given inputs in order, without the absent (``None``) ones: the positional layout of the graph."""
-    return tuple(t for t in tensors if t is not None)
 
 
 def checkpoint_weights(ckpt: dict, *, use_ema: bool = True) -> dict:

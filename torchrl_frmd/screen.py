@@ -1,17 +1,26 @@
-"""The finite screen of a policy call: one cheap check on the hot path, and the exact diagnosis behind it.
+"""The checks of a policy call, shared by every policy path: one cheap screen on the hot path, and the exact
+diagnosis behind it.
 
-:class:`~torchrl_frmd.policy.ChunkPolicy` refuses what would make a NaN action (``docs/failure_modes.md``): a
-missing key (:func:`require`), a NaN/inf input or chunk, a ``num_prev`` outside [0, 2]. The hot path runs
-:func:`screen_values` -- one sum over the chunk and every input, and the range of the counts, also inside the compiled
-graph -- and :func:`screen_passes`; only a failed screen pays for :func:`nonfinite_rows` and :func:`where`, which
-name the bad batch elements. Pure torch; no TensorDict beyond the key lookup.
+:class:`~torchrl_frmd.policy.ChunkPolicy` (the single module and its compiled graph) and the parts of its
+composition (:class:`~torchrl_frmd.modules.PolicyInputs`, :class:`~torchrl_frmd.modules.ChunkOutput`) refuse the
+same inputs with the same messages because they call these functions (``docs/failure_modes.md``):
+
+* :func:`read_inputs`: a missing key or a wrong shape (width, frame count, ``num_prev`` shape), named;
+* :func:`screen_values` / :func:`screen_passes`: one sum over the chunk and the previous actions, the range and
+  integrality of the counts and the largest |normalised observation| -- also inside the compiled graph;
+* only a failed screen pays for :func:`input_report` / :func:`chunk_report` (which name the key and the batch
+  elements, :func:`refusal`), and an observation far outside the demo range for a :class:`FarObservationWarning`.
+
+Pure torch; no TensorDict beyond the key lookup.
 
 Examples:
     >>> import torch
-    >>> obs, prev, count, chunk = torch.zeros(2, 3), torch.zeros(2, 2, 1), torch.full((2, 1), 2), torch.zeros(2, 4, 1)
-    >>> total, lo, hi = screen_values(obs, prev, count, chunk)
-    >>> screen_passes(total, lo, hi), screen_passes(total * float("nan"), lo, hi)
-    (True, False)
+    >>> obs_n, prev, count, chunk = torch.zeros(2, 3), torch.zeros(2, 2, 1), torch.full((2, 1), 2), torch.zeros(2, 4, 1)
+    >>> values = screen_values(obs_n, prev, count, chunk)
+    >>> screen_passes(values), screen_passes(values * float("nan")), screen_passes(values + 200.0, far=100.0)
+    ((True, False), (False, False), (False, True))
+    >>> screen_passes(screen_values(obs_n, prev, torch.full((2, 1), 1.5), chunk))
+    (False, False)
     >>> where(nonfinite_rows(torch.tensor([[0.0], [float("inf")]])), torch.Size([2]))
     [1]
 """
@@ -19,11 +28,13 @@ Examples:
 from __future__ import annotations
 
 import math
+import warnings
 
 import torch
 from tensordict import TensorDictBase
 
-__all__ = ["MissingKeyError", "require", "screen_values", "screen_passes", "nonfinite_rows", "where"]
+__all__ = ["MissingKeyError", "require", "read_inputs", "screen_values", "screen_passes", "FarObservationWarning",
+           "input_report", "chunk_report", "refusal", "nonfinite_rows", "where"]
 
 
 class MissingKeyError(KeyError):
@@ -42,25 +53,134 @@ def require(flat: TensorDictBase, key, expected: str) -> torch.Tensor:
     return value
 
 
-def screen_values(obs, prev, num_prev, chunk) -> tuple:
-    """The screen's values ``(total, lo, hi)``: one sum over the chunk and every input, and the range of the counts.
+def read_inputs(td: TensorDictBase, keys: dict, *, obs_dim: int, action_dim: int, frames: int | None,
+                use_state: bool, use_pixels: bool):
+    """The raw policy inputs of ``td``, batch dims flattened to one: ``(observation (N, m, S) or None, pixels or None,
+    prev_action (N, 2, D), num_prev, is_init or None, batch)``.
 
-    A NaN or inf anywhere makes the sum non-finite; the sum can also overflow on huge finite values, which only
-    sends the call down the exact slow path (a false alarm, never a miss). Six ops: this runs inside the compiled
-    graph too, which returns the three values beside the chunk (a graph cannot raise on data).
+    The structural checks of every policy path (the single module and :class:`~torchrl_frmd.modules.PolicyInputs`):
+    every key is present and every shape is the trained one -- a ``KeyError`` / ``ValueError`` naming the key, its
+    shape and the expected one. ``keys`` maps the entry names (``observation``, ``pixels``, ``prev_action``,
+    ``num_prev``, ``is_init``) to the tensordict keys; ``frames`` is the policy's observation history length m
+    (``None``: any). A single frame ``(*B, S)`` is accepted only by a one-frame policy (it is not a history).
     """
-    total = chunk.sum() + prev.sum()
-    if obs is not None:
-        total = total + obs.sum()
+    batch = td.batch_size
+    nb = len(batch)
+
+    def flat(t):
+        return t if nb == 1 else t.reshape(-1, *t.shape[nb:])
+
+    S, D = obs_dim, action_dim
+    obs = pix = None
+    if use_state:
+        m = "m" if frames is None else frames
+        obs = require(td, keys["observation"], f"(*B, m, {S}) raw state observations (m = {m} frames: the env's "
+                                               "CatFrames history)")
+        rest = tuple(obs.shape[nb:])
+        single = rest == (S,) and frames in (None, 1)
+        if not single and (len(rest) != 2 or rest[1] != S or (frames is not None and rest[0] != frames)):
+            accepted = f"(*B, {m}, {S})" + (f" or (*B, {S})" if frames in (None, 1) else "")
+            raise ValueError(f"{keys['observation']!r} has shape {tuple(obs.shape)} for batch {tuple(batch)}, "
+                             f"expected {accepted}: the policy was trained on {m} frame(s) of {S} observation "
+                             "features (build the env with torchrl_frmd.envs.make_env, whose CatFrames keeps them)")
+        obs = flat(obs)
+        if single:
+            obs = obs.unsqueeze(1)  # (N, S) -> a single frame (N, 1, S)
+    if use_pixels:
+        pix = flat(require(td, keys["pixels"], "(*B, m, 3, h, w) uint8 images"))
+    prev = require(td, keys["prev_action"], f"(*B, 2, {D}) env-scale [a_(t-2), a_(t-1)]: build the env with "
+                                            "torchrl_frmd.envs.make_env (its PreviousActions transform records "
+                                            "the commanded actions)")
+    if tuple(prev.shape[nb:]) != (2, D):
+        raise ValueError(f"{keys['prev_action']!r} has shape {tuple(prev.shape)} for batch {tuple(batch)}, expected "
+                         f"(*B, 2, {D}): the last two commanded actions of the {D}-dim action space")
+    prev = flat(prev)
+    num_prev = require(td, keys["num_prev"], "(*B, 1) int64 count of valid previous actions in [0, 2]")
+    if num_prev.numel() != prev.shape[0] or num_prev.is_complex() or num_prev.dtype == torch.bool:
+        raise ValueError(f"{keys['num_prev']!r} has shape {tuple(num_prev.shape)} and dtype {num_prev.dtype}, "
+                         f"expected (*B, 1) integer counts in [0, 2] for batch {tuple(batch)}")
+    is_init = td.get(keys["is_init"], None)
+    return obs, pix, prev, flat(num_prev), None if is_init is None else flat(is_init), batch
+
+
+def screen_values(obs_n, prev, num_prev, chunk=None) -> torch.Tensor:
+    """The screen's values, one (5,) tensor: ``[total, lo, hi, frac, peak]``.
+
+    ``total`` sums the chunk and the previous actions (a NaN or inf anywhere makes it non-finite; it can also
+    overflow on huge finite values, which only sends the call down the exact slow path: a false alarm, never a
+    miss); ``lo``/``hi`` are the range of the counts, ``frac`` their largest distance to an integer, ``peak`` the
+    largest |normalised observation| (NaN/inf for a non-finite one; compared with the far-observation threshold).
+    A handful of ops: this runs inside the compiled graph too, which returns the values beside the chunk (a graph
+    cannot raise on data).
+    """
+    total = prev.sum() if chunk is None else chunk.sum() + prev.sum()
+    zero = total.new_zeros(())
+    peak = zero if obs_n is None or obs_n.numel() == 0 else obs_n.abs().amax()
     if num_prev.numel() == 0:  # an empty batch (shapes are static in a graph)
-        return total, total.new_zeros(()), total.new_zeros(())
+        return torch.stack([total, zero, zero, zero, peak])
     lo, hi = torch.aminmax(num_prev)
-    return total, lo, hi
+    frac = (num_prev - num_prev.round()).abs().amax().to(total.dtype) if num_prev.is_floating_point() else zero
+    return torch.stack([total, lo.to(total.dtype), hi.to(total.dtype), frac, peak])
 
 
-def screen_passes(total: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> bool:
-    """Whether the values of :func:`screen_values` show a finite chunk and inputs, and counts in [0, 2] (NaN fails)."""
-    return math.isfinite(total.item()) and lo.item() >= 0 and hi.item() <= 2
+def screen_passes(values: torch.Tensor, far: float | None = None) -> tuple[bool, bool]:
+    """``(ok, far_hit)`` of :func:`screen_values`: finite inputs and chunk with integer counts in [0, 2] (NaN
+    fails), and whether an observation lies more than ``far`` normalised units out (``None``: never)."""
+    total, lo, hi, frac, peak = values.tolist()
+    ok = math.isfinite(total) and math.isfinite(peak) and lo >= 0 and hi <= 2 and frac == 0
+    return ok, far is not None and peak > far
+
+
+class FarObservationWarning(UserWarning):
+    """An observation lies far outside the demo range: the chunk is computed (and clipped), but is an
+    extrapolation the policy was never trained for (a sensor glitch, wrong units, another task's env)."""
+
+
+def input_report(obs, obs_n, prev, num_prev, batch, keys: dict, far: float | None):
+    """The exact diagnosis of the inputs, the same on every policy path: ``(bad rows (N,) or None, parts)``.
+
+    In this order: a count that is not an integer in [0, 2] raises a ``ValueError`` (a bug upstream, never held);
+    then the NaN/inf inputs are named with their batch elements (``parts``, for the caller to raise or hold);
+    then a :class:`FarObservationWarning` names the finite observations more than ``far`` normalised units out.
+    """
+    count = num_prev.reshape(-1)
+    bad_count = ~((count >= 0) & (count <= 2) & (count == count.round()))  # NaN counts included
+    if bad_count.any():
+        raise ValueError(f"{keys['num_prev']!r} must count the valid previous actions, an integer in [0, 2] "
+                         f"(PreviousActions caps it at 2); got {count[bad_count].tolist()} at batch elements "
+                         f"{where(bad_count, batch)}")
+    bad = {keys["observation"]: nonfinite_rows(obs), keys["prev_action"]: nonfinite_rows(prev)}
+    parts = [f"{key!r} is NaN or inf at batch elements {where(mask, batch)}"
+             for key, mask in bad.items() if mask is not None and mask.any()]
+    rows = bad[keys["prev_action"]] if obs is None else bad[keys["observation"]] | bad[keys["prev_action"]]
+    if far is not None and obs_n is not None and obs_n.numel():
+        peak = obs_n.abs().reshape(obs_n.shape[0], -1).amax(1)  # (N,)
+        hit = (peak > far) & ~rows
+        if hit.any():
+            warnings.warn(f"{keys['observation']!r} is far outside the demo range at batch elements "
+                          f"{where(hit, batch)}: up to {peak[hit].max().item():.3g} normalised units (the warning "
+                          f"threshold is {far:g}; set the policy's far_observation=None to silence it); the chunk "
+                          "is an extrapolation, clipped to the action bounds", FarObservationWarning, stacklevel=4)
+    return (rows if rows.any() else None), parts
+
+
+def chunk_report(chunk, obs, batch, known_bad=None) -> tuple[torch.Tensor | None, list]:
+    """``(rows, parts)`` naming the batch elements whose chunk is NaN/inf although their inputs were finite
+    (``known_bad``: the rows already named as bad inputs), with the largest |observation| of those rows."""
+    rows = nonfinite_rows(chunk)
+    if known_bad is not None:
+        rows = rows & ~known_bad
+    if not rows.any():
+        return None, []
+    big = "" if obs is None else f": its largest |observation| is {obs[rows].abs().max().item():.3g}"
+    return rows, [f"the chunk it computed from finite inputs is NaN or inf at batch elements {where(rows, batch)} "
+                  f"(an input far outside the training data{big})"]
+
+
+def refusal(parts: list) -> str:
+    """The one message of a refused call, on every policy path."""
+    return (f"the policy refuses to emit an action: {'; '.join(parts)}. Fix the input (a policy built with "
+            "on_nonfinite='hold' holds the last commanded action instead)")
 
 
 def nonfinite_rows(x: torch.Tensor | None) -> torch.Tensor | None:

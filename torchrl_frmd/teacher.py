@@ -38,7 +38,7 @@ from torchrl_frmd import edm
 from torchrl_frmd.modules import DenoisingSampler, policy_sequential
 from torchrl_frmd.networks import MPDDenoiser, conditioned_denoiser
 from torchrl_frmd.normalize import Normalizer
-from torchrl_frmd.policy import ChunkPolicy, checkpoint_dt
+from torchrl_frmd.policy import FAR_OBSERVATION, ChunkPolicy, checkpoint_dt
 
 __all__ = ["MPDTeacher", "SCHEDULES"]
 
@@ -77,6 +77,8 @@ class MPDTeacher(ChunkPolicy):
         on_nonfinite: ``"raise"`` (default) or ``"hold"`` the last commanded action when an input or the chunk
             is NaN/inf (:class:`~torchrl_frmd.policy.ChunkPolicy`).
         upsample: emit ``upsample * H`` positions at ``dt / upsample`` (:meth:`ChunkPolicy.set_upsample`).
+        far_observation: warn when an observation lies more than this many normalised units out of the demo
+            range (default ``FAR_OBSERVATION``; ``None``: off; :class:`~torchrl_frmd.policy.ChunkPolicy`).
 
     Examples:
         >>> import torch
@@ -100,11 +102,12 @@ class MPDTeacher(ChunkPolicy):
                  sigma_max: float = 10.0, rho: float = 7.0, use_pixels: bool | None = None,
                  use_state: bool | None = None, clip: bool = True,
                  default_interaction_type: InteractionType = InteractionType.RANDOM, on_nonfinite: str = "raise",
-                 upsample: int = 1):
+                 upsample: int = 1, far_observation: float | None = FAR_OBSERVATION):
         use_state = getattr(denoiser, "uses_state", True) if use_state is None else bool(use_state)
         use_pixels = getattr(denoiser, "uses_pixels", False) if use_pixels is None else bool(use_pixels)
         super().__init__(normalizer, dt, use_state=use_state, use_pixels=use_pixels, clip=clip,
-                         default_interaction_type=default_interaction_type, on_nonfinite=on_nonfinite)
+                         default_interaction_type=default_interaction_type, on_nonfinite=on_nonfinite,
+                         far_observation=far_observation)
         if getattr(denoiser, "uses_pixels", use_pixels) != use_pixels:
             raise ValueError(f"use_pixels={use_pixels} but the denoiser "
                              f"{'reads' if denoiser.uses_pixels else 'has no'} image input")
@@ -120,6 +123,7 @@ class MPDTeacher(ChunkPolicy):
         if hasattr(denoiser, "dt") and abs(float(denoiser.dt) - float(dt)) > 1e-9:
             raise ValueError(f"dt={dt} differs from the denoiser's ProDMP dt={denoiser.dt}")
         self.denoiser = denoiser
+        self.horizon, self.obs_frames = int(denoiser.horizon), getattr(denoiser, "obs_frames", None)
         self.configure(num_steps=num_steps, sampler=sampler, schedule=schedule, sigma_min=sigma_min,
                        sigma_max=sigma_max, rho=rho)
         self.set_upsample(upsample)

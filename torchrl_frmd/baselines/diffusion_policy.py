@@ -64,7 +64,7 @@ from torchrl.objectives import LossModule
 from torchrl_frmd import keys as K
 from torchrl_frmd.encoders import ObservationEncoder
 from torchrl_frmd.normalize import Normalizer
-from torchrl_frmd.policy import ZERO_NOISE_TYPES, ChunkPolicy
+from torchrl_frmd.policy import FAR_OBSERVATION, ZERO_NOISE_TYPES, ChunkPolicy
 
 __all__ = ["DDPMSchedule", "squaredcos_cap_v2_betas", "ConditionalUnet1D", "DiffusionUnet", "DiffusionPolicy",
            "DiffusionPolicyLoss", "DP_SIZES", "dp_size_for"]
@@ -365,6 +365,8 @@ class DiffusionPolicy(ChunkPolicy):
         sampler: ``"ddim"`` (default, eta = 0) or ``"ddpm"``.
         num_train_timesteps: T of the training schedule. clip: clip chunks to the demo action range.
         on_nonfinite: ``"raise"`` (default) or ``"hold"`` the last commanded action on a NaN/inf input or chunk.
+        far_observation: warn when an observation lies more than this many normalised units out of the demo
+            range (default ``FAR_OBSERVATION``; ``None``: off; :class:`~torchrl_frmd.policy.ChunkPolicy`).
 
     Examples:
         >>> import torch
@@ -373,22 +375,22 @@ class DiffusionPolicy(ChunkPolicy):
         >>> pol = DiffusionPolicy(DiffusionUnet(5, 2, down_dims=(16, 32, 64)), Normalizer.identity(5, 2), dt=0.1)
         >>> td = TensorDict({"observation": torch.randn(1, 3, 5), ("mp", "prev_action"): torch.zeros(1, 2, 2),
         ...                  ("mp", "num_prev"): torch.zeros(1, 1, dtype=torch.int64)}, [1])
-        >>> pol(td)["action_chunk"].shape, pol.nfe
-        (torch.Size([1, 12, 2]), 10)
+        >>> pol(td)["action_chunk"].shape, pol.nfe, pol.spec["action_chunk"].shape
+        (torch.Size([1, 12, 2]), 10, torch.Size([12, 2]))
     """
 
     def __init__(self, model: DiffusionUnet, normalizer: Normalizer, dt: float, *, num_steps: int = 10,
                  sampler: str = "ddim", num_train_timesteps: int = 100, clip: bool = True,
-                 on_nonfinite: str = "raise"):
+                 on_nonfinite: str = "raise", far_observation: float | None = FAR_OBSERVATION):
         super().__init__(normalizer, dt, use_state=model.uses_state, use_pixels=model.uses_pixels, clip=clip,
-                         writes_params=False, on_nonfinite=on_nonfinite)
+                         writes_params=False, on_nonfinite=on_nonfinite, far_observation=far_observation)
         if sampler not in ("ddim", "ddpm"):
             raise ValueError(f"sampler must be 'ddim' or 'ddpm', got {sampler!r}")
         self.model = model
         self.schedule = DDPMSchedule(num_train_timesteps)
         self.sampler, self.num_steps = sampler, int(num_steps)
         self.schedule.ddim_timesteps(self.num_steps)  # validates num_steps
-        self.horizon = model.horizon
+        self.horizon, self.obs_frames = model.horizon, model.obs_frames
 
     @property
     def nfe(self) -> int:
