@@ -55,6 +55,7 @@ from torch import nn
 from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase
 from tensordict.nn.probabilistic import interaction_type
+from tensordict.utils import unravel_key_list
 from torchrl.data import Bounded, Composite
 
 from torchrl_frmd import keys as K
@@ -169,7 +170,8 @@ def chunk_spec(key, horizon: int, normalizer: Normalizer) -> Composite:
         >>> spec = chunk_spec("action_chunk", 12, Normalizer.identity(5, 2))
         >>> spec["action_chunk"].shape, spec["action_chunk"].space.high[0].tolist()
         (torch.Size([12, 2]), [1.0, 1.0])
-        >>> bool(spec["action_chunk"].is_in(torch.zeros(12, 2))), bool(spec["action_chunk"].is_in(torch.full((12, 2), 2.)))
+        >>> leaf = spec["action_chunk"]
+        >>> bool(leaf.is_in(torch.zeros(12, 2))), bool(leaf.is_in(torch.full((12, 2), 2.0)))
         (True, False)
     """
     lo, hi = normalizer.action_min.float(), normalizer.action_max.float()
@@ -244,11 +246,40 @@ class ChunkPolicy(TensorDictModuleBase):
         self._keys = dict(POLICY_KEYS)
         self._refresh_keys()
 
+    def _names(self) -> tuple[list, list]:
+        """The entry names behind ``in_keys`` and ``out_keys``, in order."""
+        return ((["observation"] if self.use_state else []) + (["pixels"] if self.use_pixels else []) + [
+            "prev_action", "num_prev"], ["action_chunk"] + (["params"] if self.writes_params else []))
+
     def _refresh_keys(self) -> None:
-        k = self._keys
-        self.in_keys = ([k["observation"]] if self.use_state else []) + ([k["pixels"]] if self.use_pixels else []) + [
-            k["prev_action"], k["num_prev"]]
-        self.out_keys = [k["action_chunk"]] + ([k["params"]] if self.writes_params else [])
+        ins, outs = self._names()
+        self._in_keys = unravel_key_list([self._keys[n] for n in ins])
+        self._out_keys = self._out_keys_apparent = unravel_key_list([self._keys[n] for n in outs])
+
+    @property
+    def in_keys(self):
+        """The keys read (renamed by :meth:`set_keys`; assigning a list of the same length renames in order)."""
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, value) -> None:
+        self._assign_keys(value, 0)
+
+    @property
+    def out_keys(self):
+        """The keys written (renamed by :meth:`set_keys`; assigning a list of the same length renames in order)."""
+        return self._out_keys_apparent
+
+    @out_keys.setter
+    def out_keys(self, value) -> None:
+        self._assign_keys(value, 1)
+
+    def _assign_keys(self, value, which: int) -> None:
+        names, value = self._names()[which], unravel_key_list(list(value))
+        if len(value) != len(names):
+            raise ValueError(f"{type(self).__name__} {('reads', 'writes')[which]} {len(names)} entries {names}, got "
+                             f"{len(value)} keys {value}; rename entries with set_keys")
+        self.set_keys(**dict(zip(names, value)))
 
     def set_keys(self, **keys) -> "ChunkPolicy":
         """Rename entries (``observation``, ``pixels``, ``prev_action``, ``num_prev``, ``is_init``, ``action_chunk``,
