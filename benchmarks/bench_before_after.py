@@ -15,6 +15,7 @@ Usage::
 
     git worktree add /tmp/before <commit>           # the version to compare against
     python benchmarks/bench_before_after.py /tmp/before --iters 300 --json out.json
+    python benchmarks/bench_before_after.py /tmp/before --student RUN_DIR --teacher TEACHER_RUN   # trained weights
 """
 
 from __future__ import annotations
@@ -67,6 +68,17 @@ def build(pkg, arch: dict, steps: int, state: dict | None):
     return {"frmd_1": frmd, f"teacher_{steps}": mpd}, den.state_dict()
 
 
+def build_from_checkpoints(pkg, student: str, teacher: str | None, steps: int):
+    """FRMD from the ``student`` checkpoint (and the teacher at ``steps`` steps from ``teacher``) of package ``pkg``:
+    both versions load the same files, so they hold the same weights."""
+    actor = importlib.import_module(f"{pkg.__name__}.actor")
+    policies = {"frmd_1": actor.FRMDActor.from_checkpoint(student)}
+    if teacher is not None:
+        mpd = importlib.import_module(f"{pkg.__name__}.teacher")
+        policies[f"teacher_{steps}"] = mpd.MPDTeacher.from_checkpoint(teacher, num_steps=steps)
+    return policies
+
+
 def example(arch: dict):
     from tensordict import TensorDict
 
@@ -95,6 +107,9 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=10, help="teacher sampler steps")
     p.add_argument("--iters", type=int, default=300, help="timed calls per policy and version")
     p.add_argument("--warmup", type=int, default=30)
+    p.add_argument("--student", default=None, help="a trained FRMD checkpoint or run directory (instead of random "
+                                                  "weights of --arch)")
+    p.add_argument("--teacher", default=None, help="with --student: the teacher checkpoint or run directory")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     arch = {k: v for k, v in (kv.split("=") for kv in a.arch.split(","))}
@@ -104,8 +119,14 @@ def main(argv=None) -> int:
     import torchrl_frmd as after_pkg
     before_pkg, tmp = import_renamed(a.before)
     try:
-        after, state = build(after_pkg, arch, a.steps, None)
-        before, _ = build(before_pkg, arch, a.steps, state)
+        if a.student is not None:
+            after = build_from_checkpoints(after_pkg, a.student, a.teacher, a.steps)
+            before = build_from_checkpoints(before_pkg, a.student, a.teacher, a.steps)
+            norm = after["frmd_1"].normalizer
+            arch.update(obs_dim=norm.obs_dim, action_dim=norm.action_dim)
+        else:
+            after, state = build(after_pkg, arch, a.steps, None)
+            before, _ = build(before_pkg, arch, a.steps, state)
         td = example(arch)
         with torch.inference_mode(), set_exploration_type(ExplorationType.DETERMINISTIC):
             for name in after:  # the two versions give the same chunk from the same weights

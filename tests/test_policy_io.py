@@ -274,3 +274,14 @@ def test_a_nonfinite_chunk_gets_the_same_message_on_both_paths():
     got = {name: _refusal(path, _td()) for name, path in [("single", actor), ("composed", actor.sequential())]}
     assert got["single"] == got["composed"]
     assert "the chunk it computed from finite inputs is NaN or inf at batch elements [0, 1, 2, 3]" in got["single"][1]
+
+
+@pytest.mark.parametrize("module", ["policy", "modules", "actor", "teacher", "baselines.diffusion_policy", "screen"])
+def test_every_public_policy_class_has_a_runnable_example(module):
+    """``docs/api.md`` shows each public class's ``Examples:`` (``docs/make_api.py``); the package's doctests run them."""
+    import importlib
+    import inspect
+
+    mod = importlib.import_module(f"torchrl_frmd.{module}")
+    classes = [n for n in mod.__all__ if inspect.isclass(getattr(mod, n))]
+    assert classes and [n for n in classes if "\n    Examples:\n" not in (getattr(mod, n).__doc__ or "")] == []

@@ -17,7 +17,7 @@ from torch import nn
 
 from torchrl_frmd.screen import screen_values
 
-__all__ = ["CompiledCall", "LatentFeed", "trace_frozen", "present_inputs"]
+__all__ = ["trace_frozen", "present_inputs"]  # CompiledCall is reached through ChunkPolicy.compile
 
 
 class LatentFeed:

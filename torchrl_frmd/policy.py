@@ -83,7 +83,24 @@ ON_NONFINITE = ("raise", "hold")
 
 
 class NonFiniteActionWarning(RuntimeWarning):
-    """A policy held the last commanded action because an input or its chunk was NaN or inf."""
+    """A policy held the last commanded action because an input or its chunk was NaN or inf.
+
+    Examples:
+        >>> import warnings
+        >>> from tensordict import TensorDict
+        >>> from torchrl_frmd.networks import MPDDenoiser
+        >>> from torchrl_frmd.teacher import MPDTeacher
+        >>> net = MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32)
+        >>> t = MPDTeacher(net, Normalizer.identity(5, 2), dt=0.1, num_steps=2, on_nonfinite="hold").eval()
+        >>> td = TensorDict({"observation": torch.full((2, 3, 5), float("nan")),
+        ...                  ("mp", "prev_action"): torch.full((2, 2, 2), 0.25),
+        ...                  ("mp", "num_prev"): torch.full((2, 1), 2)}, [2])
+        >>> with warnings.catch_warnings(record=True) as caught:
+        ...     warnings.simplefilter("always")
+        ...     chunk = t(td)["action_chunk"]
+        >>> caught[0].category.__name__, chunk.unique().tolist()
+        ('NonFiniteActionWarning', [0.25])
+    """
 
 #: interaction types under which every sampler is deterministic (the fixed initial latent, no injected noise)
 ZERO_NOISE_TYPES = (InteractionType.DETERMINISTIC, InteractionType.MODE, InteractionType.MEAN,
@@ -213,6 +230,20 @@ class ChunkPolicy(TensorDictModuleBase):
             the last commanded action for the affected batch elements and warn (module docstring).
         far_observation: warn (:class:`~torchrl_frmd.screen.FarObservationWarning`) when an observation lies more
             than this many normalised units out (default :data:`FAR_OBSERVATION`); ``None`` turns it off.
+
+    Examples:
+        A policy is its :meth:`_generate` (normalised inputs -> normalised chunk); the base does the rest:
+
+        >>> from tensordict import TensorDict
+        >>> class Hold(ChunkPolicy):  # repeats the last action: init_pos over the whole chunk
+        ...     horizon = 4
+        ...     def _generate(self, observation, pixels, init_pos, init_vel):
+        ...         return init_pos[:, None].expand(-1, self.horizon, -1)
+        >>> pol = Hold(Normalizer.identity(5, 2), dt=0.1, writes_params=False).set_keys(action_chunk="plan")
+        >>> td = TensorDict({"observation": torch.zeros(1, 1, 5), ("mp", "prev_action"): torch.full((1, 2, 2), 0.5),
+        ...                  ("mp", "num_prev"): torch.full((1, 1), 2)}, [1])
+        >>> pol(td)["plan"][0].tolist(), pol.in_keys[0], pol.spec["plan"].shape
+        ([[0.5, 0.5], [0.5, 0.5], [0.5, 0.5], [0.5, 0.5]], 'observation', torch.Size([4, 2]))
 
     Attributes:
         deterministic_latent: the initial latent under ``DETERMINISTIC``: ``"fixed"`` (default, a typical draw,

@@ -38,7 +38,16 @@ __all__ = ["MissingKeyError", "require", "read_inputs", "screen_values", "screen
 
 
 class MissingKeyError(KeyError):
-    """A ``KeyError`` whose message prints as written (``KeyError`` quotes it)."""
+    """A ``KeyError`` whose message prints as written (``KeyError`` quotes it).
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> try:
+        ...     require(TensorDict({"a": torch.zeros(2)}, [2]), "observation", "(*B, m, S) states")
+        ... except MissingKeyError as err:
+        ...     str(err)
+        "the policy needs 'observation': (*B, m, S) states; the tensordict has 'a'"
+    """
 
     def __str__(self) -> str:
         return str(self.args[0])
@@ -133,7 +142,18 @@ def screen_passes(values: torch.Tensor, far: float | None = None) -> tuple[bool,
 
 class FarObservationWarning(UserWarning):
     """An observation lies far outside the demo range: the chunk is computed (and clipped), but is an
-    extrapolation the policy was never trained for (a sensor glitch, wrong units, another task's env)."""
+    extrapolation the policy was never trained for (a sensor glitch, wrong units, another task's env).
+
+    Examples:
+        >>> keys = {"observation": "observation", "prev_action": "prev", "num_prev": "count"}
+        >>> obs_n = torch.zeros(3, 2, 4)
+        >>> obs_n[1, 0, 2] = 5e3  # normalised units
+        >>> with warnings.catch_warnings(record=True) as caught:
+        ...     warnings.simplefilter("always")
+        ...     _ = input_report(obs_n, obs_n, torch.zeros(3, 2, 1), torch.ones(3, 1), torch.Size([3]), keys, 1e3)
+        >>> caught[0].category.__name__, "batch elements [1]" in str(caught[0].message)
+        ('FarObservationWarning', True)
+    """
 
 
 def input_report(obs, obs_n, prev, num_prev, batch, keys: dict, far: float | None):
