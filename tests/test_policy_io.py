@@ -278,7 +278,7 @@ def test_a_nonfinite_chunk_gets_the_same_message_on_both_paths():
 
 @pytest.mark.parametrize("module", ["policy", "modules", "actor", "teacher", "baselines.diffusion_policy", "screen"])
 def test_every_public_policy_class_has_a_runnable_example(module):
-    """``docs/api.md`` shows each public class's ``Examples:`` (``docs/make_api.py``); the package's doctests run them."""
+    """``docs/api.md`` shows each public class's ``Examples:`` (``docs/make_api.py``); the doctests run them."""
     import importlib
     import inspect
 

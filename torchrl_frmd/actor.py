@@ -38,7 +38,8 @@ from tensordict.nn import InteractionType, TensorDictSequential
 from torchrl_frmd.modules import ConsistencyHead, policy_sequential
 from torchrl_frmd.networks import ConsistencyModel, conditioned_denoiser
 from torchrl_frmd.normalize import Normalizer
-from torchrl_frmd.policy import FAR_OBSERVATION, ChunkPolicy
+from torchrl_frmd.policy import ChunkPolicy
+from torchrl_frmd.screen import FAR_OBSERVATION
 
 __all__ = ["ConsistencyModel", "FRMDActor", "multistep_sigmas"]
 

@@ -41,7 +41,7 @@ class LatentFeed:
 class _WholeCall(nn.Module):
     """``chunk_from_raw`` with positional tensor inputs and the latents as explicit inputs (traceable).
 
-    Returns ``(chunk, screen, params, obs_n)``, leaving out the screen's values
+    Returns ``(chunk, *screen, params, obs_n)``, leaving out the screen's values
     (:func:`~torchrl_frmd.screen.screen_values`) when the policy's ``check_finite`` is off, ``params`` when the
     policy has none and ``obs_n`` when it reads no state: a graph cannot raise on data, so the values come out and
     the caller raises or holds.
@@ -66,7 +66,7 @@ class _WholeCall(nn.Module):
             chunk, params, obs_n = policy.chunk_from_raw(obs, pix, prev, num_prev, is_init)
         finally:
             object.__setattr__(policy, "_latent_feed", None)
-        out = (chunk, screen_values(obs_n, prev, num_prev, chunk)) if self.check else (chunk,)
+        out = (chunk, *screen_values(obs_n, prev, num_prev, chunk)) if self.check else (chunk,)
         return out + ((params,) if params is not None else ()) + ((obs_n,) if obs_n is not None else ())
 
 
@@ -116,8 +116,9 @@ class CompiledCall:
         if latents is None:
             latents = policy.unit_latents(shapes, prev.device)
         out = fn(*present_inputs(obs, pix, prev, num_prev, is_init), *latents)
-        screen = out[1] if check else None  # (5,) screen_values
-        rest = list(out[2:] if check else out[1:])
+        n_screen = (5 if num_prev.is_floating_point() and num_prev.numel() else 4) if check else 0  # screen_values
+        screen = out[1:1 + n_screen] if check else None
+        rest = list(out[1 + n_screen:])
         params = rest.pop(0) if has_params else None
         return out[0], params, (rest[0] if rest else None), screen
 

@@ -32,9 +32,10 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl_frmd import edm
 from torchrl_frmd import keys as K
 from torchrl_frmd.normalize import Normalizer
-from torchrl_frmd.policy import FAR_OBSERVATION, POLICY_KEYS, cached_chunk_space, initial_noise, normalize_inputs
+from torchrl_frmd.policy import initial_noise, normalize_inputs
 from torchrl_frmd.prodmp import ProDMPDecoder, check_factor
-from torchrl_frmd.screen import chunk_report, input_report, read_inputs, refusal, screen_passes, screen_values
+from torchrl_frmd.screen import (FAR_OBSERVATION, POLICY_KEYS, cached_chunk_space, chunk_report, input_report,
+                                 read_inputs, refusal, screen_passes, screen_values)
 
 __all__ = ["PolicyInputs", "ObservationEncoderModule", "InitialLatent", "ConsistencyHead", "DenoisingSampler",
            "ProDMPDecoderModule", "ChunkOutput", "PolicySequential", "policy_sequential", "upsample_factor"]
@@ -470,7 +471,7 @@ class ChunkOutput(_KeyedModule):
     @property
     def spec(self) -> Composite:
         """``Composite({action_chunk key: Bounded((H, D))})`` by the demo range
-        (:func:`~torchrl_frmd.policy.chunk_spec`)."""
+        (:func:`~torchrl_frmd.screen.chunk_spec`)."""
         return cached_chunk_space(self, self._keys["action_chunk"], self.horizon, self.normalizer)[0]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

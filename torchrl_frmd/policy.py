@@ -15,10 +15,9 @@ one **fixed typical draw** ``sigma_max * z*`` (:func:`fixed_latent`: a unit norm
 same for every call and batch element), so evaluation is repeatable without a seed; under ``RANDOM`` it is
 drawn from N(0, sigma_max^2 I), from ``generator`` when one is set. Outside any context
 (``interaction_type() is None``) the policy uses ``default_interaction_type`` (``RANDOM`` by default: a policy
-called bare samples, like a diffusion model). ``deterministic_latent="zero"`` restores the old zero latent
-(the prior's mode), which is *not* a typical point of the prior: a chunk of 48 unit normals has norm ~7, and a
-denoiser at sigma_max fed exactly zero returns the average of the demo modes. On PushCube the zero latent gave the
-10-step teacher 65 % against 85 % from the fixed latent, and its 1-step output 0 % against 52.5 % (``docs/teacher.md``).
+called bare samples, like a diffusion model). ``deterministic_latent="zero"`` gives the zero latent
+(the prior's mode), which is *not* a typical point of the prior: a denoiser at sigma_max fed exactly zero returns
+the average of the demo modes (``docs/teacher.md``).
 
 Deployment fast path (:meth:`ChunkPolicy.compile`): the *whole* tensor path from the raw inputs to the
 clipped env-scale chunk -- normalisation, init conditions, every network evaluation and sampler update,
@@ -56,26 +55,19 @@ from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase
 from tensordict.nn.probabilistic import interaction_type
 from tensordict.utils import unravel_key_list
-from torchrl.data import Bounded, Composite
+from torchrl.data import Composite
 
-from torchrl_frmd import keys as K
 from torchrl_frmd.checkpoint import load_checkpoint
 from torchrl_frmd.fastpath import CompiledCall
 from torchrl_frmd.normalize import Normalizer, init_conditions
 from torchrl_frmd.prodmp import check_factor
-from torchrl_frmd.screen import (chunk_report, input_report, nonfinite_rows, read_inputs, refusal, screen_passes,
-                                 screen_values, where)
+from torchrl_frmd.screen import (FAR_OBSERVATION, POLICY_KEYS, cached_chunk_space, chunk_report, input_report,
+                                 nonfinite_rows, read_inputs, refusal, screen_passes, screen_values, where)
 
 __all__ = ["ChunkPolicy", "initial_noise", "fixed_latent", "DETERMINISTIC_LATENTS", "NonFiniteActionWarning",
            "ON_NONFINITE", "ZERO_NOISE_TYPES", "checkpoint_weights",
-           "checkpoint_dt", "normalize_inputs", "chunk_spec", "cached_chunk_space", "POLICY_KEYS", "FAR_OBSERVATION"]
+           "checkpoint_dt", "normalize_inputs"]
 
-#: the entries of a policy's tensordict, name -> default key (:meth:`ChunkPolicy.set_keys` renames them)
-POLICY_KEYS = {"observation": K.OBSERVATION, "pixels": K.PIXELS, "prev_action": K.PREV_ACTION,
-               "num_prev": K.NUM_PREV, "is_init": K.IS_INIT, "action_chunk": K.ACTION_CHUNK, "params": K.MP_PARAMS}
-#: default far-observation threshold, in normalised units ((obs - loc) / scale: demo standard deviations, or the
-#: normaliser's std floor): ordinary states lie within tens of them, a wrong unit or a glitch far beyond
-FAR_OBSERVATION = 1000.0
 
 #: what a policy does when an input or its output chunk is not finite: raise a ValueError, or hold the last
 #: commanded action (with a NonFiniteActionWarning)
@@ -178,41 +170,6 @@ def normalize_inputs(normalizer: Normalizer, prev_dt: float, obs: torch.Tensor |
     return obs, init_pos, init_vel
 
 
-def chunk_spec(key, horizon: int, normalizer: Normalizer) -> Composite:
-    """The space of an env-scale chunk: ``Composite({key: Bounded((H, D))})`` bounded by the demo action range
-    (``normalizer.action_min/max``), the bounds :meth:`ChunkPolicy.forward` and
-    :class:`~torchrl_frmd.modules.ChunkOutput` clip to (``Bounded``'s projection).
-
-    Examples:
-        >>> spec = chunk_spec("action_chunk", 12, Normalizer.identity(5, 2))
-        >>> spec["action_chunk"].shape, spec["action_chunk"].space.high[0].tolist()
-        (torch.Size([12, 2]), [1.0, 1.0])
-        >>> leaf = spec["action_chunk"]
-        >>> bool(leaf.is_in(torch.zeros(12, 2))), bool(leaf.is_in(torch.full((12, 2), 2.0)))
-        (True, False)
-    """
-    lo, hi = normalizer.action_min.float(), normalizer.action_max.float()
-    shape = (int(horizon), normalizer.action_dim)
-    return Composite({key: Bounded(low=lo.expand(shape).clone(), high=hi.expand(shape).clone(), shape=shape,
-                                   dtype=torch.float32, device=lo.device)})
-
-
-def cached_chunk_space(owner: nn.Module, key, horizon: int, normalizer: Normalizer):
-    """``(spec, low, high)``: :func:`chunk_spec` and its bounds, cached on ``owner`` and rebuilt only when the key,
-    the horizon or the normaliser's bounds (their storage or an in-place write, e.g. ``load_state_dict``) change."""
-    cached = owner.__dict__.get("_space")
-    if cached is not None and torch.compiler.is_compiling():  # built by the eager recording pass (fastpath)
-        return cached[1:]
-    lo, hi = normalizer.action_min, normalizer.action_max
-    sig = (key, horizon, lo.data_ptr(), hi.data_ptr(), lo._version, hi._version)
-    if cached is None or cached[0] != sig:
-        spec = chunk_spec(key, horizon, normalizer)
-        space = spec[key].space
-        cached = (sig, spec, space.low, space.high)
-        object.__setattr__(owner, "_space", cached)
-    return cached[1:]
-
-
 class ChunkPolicy(TensorDictModuleBase):
     """Base class: raw env tensordict in, env-scale ``"action_chunk"`` out.
 
@@ -229,7 +186,8 @@ class ChunkPolicy(TensorDictModuleBase):
         on_nonfinite: ``"raise"`` (default) a ``ValueError`` for a NaN/inf input or chunk, or ``"hold"``: repeat
             the last commanded action for the affected batch elements and warn (module docstring).
         far_observation: warn (:class:`~torchrl_frmd.screen.FarObservationWarning`) when an observation lies more
-            than this many normalised units out (default :data:`FAR_OBSERVATION`); ``None`` turns it off.
+            than this many normalised units out (default :data:`~torchrl_frmd.screen.FAR_OBSERVATION`); ``None``
+            turns it off.
 
     Examples:
         A policy is its :meth:`_generate` (normalised inputs -> normalised chunk); the base does the rest:
@@ -341,12 +299,12 @@ class ChunkPolicy(TensorDictModuleBase):
 
     @property
     def spec(self) -> Composite:
-        """``Composite({action_chunk key: Bounded((k·H, D))})`` by the demo action range (:func:`chunk_spec`), the
-        space the emitted chunk is projected onto when ``clip`` is on."""
+        """``Composite({action_chunk key: Bounded((k·H, D))})`` by the demo action range
+        (:func:`~torchrl_frmd.screen.chunk_spec`), the space the emitted chunk is projected onto when ``clip`` is on."""
         return self._chunk_space()[0]
 
     def _chunk_space(self):
-        """``(spec, low, high)`` of :func:`cached_chunk_space`."""
+        """``(spec, low, high)`` of :func:`~torchrl_frmd.screen.cached_chunk_space`."""
         return cached_chunk_space(self, self._keys["action_chunk"], self.upsample * int(self.horizon),
                                   self.normalizer)
 

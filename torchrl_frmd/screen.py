@@ -1,5 +1,6 @@
-"""The checks of a policy call, shared by every policy path: one cheap screen on the hot path, and the exact
-diagnosis behind it.
+"""The contract of a policy call, shared by every policy path: its entries (:data:`POLICY_KEYS`), the chunk's
+space (:func:`chunk_spec`), and its checks -- one cheap screen on the hot path, and the exact diagnosis behind
+it.
 
 :class:`~torchrl_frmd.policy.ChunkPolicy` (the single module and its compiled graph) and the parts of its
 composition (:class:`~torchrl_frmd.modules.PolicyInputs`, :class:`~torchrl_frmd.modules.ChunkOutput`) refuse the
@@ -17,8 +18,10 @@ Examples:
     >>> import torch
     >>> obs_n, prev, count, chunk = torch.zeros(2, 3), torch.zeros(2, 2, 1), torch.full((2, 1), 2), torch.zeros(2, 4, 1)
     >>> values = screen_values(obs_n, prev, count, chunk)
-    >>> screen_passes(values), screen_passes(values * float("nan")), screen_passes(values + 200.0, far=100.0)
-    ((True, False), (False, False), (False, True))
+    >>> screen_passes(values), screen_passes(screen_values(obs_n + 200.0, prev, count, chunk), far=100.0)
+    ((True, False), (True, True))
+    >>> screen_passes(screen_values(obs_n, prev * float("nan"), count, chunk))
+    (False, False)
     >>> screen_passes(screen_values(obs_n, prev, torch.full((2, 1), 1.5), chunk))
     (False, False)
     >>> where(nonfinite_rows(torch.tensor([[0.0], [float("inf")]])), torch.Size([2]))
@@ -32,9 +35,60 @@ import warnings
 
 import torch
 from tensordict import TensorDictBase
+from torch import nn
+from torchrl.data import Bounded, Composite
 
-__all__ = ["MissingKeyError", "require", "read_inputs", "screen_values", "screen_passes", "FarObservationWarning",
-           "input_report", "chunk_report", "refusal", "nonfinite_rows", "where"]
+from torchrl_frmd import keys as K
+from torchrl_frmd.normalize import Normalizer
+
+__all__ = ["POLICY_KEYS", "FAR_OBSERVATION", "chunk_spec", "cached_chunk_space", "MissingKeyError", "require",
+           "read_inputs", "screen_values", "screen_passes", "FarObservationWarning", "input_report", "chunk_report",
+           "refusal", "nonfinite_rows", "where"]
+
+
+#: the entries of a policy's tensordict, name -> default key (:meth:`ChunkPolicy.set_keys` renames them)
+POLICY_KEYS = {"observation": K.OBSERVATION, "pixels": K.PIXELS, "prev_action": K.PREV_ACTION,
+               "num_prev": K.NUM_PREV, "is_init": K.IS_INIT, "action_chunk": K.ACTION_CHUNK, "params": K.MP_PARAMS}
+#: default far-observation threshold, in normalised units ((obs - loc) / scale: demo standard deviations, or the
+#: normaliser's std floor): ordinary states lie within tens of them, a wrong unit or a glitch far beyond
+FAR_OBSERVATION = 1000.0
+
+
+def chunk_spec(key, horizon: int, normalizer: Normalizer) -> Composite:
+    """The space of an env-scale chunk: ``Composite({key: Bounded((H, D))})`` bounded by the demo action range
+    (``normalizer.action_min/max``), the bounds :meth:`~torchrl_frmd.policy.ChunkPolicy.forward` and
+    :class:`~torchrl_frmd.modules.ChunkOutput` clip to (``Bounded``'s projection).
+
+    Examples:
+        >>> spec = chunk_spec("action_chunk", 12, Normalizer.identity(5, 2))
+        >>> spec["action_chunk"].shape, spec["action_chunk"].space.high[0].tolist()
+        (torch.Size([12, 2]), [1.0, 1.0])
+        >>> leaf = spec["action_chunk"]
+        >>> bool(leaf.is_in(torch.zeros(12, 2))), bool(leaf.is_in(torch.full((12, 2), 2.0)))
+        (True, False)
+    """
+    lo, hi = normalizer.action_min.float(), normalizer.action_max.float()
+    shape = (int(horizon), normalizer.action_dim)
+    return Composite({key: Bounded(low=lo.expand(shape).clone(), high=hi.expand(shape).clone(), shape=shape,
+                                   dtype=torch.float32, device=lo.device)})
+
+
+def cached_chunk_space(owner: nn.Module, key, horizon: int, normalizer: Normalizer):
+    """``(spec, low, high)``: :func:`chunk_spec` and its bounds, cached on ``owner`` and rebuilt only when the key,
+    the horizon or the normaliser's bounds (other tensors after ``.to()``, or an in-place write such as
+    ``load_state_dict``) change. On the hot path: a few identity checks."""
+    c = owner.__dict__.get("_space")
+    if c is not None and torch.compiler.is_compiling():  # built by the eager recording pass (fastpath)
+        return c[6:]
+    bufs = normalizer._buffers
+    lo, hi = bufs["action_min"], bufs["action_max"]
+    if (c is None or c[0] is not lo or c[1] is not hi or c[2] != lo._version or c[3] != hi._version
+            or c[4] != key or c[5] != horizon):
+        spec = chunk_spec(key, horizon, normalizer)
+        space = spec[key].space
+        c = (lo, hi, lo._version, hi._version, key, horizon, spec, space.low, space.high)
+        object.__setattr__(owner, "_space", c)
+    return c[6:]
 
 
 class MissingKeyError(KeyError):
@@ -82,12 +136,15 @@ def read_inputs(td: TensorDictBase, keys: dict, *, obs_dim: int, action_dim: int
     S, D = obs_dim, action_dim
     obs = pix = None
     if use_state:
-        m = "m" if frames is None else frames
-        obs = require(td, keys["observation"], f"(*B, m, {S}) raw state observations (m = {m} frames: the env's "
-                                               "CatFrames history)")
-        rest = tuple(obs.shape[nb:])
-        single = rest == (S,) and frames in (None, 1)
+        obs = td.get(keys["observation"], None)
+        if obs is None:
+            m = "m" if frames is None else frames
+            require(td, keys["observation"], f"(*B, m, {S}) raw state observations (m = {m} frames: the env's "
+                                             "CatFrames history)")
+        rest = obs.shape[nb:]
+        single = len(rest) == 1 and rest[0] == S and frames in (None, 1)
         if not single and (len(rest) != 2 or rest[1] != S or (frames is not None and rest[0] != frames)):
+            m = "m" if frames is None else frames
             accepted = f"(*B, {m}, {S})" + (f" or (*B, {S})" if frames in (None, 1) else "")
             raise ValueError(f"{keys['observation']!r} has shape {tuple(obs.shape)} for batch {tuple(batch)}, "
                              f"expected {accepted}: the policy was trained on {m} frame(s) of {S} observation "
@@ -97,10 +154,12 @@ def read_inputs(td: TensorDictBase, keys: dict, *, obs_dim: int, action_dim: int
             obs = obs.unsqueeze(1)  # (N, S) -> a single frame (N, 1, S)
     if use_pixels:
         pix = flat(require(td, keys["pixels"], "(*B, m, 3, h, w) uint8 images"))
-    prev = require(td, keys["prev_action"], f"(*B, 2, {D}) env-scale [a_(t-2), a_(t-1)]: build the env with "
-                                            "torchrl_frmd.envs.make_env (its PreviousActions transform records "
-                                            "the commanded actions)")
-    if tuple(prev.shape[nb:]) != (2, D):
+    prev = td.get(keys["prev_action"], None)
+    if prev is None:
+        require(td, keys["prev_action"], f"(*B, 2, {D}) env-scale [a_(t-2), a_(t-1)]: build the env with "
+                                         "torchrl_frmd.envs.make_env (its PreviousActions transform records the "
+                                         "commanded actions)")
+    if prev.shape[nb:] != (2, D):
         raise ValueError(f"{keys['prev_action']!r} has shape {tuple(prev.shape)} for batch {tuple(batch)}, expected "
                          f"(*B, 2, {D}): the last two commanded actions of the {D}-dim action space")
     prev = flat(prev)
@@ -112,31 +171,33 @@ def read_inputs(td: TensorDictBase, keys: dict, *, obs_dim: int, action_dim: int
     return obs, pix, prev, flat(num_prev), None if is_init is None else flat(is_init), batch
 
 
-def screen_values(obs_n, prev, num_prev, chunk=None) -> torch.Tensor:
-    """The screen's values, one (5,) tensor: ``[total, lo, hi, frac, peak]``.
+def screen_values(obs_n, prev, num_prev, chunk=None) -> tuple:
+    """The screen's values ``(total, lo, hi, peak[, frac])``, 0-d tensors.
 
     ``total`` sums the chunk and the previous actions (a NaN or inf anywhere makes it non-finite; it can also
     overflow on huge finite values, which only sends the call down the exact slow path: a false alarm, never a
-    miss); ``lo``/``hi`` are the range of the counts, ``frac`` their largest distance to an integer, ``peak`` the
-    largest |normalised observation| (NaN/inf for a non-finite one; compared with the far-observation threshold).
-    A handful of ops: this runs inside the compiled graph too, which returns the values beside the chunk (a graph
-    cannot raise on data).
+    miss); ``lo``/``hi`` are the range of the counts; ``peak`` is the largest |normalised observation| (NaN/inf for a
+    non-finite one; compared with the far-observation threshold); ``frac``, only for floating-point counts, their
+    largest distance to an integer. A handful of ops: this runs inside the compiled graph too, which returns the
+    values beside the chunk (a graph cannot raise on data).
     """
     total = prev.sum() if chunk is None else chunk.sum() + prev.sum()
-    zero = total.new_zeros(())
-    peak = zero if obs_n is None or obs_n.numel() == 0 else obs_n.abs().amax()
     if num_prev.numel() == 0:  # an empty batch (shapes are static in a graph)
-        return torch.stack([total, zero, zero, zero, peak])
+        zero = total.new_zeros(())
+        return total, zero, zero, zero
+    peak = total.new_zeros(()) if obs_n is None else torch.linalg.vector_norm(obs_n, math.inf)
     lo, hi = torch.aminmax(num_prev)
-    frac = (num_prev - num_prev.round()).abs().amax().to(total.dtype) if num_prev.is_floating_point() else zero
-    return torch.stack([total, lo.to(total.dtype), hi.to(total.dtype), frac, peak])
+    if not num_prev.is_floating_point():
+        return total, lo, hi, peak
+    return total, lo, hi, peak, (num_prev - num_prev.round()).abs().amax()
 
 
-def screen_passes(values: torch.Tensor, far: float | None = None) -> tuple[bool, bool]:
+def screen_passes(values: tuple, far: float | None = None) -> tuple[bool, bool]:
     """``(ok, far_hit)`` of :func:`screen_values`: finite inputs and chunk with integer counts in [0, 2] (NaN
     fails), and whether an observation lies more than ``far`` normalised units out (``None``: never)."""
-    total, lo, hi, frac, peak = values.tolist()
-    ok = math.isfinite(total) and math.isfinite(peak) and lo >= 0 and hi <= 2 and frac == 0
+    peak = values[3].item()
+    ok = (math.isfinite(values[0].item()) and math.isfinite(peak) and values[1].item() >= 0
+          and values[2].item() <= 2 and (len(values) < 5 or values[4].item() == 0))
     return ok, far is not None and peak > far
 
 

@@ -64,7 +64,8 @@ from torchrl.objectives import LossModule
 from torchrl_frmd import keys as K
 from torchrl_frmd.encoders import ObservationEncoder
 from torchrl_frmd.normalize import Normalizer
-from torchrl_frmd.policy import FAR_OBSERVATION, ZERO_NOISE_TYPES, ChunkPolicy
+from torchrl_frmd.policy import ZERO_NOISE_TYPES, ChunkPolicy
+from torchrl_frmd.screen import FAR_OBSERVATION
 
 __all__ = ["DDPMSchedule", "squaredcos_cap_v2_betas", "ConditionalUnet1D", "DiffusionUnet", "DiffusionPolicy",
            "DiffusionPolicyLoss", "DP_SIZES", "dp_size_for"]
