@@ -285,3 +285,11 @@ def test_every_public_policy_class_has_a_runnable_example(module):
     mod = importlib.import_module(f"torchrl_frmd.{module}")
     classes = [n for n in mod.__all__ if inspect.isclass(getattr(mod, n))]
     assert classes and [n for n in classes if "\n    Examples:\n" not in (getattr(mod, n).__doc__ or "")] == []
+
+
+def test_the_sequential_selects_out_keys_like_a_tensordict_sequential():
+    seq = _policy("frmd").sequential().select_out_keys("action_chunk")
+    assert seq.out_keys == ["action_chunk"]
+    out = _call(seq, _td())
+    assert "action_chunk" in out.keys() and ("mp", "embedding") not in out.keys(True)
+    assert ("mp", "embedding") in seq.reset_out_keys().out_keys

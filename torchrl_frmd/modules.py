@@ -27,6 +27,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase, TensorDictSequential
 from torch import nn
+from tensordict.utils import unravel_key_list
 from torchrl.data import Bounded, Composite, Unbounded
 
 from torchrl_frmd import edm
@@ -357,9 +358,8 @@ class ProDMPDecoderModule(_KeyedModule):
             :meth:`~torchrl_frmd.prodmp.ProDMPDecoder.decode_upsampled`).
         dt: the same as a period instead of a factor; must divide ``decoder.dt``.
         velocities: also write the velocities (Eq. 3).
-        bounds: ``(low, high)`` of the positions (scalars or (D,)), e.g. the normalised demo range (-1, 1) inside a
-            policy; the :attr:`spec` is then ``Bounded``, else ``Unbounded``. Descriptive: the module does not clip
-            (:class:`ChunkOutput` projects the env-scale chunk).
+        bounds: ``(low, high)`` of the positions (scalars or (D,); (-1, 1) in a policy) for a ``Bounded`` :attr:`spec`
+            (else ``Unbounded``). Descriptive: the module does not clip (:class:`ChunkOutput` projects the chunk).
 
     Examples:
         >>> import torch
@@ -484,13 +484,9 @@ class ChunkOutput(_KeyedModule):
         if self.clip:  # Bounded.project of the spec (a clamp to the demo range)
             _, low, high = cached_chunk_space(self, self._keys["action_chunk"], self.horizon, self.normalizer)
             chunk = torch.clamp(chunk, low, high)
-        if not bool(torch.isfinite(chunk.sum())):
-            batch = tensordict.batch_size
-            obs = tensordict.get(self._keys["observation"], None)
-            flat = _flat(chunk, batch) if len(batch) != 1 else chunk
-            if obs is not None:
-                obs = _flat(obs, batch) if len(batch) != 1 else obs
-            _, parts = chunk_report(flat, obs, batch)
+        if not bool(torch.isfinite(chunk.sum())):  # the single module's message (and the largest |observation|)
+            batch, obs = tensordict.batch_size, tensordict.get(self._keys["observation"], None)
+            _, parts = chunk_report(_flat(chunk, batch), None if obs is None else _flat(obs, batch), batch)
             if parts:
                 raise ValueError(refusal(parts))
         tensordict.set(self._keys["action_chunk"], chunk)
@@ -525,10 +521,9 @@ class PolicySequential(TensorDictSequential):
               "action_chunk": (ChunkOutput,), "params": (ConsistencyHead, DenoisingSampler, ProDMPDecoderModule)}
 
     @property
-    def in_keys(self):
-        if "module" not in self._modules:  # during TensorDictSequential.__init__
-            return self.__dict__.get("_in_keys", [])
-        return self._compute_in_and_out_keys(list(self._module_iter()))[0]
+    def in_keys(self):  # before "module" exists: during TensorDictSequential.__init__
+        keys = self._compute_in_and_out_keys(list(self._module_iter()))[0] if "module" in self._modules else None
+        return self.__dict__.get("_in_keys", []) if keys is None else keys
 
     @in_keys.setter
     def in_keys(self, value) -> None:
@@ -538,11 +533,25 @@ class PolicySequential(TensorDictSequential):
     def out_keys(self):
         if "module" not in self._modules:
             return self.__dict__.get("_out_keys_init", [])
-        return self._compute_in_and_out_keys(list(self._module_iter()))[1]
+        keys = self._compute_in_and_out_keys(list(self._module_iter()))[1]
+        selected = self.__dict__.get("_selected")
+        return keys if selected is None else [k for k in selected if k in keys]
 
     @out_keys.setter
     def out_keys(self, value) -> None:
         self.__dict__["_out_keys_init"] = list(value)
+
+    def select_out_keys(self, *keys) -> "PolicySequential":
+        """Keep only ``keys`` in the output, as ``TensorDictSequential`` does (a key renamed later drops out)."""
+        keys = unravel_key_list(list(keys))
+        if any(k not in self.out_keys for k in keys):
+            raise ValueError(f"cannot select {keys}: the out_keys are {self.out_keys}")
+        self.__dict__["_selected"], self._select_before_return = keys, True
+        return self
+
+    def reset_out_keys(self) -> "PolicySequential":
+        self.__dict__["_selected"], self._select_before_return = None, False
+        return self
 
     @property
     def spec(self) -> Composite:
