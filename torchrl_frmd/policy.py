@@ -216,7 +216,7 @@ class ChunkPolicy(TensorDictModuleBase):
     deterministic_latent: str = "fixed"
     check_finite: bool = True
     obs_frames: int | None = None
-    horizon: int
+    horizon: int | None = None  # H; subclasses set it (the spec needs it; the clip reads the chunk's own length)
 
     def __init__(self, normalizer: Normalizer, dt: float, *, use_state: bool = True, use_pixels: bool = False,
                  clip: bool = True, default_interaction_type: InteractionType = InteractionType.RANDOM,
@@ -301,12 +301,13 @@ class ChunkPolicy(TensorDictModuleBase):
     def spec(self) -> Composite:
         """``Composite({action_chunk key: Bounded((k·H, D))})`` by the demo action range
         (:func:`~torchrl_frmd.screen.chunk_spec`), the space the emitted chunk is projected onto when ``clip`` is on."""
-        return self._chunk_space()[0]
+        if self.horizon is None:
+            raise ValueError(f"{type(self).__name__} sets no horizon (the chunk length H): set policy.horizon")
+        return self._chunk_space(self.upsample * int(self.horizon))[0]
 
-    def _chunk_space(self):
-        """``(spec, low, high)`` of :func:`~torchrl_frmd.screen.cached_chunk_space`."""
-        return cached_chunk_space(self, self._keys["action_chunk"], self.upsample * int(self.horizon),
-                                  self.normalizer)
+    def _chunk_space(self, steps: int):
+        """``(spec, low, high)`` of :func:`~torchrl_frmd.screen.cached_chunk_space` for a chunk of ``steps``."""
+        return cached_chunk_space(self, self._keys["action_chunk"], steps, self.normalizer)
 
     @property
     def on_nonfinite(self) -> str:
@@ -417,7 +418,7 @@ class ChunkPolicy(TensorDictModuleBase):
                                                                 velocities=False)
         chunk = self.normalizer.unnormalize_action(chunk_n)
         if self.clip:  # Bounded.project of the spec (a clamp to the demo range)
-            _, low, high = self._chunk_space()
+            _, low, high = self._chunk_space(chunk.shape[-2])
             chunk = torch.clamp(chunk, low, high)
         return chunk, params, obs_n
 
