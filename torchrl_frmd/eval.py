@@ -155,16 +155,10 @@ class EvalResult:
         return {f"p{round(q * 100)}": float(torch.quantile(t, q)) for q in qs}
 
     def metric_summary(self) -> dict:
-        """Mean of every per-episode metric over all / successful / failed episodes (NaNs ignored)."""
-        out = {}
-        succ = torch.tensor([bool(s) for s in self.success])
-        for name, vals in self.metrics.items():
-            v = torch.tensor([float("nan") if x is None else float(x) for x in vals], dtype=torch.float64)
-            for tag, mask in (("all", torch.ones_like(succ)), ("success", succ), ("failure", ~succ)):
-                sel = v[mask]
-                sel = sel[~torch.isnan(sel)]
-                out[f"{name}/{tag}"] = float(sel.mean()) if sel.numel() else float("nan")
-        return out
+        """Mean of every per-episode metric over all / successful / failed episodes (undefined ones ignored;
+        :func:`torchrl_frmd.metrics.episode_means`)."""
+        return {f"{name}/{tag}": float("nan") if g["mean"] is None else g["mean"]
+                for name, vals in self.metrics.items() for tag, g in M.episode_means(vals, self.success).items()}
 
     def summary(self) -> dict:
         lo, hi = self.ci95
@@ -237,8 +231,12 @@ class EvalResult:
 
     @classmethod
     def from_json(cls, path: str) -> "EvalResult":
-        with open(path) as f:
-            return cls.from_dict(json.load(f))
+        """Read :meth:`to_json`'s file; a ``ValueError`` naming ``path`` when it is not one this version reads."""
+        try:
+            with open(path) as f:
+                return cls.from_dict(json.load(f))
+        except (ValueError, KeyError) as e:
+            raise ValueError(f"{path}: not an evaluation result this version reads ({e})") from e
 
 
 def _jsonable(v) -> bool:

@@ -24,7 +24,8 @@ The literal count saturates on scripted experts (53-100 % of points exceed 1 m^-
 monotone in jitter and flags chunk-boundary jumps (``docs/protocol.md`` §Calibration on expert paths).
 Companion scale-free metrics: :func:`ldlj` (log dimensionless jerk, recommended) and :func:`sparc` (spectral
 arc length, secondary).
-All functions are pure torch on a single path.
+All functions are pure torch on a single path, except :func:`episode_means`, the mean of one metric over a
+group of episodes (all, successful, failed) that every table of these metrics reports.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ import torch
 __all__ = ["menger_curvature", "finite_difference_curvature", "nonsmooth_count_literal", "nonsmooth_count_robust",
            "nonsmooth_points_robust",
            "resample_arclength", "path_length", "ldlj", "sparc", "speed_profile", "LITERAL_MIN_STEP",
-           "ROBUST_SPACING"]
+           "ROBUST_SPACING", "episode_means"]
 
 #: literal count: chords shorter than this (metres) make k_i undefined (0.1 mm, docs/protocol.md §Curvature count)
 LITERAL_MIN_STEP = 1e-4
@@ -274,3 +275,28 @@ def sparc(path: torch.Tensor, dt: float, *, fc: float = 10.0, amp_threshold: flo
         return torch.tensor(0.0, dtype=v.dtype)
     df = torch.diff(f) / (f[-1] - f[0])
     return -torch.sqrt(df ** 2 + torch.diff(m) ** 2).sum()
+
+
+def episode_means(values, success) -> dict:
+    """Mean of a per-episode metric over all, successful and failed episodes, with how many each is over.
+
+    ``values[i]`` is episode i's value (``None`` or NaN where undefined, e.g. the LDLJ of a path under 5
+    samples: left out of every mean) and ``success[i]`` its any-step success. Returns
+    ``{"all" | "success" | "failure": {"mean": float | None, "n": int}}``, ``mean`` ``None`` when ``n == 0``.
+    Episodes of several evaluations (e.g. one per training seed) are pooled by concatenating their lists, so
+    every episode weighs the same.
+
+    Examples:
+        >>> episode_means([1, 7, None, 4], [True, False, True, True])
+        {'all': {'mean': 4.0, 'n': 3}, 'success': {'mean': 2.5, 'n': 2}, 'failure': {'mean': 7.0, 'n': 1}}
+    """
+    values, success = list(values), list(success)
+    if len(values) != len(success):
+        raise ValueError(f"episode_means: {len(values)} values for {len(success)} episodes")
+    groups: dict = {"all": [], "success": [], "failure": []}
+    for x, ok in zip(values, success):
+        if x is None or not math.isfinite(float(x)):
+            continue
+        groups["all"].append(float(x))
+        groups["success" if ok else "failure"].append(float(x))
+    return {tag: {"mean": math.fsum(v) / len(v) if v else None, "n": len(v)} for tag, v in groups.items()}

@@ -21,14 +21,16 @@ from typing import Sequence
 
 import matplotlib.pyplot as plt
 
+from torchrl_frmd import metrics as M
 from torchrl_frmd import plots
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.files import describe_entries
 from torchrl_frmd.eval import EvalResult, wilson_interval
 from torchrl_frmd.tasks import task_slug
 
-__all__ = ["METHODS", "LABELS", "aggregate_success", "report_methods", "success_table", "latency_table",
-           "smoothness_table", "write_report", "write_json"]
+__all__ = ["METHODS", "LABELS", "SMOOTHNESS_METRICS", "SMOOTHNESS_RATIOS", "aggregate_success", "seed_std",
+           "report_methods", "success_table", "latency_table", "smoothness_stats", "smoothness_ratio",
+           "task_smoothness", "load_task_evals", "smoothness_table", "write_report", "write_json"]
 
 #: the evaluation rows of the built-in stages (teacher, distill, dp); a suite run has one row per
 #: ``Stage.evaluations`` entry of every stage it trains (:func:`torchrl_frmd.suite.evaluation_rows`)
@@ -45,15 +47,28 @@ def write_json(path: pathlib.Path, data) -> None:
 # ---------------------------------------------------------------------------------------------------
 # aggregation
 # ---------------------------------------------------------------------------------------------------
+def seed_std(values: Sequence[float]) -> float:
+    """Sample standard deviation (n - 1 in the denominator) of per-seed values; NaN for fewer than two seeds.
+
+    Examples:
+        >>> seed_std([0.5, 0.7, 0.9]), seed_std([0.5])
+        (0.2, nan)
+    """
+    if len(values) < 2:
+        return float("nan")
+    mean = math.fsum(values) / len(values)
+    return math.sqrt(math.fsum((v - mean) ** 2 for v in values) / (len(values) - 1))
+
+
 def _task_rate(res: dict, method: str) -> tuple[float, float, int, int]:
-    """(mean SR over seeds, std over seeds, pooled successes, pooled episodes) of one task and method."""
+    """(mean SR over seeds, std over seeds (:func:`seed_std`), pooled successes, pooled episodes) of one task
+    and method."""
     runs = list(res["methods"].get(method, {}).values())
     if not runs:
         return float("nan"), float("nan"), 0, 0
     rates = [r["success_rate"] for r in runs]
-    mean = sum(rates) / len(rates)
-    std = math.sqrt(sum((r - mean) ** 2 for r in rates) / len(rates)) if len(rates) > 1 else 0.0
-    return mean, std, sum(r["successes"] for r in runs), sum(r["episodes"] for r in runs)
+    return (math.fsum(rates) / len(rates), seed_std(rates), sum(r["successes"] for r in runs),
+            sum(r["episodes"] for r in runs))
 
 
 def aggregate_success(results: Sequence[dict], method: str) -> dict:
@@ -64,6 +79,9 @@ def aggregate_success(results: Sequence[dict], method: str) -> dict:
       size of that weighted mean, ``n_eff = 1 / sum_i (w_i^2 / n_i)``, ``w_i = 1 / (K |tier(i)|)``.
     * ``task_mean`` (mean over tasks) with the Wilson interval of the pooled episodes (equal episodes per
       task make the pooled proportion equal to the task mean).
+    * per tier, over several training seeds: ``tier_ci95[t]``, the Wilson interval of the tier's episodes pooled
+      over its tasks and seeds; ``tier_seed_means[t]``, the tier mean of each training seed that every task of
+      the tier has; ``tier_std[t]``, their :func:`seed_std` (NaN for one seed).
 
     Examples:
         >>> r = lambda task, tier, k: {"task": task, "tier": tier, "methods": {"m": {"0": {
@@ -73,15 +91,25 @@ def aggregate_success(results: Sequence[dict], method: str) -> dict:
         ({'easy': 0.95, 'hard': 0.2}, 0.575, 0.7)
     """
     tiers: dict = {}
+    tier_runs: dict = {}
     for res in results:
         mean, _, k, n = _task_rate(res, method)
         if n == 0:
             continue
-        tiers.setdefault(res.get("tier") or "untiered", []).append((mean, k, n))
+        tier = res.get("tier") or "untiered"
+        tiers.setdefault(tier, []).append((mean, k, n))
+        tier_runs.setdefault(tier, []).append(res["methods"][method])
     if not tiers:
-        return {"tier_means": {}, "mean_of_tier_means": float("nan"), "mot_ci95": [float("nan")] * 2,
+        return {"tier_means": {}, "tier_ci95": {}, "tier_seed_means": {}, "tier_std": {},
+                "mean_of_tier_means": float("nan"), "mot_ci95": [float("nan")] * 2,
                 "task_mean": float("nan"), "task_ci95": [float("nan")] * 2, "num_tasks": 0}
     tier_means = {t: sum(m for m, _, _ in v) / len(v) for t, v in tiers.items()}
+    tier_ci = {t: list(wilson_interval(sum(k for _, k, _ in v), sum(n for _, _, n in v))) for t, v in tiers.items()}
+    tier_seed_means = {}
+    for t, runs in tier_runs.items():  # the seeds every task of the tier has
+        seeds = [s for s in runs[0] if all(s in r for r in runs)]
+        tier_seed_means[t] = {s: math.fsum(r[s]["success_rate"] for r in runs) / len(runs) for s in seeds}
+    tier_std = {t: seed_std(list(v.values())) for t, v in tier_seed_means.items()}
     K = len(tiers)
     mot = sum(tier_means.values()) / K
     # weighted binomial mean: Kish effective sample size n_eff = 1 / sum_i (w_i^2 / n_i), then a Wilson
@@ -91,7 +119,8 @@ def aggregate_success(results: Sequence[dict], method: str) -> dict:
     all_tasks = [x for v in tiers.values() for x in v]
     task_mean = sum(m for m, _, _ in all_tasks) / len(all_tasks)
     lo, hi = wilson_interval(sum(k for _, k, _ in all_tasks), sum(n for _, _, n in all_tasks))
-    return {"tier_means": tier_means, "mean_of_tier_means": mot, "mot_ci95": list(mot_ci), "mot_n_eff": n_eff,
+    return {"tier_means": tier_means, "tier_ci95": tier_ci, "tier_seed_means": tier_seed_means, "tier_std": tier_std,
+            "mean_of_tier_means": mot, "mot_ci95": list(mot_ci), "mot_n_eff": n_eff,
             "task_mean": task_mean, "task_ci95": [lo, hi], "num_tasks": len(all_tasks)}
 
 
@@ -127,8 +156,13 @@ def _fmt_rate(res: dict, method: str) -> str:
     if n == 0:
         return "—"
     lo, hi = wilson_interval(k, n)
-    sd = f" ± {100 * std:.1f}" if len(res["methods"][method]) > 1 else ""
-    return f"{_pct(mean)}{sd} [{_pct(lo)}, {_pct(hi)}]"
+    return _fmt_cell(mean, std, (lo, hi))
+
+
+def _fmt_cell(mean: float, std: float, ci) -> str:
+    """``mean ± std [lo, hi]`` in %, the ``± std`` only when there is one (several seeds)."""
+    sd = "" if std != std else f" ± {100 * std:.1f}"
+    return f"{_pct(mean)}{sd} [{_pct(ci[0])}, {_pct(ci[1])}]"
 
 
 _TIER_ORDER = {"easy": 0, "medium": 1, "hard": 2}
@@ -145,8 +179,9 @@ def success_table(results: Sequence[dict]) -> str:
     aggs = {m: aggregate_success(results, m) for m in methods}
     tiers = sorted({t for a in aggs.values() for t in a["tier_means"]}, key=lambda t: _TIER_ORDER.get(t, 9))
     for t in tiers:
-        lines.append(f"| **{t} (tier mean)** | {t} | " + " | ".join(_pct(aggs[m]["tier_means"].get(t, float('nan')))
-                                                                 for m in methods) + " |")
+        lines.append(f"| **{t} (tier mean)** | {t} | " + " | ".join(
+            _fmt_cell(a["tier_means"][t], a["tier_std"][t], a["tier_ci95"][t]) if t in a["tier_means"] else "—"
+            for a in aggs.values()) + " |")
     lines.append("| **mean of tier means** (FRMD convention) | all | " + " | ".join(
         f"{_pct(a['mean_of_tier_means'])} [{_pct(a['mot_ci95'][0])}, {_pct(a['mot_ci95'][1])}]"
         for a in aggs.values()) + " |")
@@ -155,10 +190,12 @@ def success_table(results: Sequence[dict]) -> str:
     eps = sorted({r["episodes"] for r in results})
     seeds = sorted({len(r["seeds"]) for r in results})
     lines += ["", f"Success rate in % of {'/'.join(map(str, eps))} evaluation episodes per task and training seed "
-              f"({'/'.join(map(str, seeds))} seed(s); '± x' = std over seeds), checkpoint best.pt, selected on "
-              "validation seeds. Brackets: "
-              "Wilson 95 % interval of the pooled episodes (per task and mean over tasks) and, for the mean of tier "
-              "means, a Wilson interval at the Kish effective number of episodes of that weighted mean."]
+              f"({'/'.join(map(str, seeds))} training seed(s)), checkpoint best.pt, selected on validation seeds. "
+              "With several seeds a cell is the mean over seeds '± x', the sample standard deviation over seeds "
+              "(n − 1) of each seed's success rate (per tier: of each seed's tier mean). Brackets: "
+              "Wilson 95 % interval of the episodes pooled over seeds (per task, per tier and mean over tasks) "
+              "and, for the mean of tier means, a Wilson interval at the Kish effective number of episodes of that "
+              "weighted mean."]
     return "\n".join(lines)
 
 
@@ -191,31 +228,131 @@ def latency_table(results: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
-def smoothness_table(results: Sequence[dict]) -> str:
-    """Markdown: robust and literal non-smooth counts, N per metre, LDLJ per task and method."""
-    lines = ["| task | method | robust N (all) | robust N (succ. / fail.) | robust N per m | literal N (m⁻¹) | "
-             "LDLJ |", "|" + "---|" * 7]
+#: the per-episode metrics of the smoothness table (:func:`torchrl_frmd.eval.evaluate`)
+SMOOTHNESS_METRICS = ("nonsmooth_robust", "ldlj", "nonsmooth_robust_per_m", "nonsmooth_literal")
+#: ``(numerator, denominator)`` rows of the smoothness ratios: FRMD against Diffusion Policy (the paper's claim)
+SMOOTHNESS_RATIOS = (("frmd", "dp"),)
 
+
+def smoothness_stats(evals: Sequence[EvalResult]) -> dict:
+    """Smoothness of one task and method from the per-episode values of its evaluations (one per training seed),
+    the episodes of every seed pooled: ``{"episodes", "successes", "seeds", "metrics": {name: {"all" | "success"
+    | "failure": {"mean", "n"}}}}`` (:func:`torchrl_frmd.metrics.episode_means`; ``n`` is the number of episodes a
+    mean is over, ``mean`` ``None`` when there is none, e.g. on successful episodes of a method that never
+    succeeded).
+
+    Examples:
+        >>> r = EvalResult("t", seeds=[0, 1], success=[True, False], lengths=[5, 5], first_success=[3, -1],
+        ...                paths=None, actions=[], call_times=[], n_exec=12, dt=0.1,
+        ...                metrics={"nonsmooth_robust": [2, 6], "ldlj": [-5.0, None]})
+        >>> st = smoothness_stats([r, r])
+        >>> st["successes"], st["metrics"]["nonsmooth_robust"]["success"], st["metrics"]["ldlj"]["all"]
+        (2, {'mean': 2.0, 'n': 2}, {'mean': -5.0, 'n': 2})
+    """
+    success = [bool(x) for r in evals for x in r.success]
+    metrics = {}
+    for name in SMOOTHNESS_METRICS:
+        vals = [x for r in evals for x in (r.metrics.get(name) or [None] * r.num_episodes)]
+        metrics[name] = M.episode_means(vals, success)
+    return {"episodes": len(success), "successes": sum(success), "seeds": len(evals), "metrics": metrics}
+
+
+def smoothness_ratio(num: dict | None, den: dict | None, metric: str = "nonsmooth_robust") -> dict:
+    """``{"success": ..., "all": ...}``: the mean ``metric`` of ``num`` over that of ``den`` (two
+    :func:`smoothness_stats`), on successful and on all episodes; ``None`` where either side has no such
+    episode (no success) or the denominator's mean is 0.
+
+    Examples:
+        >>> st = lambda s, a: {"metrics": {"nonsmooth_robust": {"success": {"mean": s}, "all": {"mean": a}}}}
+        >>> smoothness_ratio(st(1.5, 6.0), st(1.0, 12.0)), smoothness_ratio(st(None, 6.0), st(1.0, 0.0))
+        ({'success': 1.5, 'all': 0.5}, {'success': None, 'all': None})
+    """
+    out = {}
+    for tag in ("success", "all"):
+        a = None if num is None else num["metrics"][metric][tag]["mean"]
+        b = None if den is None else den["metrics"][metric][tag]["mean"]
+        out[tag] = None if a is None or b is None or b == 0 else a / b
+    return out
+
+
+def task_smoothness(evals: dict) -> dict:
+    """``{"methods": {row: smoothness_stats}, "ratios": {"frmd/dp": smoothness_ratio}}`` of one task from
+    ``{row: [EvalResult per training seed]}``; what :func:`smoothness_table` reads from a result's
+    ``"smoothness"``."""
+    methods = {m: smoothness_stats(v) for m, v in evals.items() if v}
+    ratios = {f"{a}/{b}": smoothness_ratio(methods.get(a), methods.get(b)) for a, b in SMOOTHNESS_RATIOS
+              if a in methods or b in methods}
+    return {"methods": methods, "ratios": ratios}
+
+
+def load_task_evals(task_dir: pathlib.Path, res: dict, subdir: str = "eval") -> dict:
+    """``{row: [EvalResult per training seed]}`` of one finished task: ``task_dir/<subdir>/<row>_s<seed>.json``
+    for every row and seed of its ``task_result.json`` ``res``.
+
+    Raises:
+        ValueError: an evaluation file is missing or unreadable (named).
+    """
+    out = {}
+    for m, runs in res.get("methods", {}).items():
+        out[m] = []
+        for seed in runs:
+            path = task_dir / subdir / f"{m}_s{seed}.json"
+            if not path.is_file():
+                raise ValueError(f"{path} is missing: the report takes the smoothness of {res['task']} from the "
+                                 f"per-episode values of every evaluation its task_result.json lists")
+            out[m].append(EvalResult.from_json(str(path)))
+    return out
+
+
+def smoothness_table(results: Sequence[dict]) -> str:
+    """Markdown: per task and method the robust non-smooth count and LDLJ on successful and on all episodes (with
+    how many episodes they are over), the count per metre and the literal count; then the FRMD / DP ratio of the
+    robust count per task. Every result needs its ``"smoothness"`` (:func:`task_smoothness`)."""
     def f(x, d=1):
         return "n/a" if x is None or x != x else f"{x:.{d}f}"
 
+    def cell(g, n_group, d=1):  # a mean, with the number of episodes it is over where some lacked the value
+        return f(g["mean"], d) + ("" if g["n"] == n_group or g["mean"] is None else f" (n = {g['n']})")
+
+    lines = ["| task | method | successes / episodes | robust N, succ. | robust N, all | robust N, fail. | "
+             "LDLJ, succ. | LDLJ, all | robust N per m, all | literal N, all |", "|" + "---|" * 10]
     methods = report_methods(results)
     for r in results:
+        if "smoothness" not in r:
+            raise ValueError(f"the result of {r['task']} has no per-episode smoothness: build the report with "
+                             f"write_report, which reads it from the task's evaluation files")
+        sm = r["smoothness"]["methods"]
         for m in methods:
-            runs = list(r["methods"].get(m, {}).values())
-            if not runs:
+            st = sm.get(m)
+            if st is None:
                 continue
-            mm = lambda k: (lambda v: sum(v) / len(v) if v else float("nan"))(  # noqa: E731
-                [x["metrics"].get(k) for x in runs if x["metrics"].get(k) == x["metrics"].get(k)
-                 and x["metrics"].get(k) is not None])
-            lines.append(f"| {r['task']} | {_label(results, m)} | {f(mm('nonsmooth_robust/all'))} | "
-                         f"{f(mm('nonsmooth_robust/success'))} / {f(mm('nonsmooth_robust/failure'))} | "
-                         f"{f(mm('nonsmooth_robust_per_m/all'))} | {f(mm('nonsmooth_literal/all'))} | "
-                         f"{f(mm('ldlj/all'), 2)} |")
-    lines += ["", "Mean per evaluation episode. Robust N: path resampled every 5 mm of arc length, Menger curvature "
-              "in cm⁻¹, k > 1 (turn > 29° between 5 mm chords); literal N: raw control-rate samples, metres, "
-              "k > 1 m⁻¹, chords < 0.1 mm masked (saturates on real paths); LDLJ: log dimensionless jerk of the "
-              "speed profile (higher = smoother). Definitions: torchrl_frmd/metrics.py, docs/protocol.md §Smoothness."]
+            k, n = st["successes"], st["episodes"]
+            rob, ld = st["metrics"]["nonsmooth_robust"], st["metrics"]["ldlj"]
+            lines.append(f"| {r['task']} | {_label(results, m)} | {k} / {n} | {cell(rob['success'], k)} | "
+                         f"{cell(rob['all'], n)} | {cell(rob['failure'], n - k)} | {cell(ld['success'], k, 2)} | "
+                         f"{cell(ld['all'], n, 2)} | {cell(st['metrics']['nonsmooth_robust_per_m']['all'], n)} | "
+                         f"{cell(st['metrics']['nonsmooth_literal']['all'], n)} |")
+    lines += ["", "Mean per evaluation episode, the episodes of every training seed pooled; 'succ.' = the successful "
+              "episodes only (their number is in the third column), 'all' = every episode, 'fail.' = the failed "
+              "ones; '(n = k)': a mean over only the k episodes where the metric is defined; n/a: no such episode. "
+              "Robust N: path resampled every 5 mm of arc length, Menger curvature in cm⁻¹, k > 1 (turn > 29° "
+              "between 5 mm chords); literal N: raw control-rate samples, metres, k > 1 m⁻¹, chords < 0.1 mm masked "
+              "(saturates on real paths); LDLJ: log dimensionless jerk of the speed profile (higher = smoother). "
+              "Definitions: torchrl_frmd/metrics.py, docs/protocol.md §Smoothness."]
+    pairs = [(a, b) for a, b in SMOOTHNESS_RATIOS if any(f"{a}/{b}" in r["smoothness"]["ratios"] for r in results)]
+    if pairs:
+        lines += ["", "| task | " + " | ".join(f"{_label(results, a)} / {_label(results, b)} robust N, {tag}"
+                                              for a, b in pairs for tag in ("succ.", "all")) + " |",
+                  "|" + "---|" * (1 + 2 * len(pairs))]
+        for r in results:
+            cells = []
+            for a, b in pairs:
+                ratio = r["smoothness"]["ratios"].get(f"{a}/{b}", {"success": None, "all": None})
+                cells += [f(ratio["success"], 2), f(ratio["all"], 2)]
+            lines.append(f"| {r['task']} | " + " | ".join(cells) + " |")
+        lines += ["", "Ratio of the mean robust non-smooth counts of the two rows (below 1: the first is smoother), "
+                  "on successful episodes only and on all episodes; n/a where either row has no such episode (no "
+                  "success) or the second row's mean is 0."]
     return "\n".join(lines)
 
 
@@ -232,6 +369,8 @@ def write_report(out: str | os.PathLike) -> dict:
         raise FileExistsError(f"{out} is not a results directory of `frmd bench suite` (no suite.json; {what}); the "
                               f"report is written only into one")
     results = [json.loads(p.read_text()) for p in sorted(out.glob("*/task_result.json"))]
+    evals = {r["task"]: load_task_evals(out / task_slug(r["task"]), r) for r in results}
+    results = [{**r, "smoothness": task_smoothness(evals[r["task"]])} for r in results]
     files = {}
     tables = {"success_table.md": success_table(results), "latency_table.md": latency_table(results),
               "smoothness_table.md": smoothness_table(results)}
@@ -248,13 +387,7 @@ def write_report(out: str | os.PathLike) -> dict:
         fig = plots.plot_learning_curves(curves, title=f"{r['task']}: success during training",
                                          out=str(out / f"learning_curves_{slug}.png"))
         plt.close(fig)
-        paths = {}
-        for m in r["methods"]:
-            ev = out / slug / "eval" / f"{m}_s{r['seeds'][0]}.json"
-            if ev.exists():
-                res = EvalResult.from_json(str(ev))
-                if res.paths:
-                    paths[m] = res.paths[0]
+        paths = {m: ev[0].paths[0] for m, ev in evals[r["task"]].items() if ev and ev[0].paths}
         if paths:
             fig = plots.plot_trajectories(paths, title=f"{r['task']}, episode seed {r.get('first_seed')}: "
                                                        "end-effector path, x = robust non-smooth point",
