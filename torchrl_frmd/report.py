@@ -362,6 +362,8 @@ def write_report(out: str | os.PathLike) -> dict:
     Raises:
         FileExistsError: ``out`` is not a results directory of ``frmd bench suite`` (no ``suite.json``): the
             report's files (``report.md``, ``results.json``, ...) are written only where the suite wrote.
+        ValueError: an evaluation file that a ``task_result.json`` lists is missing or unreadable (named); the
+            smoothness table comes from their per-episode values.
     """
     out = pathlib.Path(out)
     if not (out / "suite.json").is_file():

@@ -411,7 +411,7 @@ def cli(argv: list[str] | None = None) -> int:
     if a.command == "report":
         try:
             files = write_report(a.out)
-        except FileExistsError as e:
+        except (FileExistsError, ValueError) as e:
             print(f"frmd bench report: error: {e}", file=sys.stderr)
             return 2
         for name, path in files.items():
