@@ -137,3 +137,49 @@ def test_isolated_latency_of_checkpoints(suite_dir):
                           interleaved=True, warmup=2, iters=4, rounds=2)
     assert set(stats) == {"frmd", "dp"} and stats["dp"].nfe == 2 and stats["frmd"].nfe == 1
     assert len(stats["frmd"].times_ms) == 4 and stats["frmd"].threads == 1
+
+
+@pytest.fixture(scope="module")
+def two_seed_dir(tmp_path_factory):
+    """Diffusion Policy alone (the fastest stage) with training seeds 0 and 1."""
+    prev = torch.get_num_threads()
+    out = tmp_path_factory.mktemp("suite2") / "results"
+    assert cli(["suite", "--preset", "micro", "--tasks", TASK, "--stages", "dp", "--seeds", "0", "1", "--out",
+                str(out), "--no-progress"]) == 0
+    torch.set_num_threads(prev)
+    return out
+
+
+def test_every_training_seed_is_trained_evaluated_and_aggregated(two_seed_dir):
+    task = two_seed_dir / SLUG
+    assert (task / "dp_s0" / "checkpoints" / "last.pt").is_file() and (task / "dp_s1" / "checkpoints").is_dir()
+    assert sorted(p.name for p in (task / "eval").iterdir()) == ["dp_s0.json", "dp_s1.json"]
+    res = json.loads((two_seed_dir / "results.json").read_text())["results"][0]
+    assert res["seeds"] == [0, 1] and set(res["methods"]["dp"]) == {"0", "1"}
+    dp = res["smoothness"]["methods"]["dp"]
+    assert dp["seeds"] == 2 and dp["episodes"] == 4  # 2 episodes per seed, pooled
+    rates = [res["methods"]["dp"][s]["success_rate"] for s in ("0", "1")]
+    agg = json.loads((two_seed_dir / "results.json").read_text())["aggregates"]["dp"]
+    assert agg["tier_seed_means"]["easy"] == pytest.approx({"0": rates[0], "1": rates[1]})
+    row = next(ln for ln in (two_seed_dir / "success_table.md").read_text().splitlines() if ln.startswith(f"| {TASK}"))
+    assert " ± " in row
+
+
+def test_reevaluate_suite_rescores_every_seed_with_the_same_tables(two_seed_dir):
+    import importlib.util
+    import pathlib
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "reevaluate_suite.py"
+    spec = importlib.util.spec_from_file_location("_reevaluate_suite", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main([str(two_seed_dir), "--latent", "zero"]) == 0
+    evals = two_seed_dir / SLUG / "eval_zero"
+    assert sorted(p.name for p in evals.iterdir()) == ["dp_s0.json", "dp_s1.json"]
+    det = json.loads((two_seed_dir / SLUG / "eval" / "dp_s1.json").read_text())
+    again = json.loads((evals / "dp_s1.json").read_text())
+    assert again["info"]["checkpoint"] == det["info"]["checkpoint"] and "dp_s1" in again["info"]["checkpoint"]
+    assert again["info"]["max_steps"] == det["info"]["max_steps"] == SUITE_PRESETS["micro"].eval_max_steps
+    smooth = (two_seed_dir / "smoothness_table_zero.md").read_text()
+    assert f"| {TASK} | Diffusion Policy | " in smooth and " / 4 |" in smooth
+    assert " ± " in (two_seed_dir / "success_table_zero.md").read_text()
