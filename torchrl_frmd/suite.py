@@ -29,9 +29,10 @@ the format versions and the preset: a results directory written by another versi
 with a clear error.
 
 Report (``OUT/``): ``success_table.md`` (per task with Wilson 95 % intervals; per tier; overall as **both**
-the mean of tier means -- FRMD's 64.8 % convention -- and the mean over tasks), ``latency_table.md``,
-``smoothness_table.md``, ``results.json``, ``report.md`` and the plots ``learning_curves_<slug>.png``,
-``trajectories_<slug>.png``, ``latency_<slug>.png``.
+the mean of tier means -- FRMD's 64.8 % convention -- and the mean over tasks; with several training seeds
+mean ± std over seeds beside the pooled interval), ``latency_table.md``, ``smoothness_table.md`` (from the
+per-episode values of ``eval/``: successful and all episodes, FRMD / DP ratio), ``results.json``, ``report.md``
+and the plots ``learning_curves_<slug>.png``, ``trajectories_<slug>.png``, ``latency_<slug>.png``.
 
 Presets (:data:`SUITE_PRESETS`; stage presets from :mod:`torchrl_frmd.presets`):
 
