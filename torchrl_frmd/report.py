@@ -169,7 +169,8 @@ _TIER_ORDER = {"easy": 0, "medium": 1, "hard": 2}
 
 
 def success_table(results: Sequence[dict]) -> str:
-    """Markdown: per task SR (%) with Wilson 95 % CI, per-tier means and both overall aggregates."""
+    """Markdown: per task and tier SR (%), mean ± std over training seeds, with the Wilson 95 % CI of the pooled
+    episodes, and both overall aggregates."""
     results = sorted(results, key=lambda r: (_TIER_ORDER.get(r.get("tier"), 9), r["task"]))
     methods = report_methods(results)
     head = "| task | tier | " + " | ".join(_label(results, m) for m in methods) + " |"
