@@ -37,13 +37,13 @@ from typing import Callable, Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_frmd import keys as K
 from torchrl_frmd import metrics as M
 from torchrl_frmd.checkpoint import CheckpointError, atomic_write_text, load_checkpoint
-from torchrl_frmd.envs import make_env
+from torchrl_frmd.envs import batched_env, make_env
 from torchrl_frmd.registry import stage_for_kind
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
@@ -296,11 +296,7 @@ def _seed_plan(seeds: list[int], num_envs: int) -> list[tuple[list[int], int, li
 
 def _make_batched(factory: Callable[..., EnvBase], starts: list[int], stride: int, parallel: bool) -> EnvBase:
     fns = [partial(factory, seed=int(s), seed_stride=int(stride)) for s in starts]
-    if parallel and len(fns) > 1:
-        # use_buffers=False: the shared-buffer path drops non-spec keys between steps, i.e. the
-        # MultiStepActorWrapper cache ("action_chunk", "counter"), and fails with "partial is_init signal"
-        return ParallelEnv(len(fns), fns, use_buffers=False)
-    return SerialEnv(len(fns), fns)
+    return batched_env(fns, parallel=parallel and len(fns) > 1)
 
 
 def _run_episodes(env: EnvBase, actor, quotas: list[int], starts: list[int], stride: int, max_steps: int,

@@ -22,6 +22,7 @@ workers together cover ``seed, seed+1, ...`` without overlap.
 from __future__ import annotations
 
 import functools
+from typing import Callable, Sequence
 
 from torchrl.envs import (CatFrames, Compose, EnvBase, InitTracker, ParallelEnv, SerialEnv, StepCounter,
                           TransformedEnv, UnsqueezeTransform)
@@ -29,7 +30,8 @@ from torchrl.envs import (CatFrames, Compose, EnvBase, InitTracker, ParallelEnv,
 from torchrl_frmd.envs.transforms import FrameStride, PreviousActions
 from torchrl_frmd.tasks import TaskSpec, get_task
 
-__all__ = ["make_env", "make_base_env", "make_batched_env", "PreviousActions", "FrameStride", "OBS_MODES"]
+__all__ = ["make_env", "make_base_env", "make_batched_env", "batched_env", "PreviousActions", "FrameStride",
+           "OBS_MODES"]
 
 OBS_MODES = ("state", "pixels", "state+pixels")
 
@@ -152,7 +154,7 @@ def make_env(task: str | TaskSpec, *, obs: str = "state", seed: int = 0, frame_s
 
 def make_batched_env(task: str | TaskSpec, num_envs: int, *, parallel: bool = False, seed: int = 0,
                      seed_stride: int | None = None, **kwargs) -> SerialEnv | ParallelEnv:
-    """``num_envs`` copies of :func:`make_env` in a ``SerialEnv`` (default) or ``ParallelEnv``.
+    """``num_envs`` copies of :func:`make_env` in a ``SerialEnv`` (default) or ``ParallelEnv`` (:func:`batched_env`).
 
     Worker i starts at episode seed ``seed + i`` with stride ``seed_stride`` (default ``num_envs``), so episode
     seeds never repeat across workers. Several such envs (one per process of a multi-process TorchRL
@@ -173,5 +175,23 @@ def make_batched_env(task: str | TaskSpec, num_envs: int, *, parallel: bool = Fa
     if stride < num_envs:
         raise ValueError(f"seed_stride={stride} < num_envs={num_envs} would replay episode seeds across workers")
     fns = [functools.partial(make_env, task, seed=seed + i, seed_stride=stride, **kwargs) for i in range(num_envs)]
-    cls = ParallelEnv if parallel else SerialEnv
-    return cls(num_envs, fns)
+    return batched_env(fns, parallel=parallel)
+
+
+def batched_env(env_fns: Sequence[Callable[[], EnvBase]], *, parallel: bool = False) -> SerialEnv | ParallelEnv:
+    """A ``SerialEnv`` (in-process) or ``ParallelEnv`` (one process per env) over ``env_fns``, batch ``[len]``.
+
+    The ``ParallelEnv`` is built with ``use_buffers=False``. With its shared buffers (TorchRL's default),
+    ``ParallelEnv.step_and_maybe_reset`` returns a root tensordict holding only the env's own spec keys, so the
+    chunk cache that ``MultiStepActorWrapper`` keeps in the tensordict (``"action_chunk"``, ``"counter"``) is
+    dropped after the first step of ``env.rollout(..., break_when_any_done=False)`` and of every collector, and
+    the wrapper fails with "Cannot initialize the wrapper with partial is_init signal". Without buffers it steps
+    through ``EnvBase.step_and_maybe_reset``, which carries every root entry to the next step as ``SerialEnv``
+    does (``docs/design.md`` §Env batching, with a TorchRL-only reproduction).
+    """
+    fns = list(env_fns)
+    if not fns:
+        raise ValueError("batched_env needs at least one env factory")
+    if parallel:
+        return ParallelEnv(len(fns), fns, use_buffers=False)
+    return SerialEnv(len(fns), fns)
