@@ -15,8 +15,9 @@ Seeding: the k-th reset uses episode seed ``seed + k * seed_stride``; ``env.set_
 at ``s``. The seed of the running episode is in ``"episode_seed"``.
 
 :func:`make_batched_env` builds ``num_envs`` copies in a ``SerialEnv``/``ParallelEnv`` (what
-``MultiStepActorWrapper`` needs); worker i uses seeds ``seed + i``, ``seed + i + num_envs``, ... so the
-workers together cover ``seed, seed+1, ...`` without overlap.
+``MultiStepActorWrapper`` needs, even for one env: ``make_batched_env(task, 1)``); worker i uses seeds
+``seed + i``, ``seed + i + num_envs``, ... so the workers together cover ``seed, seed+1, ...`` without overlap.
+Why a batch dim and why the ``ParallelEnv`` has no shared buffers: ``docs/design.md`` §Env batching.
 """
 
 from __future__ import annotations
@@ -188,6 +189,14 @@ def batched_env(env_fns: Sequence[Callable[[], EnvBase]], *, parallel: bool = Fa
     the wrapper fails with "Cannot initialize the wrapper with partial is_init signal". Without buffers it steps
     through ``EnvBase.step_and_maybe_reset``, which carries every root entry to the next step as ``SerialEnv``
     does (``docs/design.md`` §Env batching, with a TorchRL-only reproduction).
+
+    Examples:
+        >>> import functools
+        >>> fns = [functools.partial(make_env, "metaworld/reach-v3", seed=s, max_steps=n) for s, n in [(0, 3), (1, 5)]]
+        >>> env = batched_env(fns)
+        >>> env.rollout(6, break_when_any_done=False)["step_count"][..., 0].tolist()  # each resets at its limit
+        [[0, 1, 2, 0, 1, 2], [0, 1, 2, 3, 4, 0]]
+        >>> env.close()
     """
     fns = list(env_fns)
     if not fns:
