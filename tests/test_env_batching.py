@@ -126,8 +126,8 @@ def test_serial_env_replans_every_12_steps_and_each_sub_env_at_its_own_reset(kin
 
 @pytest.mark.parametrize("kind", ["frmd", "teacher", "dp"])
 def test_parallel_env_replans_every_12_steps_and_each_sub_env_at_its_own_reset(parallel_env, kind):
-    """Failed with "Cannot initialize the wrapper with partial is_init signal": the shared-buffer ParallelEnv
-    dropped the wrapper's cache between steps (``torchrl_frmd.envs.batched_env``)."""
+    """A ParallelEnv with shared buffers drops the wrapper's cache between steps ("partial is_init signal");
+    ``torchrl_frmd.envs.batched_env`` builds it without them."""
     actor = _policy(kind)
     calls = _record_calls(actor)
     with torch.no_grad():
