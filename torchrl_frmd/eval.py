@@ -37,12 +37,12 @@ from typing import Callable, Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_frmd import keys as K, metrics as M
 from torchrl_frmd.checkpoint import CheckpointError, atomic_write_text, load_checkpoint
-from torchrl_frmd.envs import make_env
+from torchrl_frmd.envs import batched_env, make_env
 from torchrl_frmd.files import check_writable, marker
 from torchrl_frmd.interrupt import children_ignore_sigint, signal_point
 from torchrl_frmd.registry import stage_for_kind
@@ -298,14 +298,12 @@ def _seed_plan(seeds: list[int], num_envs: int) -> list[tuple[list[int], int, li
 
 def _make_batched(factory: Callable[..., EnvBase], starts: list[int], stride: int, parallel: bool) -> EnvBase:
     fns = [partial(factory, seed=int(s), seed_stride=int(stride)) for s in starts]
-    if parallel and len(fns) > 1:
-        # use_buffers=False: the shared-buffer path drops non-spec keys between steps, i.e. the
-        # MultiStepActorWrapper cache ("action_chunk", "counter"), and fails with "partial is_init signal"
-        env = ParallelEnv(len(fns), fns, use_buffers=False)
+    parallel = parallel and len(fns) > 1
+    env = batched_env(fns, parallel=parallel)
+    if parallel:
         with children_ignore_sigint():  # a terminal's Ctrl-C reaches only this process (torchrl_frmd.interrupt)
             env.start()
-        return env
-    return SerialEnv(len(fns), fns)
+    return env
 
 
 def _run_episodes(env: EnvBase, actor, quotas: list[int], starts: list[int], stride: int, max_steps: int,
