@@ -453,8 +453,9 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
     max_steps = int(max_steps if max_steps is not None else (k * spec.max_steps if spec is not None else 500))
     dt = float(dt if dt is not None else (spec.dt / k if spec is not None else 1.0))
     if env_factory is None:
+        frames = getattr(policy, "obs_frames", None)  # the env stacks the history the policy was trained on
         env_factory = partial(make_env, task, obs=obs, max_steps=max_steps, terminate_on_success=True,
-                              control_upsample=k)
+                              control_upsample=k, **({"frame_stack": int(frames)} if frames else {}))
     parallel = num_envs > 1 if parallel is None else parallel
 
     timed = _TimedPolicy(policy)

@@ -215,7 +215,7 @@ def _train_stage(stage, data_dir: pathlib.Path, run_dir: pathlib.Path, cfg, inpu
     resume = last.exists()
     if resume and int(load_checkpoint(last, stage.kind)["step"]) >= cfg.steps:
         return _selected(last)
-    run_stage(stage.name, data_dir, run_dir, cfg, resume=resume, **inputs)
+    run_stage(stage, data_dir, run_dir, cfg, resume=resume, **inputs)
     if not last.exists():
         raise SuiteError(f"training {stage.name} in {run_dir} finished without writing {last}")
     return _selected(last)

@@ -59,6 +59,9 @@ class Stage:
         evaluations: the suite's evaluation rows of one trained run, ``{row: {"label": ..., **overrides}}``
             (``overrides`` go to the policy, e.g. ``{"num_steps": 1}``); default: one row ``method``.
         description: one line, shown by ``frmd train --help``.
+        windows: ``windows(cfg, **inputs) -> (horizon, frame_stack)``, the demo windows (chunk length H,
+            observation frames m) it trains on; default (``None``): the config's ``horizon`` and ``frame_stack``
+            fields. Distillation reads them from the teacher checkpoint, whose network the student copies.
     """
 
     name: str
@@ -71,10 +74,15 @@ class Stage:
     method: str = ""
     evaluations: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
     description: str = ""
+    windows: Callable[..., tuple[int, int]] | None = None
 
     def __post_init__(self):
         if not (isinstance(self.config, type) and issubclass(self.config, TrainConfig)):
             raise TypeError(f"stage {self.name!r}: config must be a TrainConfig subclass, got {self.config!r}")
+        names = {f.name for f in dataclasses.fields(self.config)}
+        if self.windows is None and not {"horizon", "frame_stack"} <= names:
+            raise TypeError(f"stage {self.name!r}: {self.config.__name__} has no horizon/frame_stack fields, so the "
+                            "stage must say which demo windows it trains on (windows=...)")
         if not self.method:
             object.__setattr__(self, "method", self.name)
         if not self.evaluations:
@@ -89,6 +97,13 @@ class Stage:
         if name not in self.presets:
             raise ValueError(f"unknown preset {name!r} for {self.name}; choose from {sorted(self.presets)}")
         return self.config(**{**self.presets[name], **overrides})
+
+    def data_windows(self, cfg: TrainConfig, **inputs) -> tuple[int, int]:
+        """``(horizon, frame_stack)`` of the demo windows this stage trains on with ``cfg`` and ``inputs``."""
+        if self.windows is None:
+            return int(cfg.horizon), int(cfg.frame_stack)
+        horizon, frame_stack = self.windows(cfg, **inputs)
+        return int(horizon), int(frame_stack)
 
     def load_policy(self, ckpt: dict, **overrides) -> nn.Module:
         """The env policy of a loaded checkpoint payload of this stage (``None`` overrides are ignored)."""

@@ -23,15 +23,15 @@ from torchrl_frmd.engine.distributed import destroy_distributed, init_distribute
 from torchrl_frmd.interrupt import sigint_guard
 from torchrl_frmd.presets import add_config_args, check_finite_config, config_from_args
 from torchrl_frmd.registry import get_stage, stage_names
+from torchrl_frmd.stages.base import Stage
 from torchrl_frmd.stages.run import BatchTooLargeError, build_engine
 
 __all__ = ["train_cli", "cli_train", "cli_train_teacher", "cli_distill", "cli_train_dp", "stage_parser"]
 
 
-def stage_parser(name: str, prog: str | None = None) -> argparse.ArgumentParser:
-    """The argparse parser of stage ``name`` (module docstring)."""
-    stage = get_stage(name)
-    p = argparse.ArgumentParser(prog=prog or f"frmd train {name}", description=stage.description or None,
+def stage_parser(stage: Stage, prog: str | None = None) -> argparse.ArgumentParser:
+    """The argparse parser of ``stage`` (module docstring)."""
+    p = argparse.ArgumentParser(prog=prog or f"frmd train {stage.name}", description=stage.description or None,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--data", required=True, help="demo dataset directory (written by `frmd collect`)")
     p.add_argument("--out", required=True, help="run directory (checkpoints/, logs/, config.json)")
@@ -58,8 +58,8 @@ def train_cli(name: str, argv: Sequence[str], prog: str | None = None) -> int:
     """
     prog = prog or f"frmd train {name}"
     argv = list(argv)
-    stage = get_stage(name)
-    args = stage_parser(name, prog).parse_args(argv)
+    stage = get_stage(name)  # resolved once; the object goes down
+    args = stage_parser(stage, prog).parse_args(argv)
     try:
         base = stage.preset(args.preset) if args.preset else stage.config()
         cfg = config_from_args(base, args)
@@ -74,7 +74,7 @@ def train_cli(name: str, argv: Sequence[str], prog: str | None = None) -> int:
     with sigint_guard() as guard:
         try:
             with guard.interruptible():  # nothing to save yet: a signal stops here at once
-                engine = build_engine(name, args.data, args.out, cfg, allow_large_batch=args.allow_large_batch,
+                engine = build_engine(stage, args.data, args.out, cfg, allow_large_batch=args.allow_large_batch,
                                       **inputs)
                 if guard.requested:  # a signal that a library swallowed during the set-up
                     raise KeyboardInterrupt

@@ -16,7 +16,7 @@ from torchrl_frmd.presets import PRESETS, DistillConfig
 from torchrl_frmd.stages.base import Stage, TrainingSetup
 from torchrl_frmd.teacher import MPDTeacher
 
-__all__ = ["build", "build_distillation", "check_fits_teacher", "STAGE"]
+__all__ = ["build", "build_distillation", "check_fits_teacher", "teacher_windows", "STAGE"]
 
 
 def build(dataset, cfg: DistillConfig, *, teacher) -> TrainingSetup:
@@ -43,9 +43,7 @@ def build_distillation(teacher, dataset, cfg: DistillConfig) -> TrainingSetup:
     Raises:
         ValueError: the dataset does not fit the teacher (dims, dt, horizon, frame stack, normalisation).
     """
-    teacher_ckpt = teacher if isinstance(teacher, dict) else load_checkpoint(teacher, expected_kind="teacher")
-    if teacher_ckpt.get("kind") != "teacher":
-        raise ValueError(f"expected a teacher checkpoint, got kind={teacher_ckpt.get('kind')!r}")
+    teacher_ckpt = _teacher_checkpoint(teacher)
     net, t_norm, t_dt = MPDTeacher.parts_from_checkpoint(teacher_ckpt, use_ema=cfg.teacher_ema)
     info = DatasetInfo.of(dataset)
     info.check(cfg)
@@ -78,6 +76,25 @@ def build_distillation(teacher, dataset, cfg: DistillConfig) -> TrainingSetup:
     return TrainingSetup(loss, student, updater, extra, policy_factory)
 
 
+def _teacher_checkpoint(teacher) -> dict:
+    ckpt = teacher if isinstance(teacher, dict) else load_checkpoint(teacher, expected_kind="teacher")
+    if ckpt.get("kind") != "teacher":
+        raise ValueError(f"expected a teacher checkpoint, got kind={ckpt.get('kind')!r}")
+    return ckpt
+
+
+def teacher_windows(cfg: DistillConfig, *, teacher) -> tuple[int, int]:
+    """``(horizon, frame_stack)`` of the teacher's network: the student copies it, so it trains on its windows.
+
+    ``teacher`` is a teacher checkpoint payload or a path to one / to its run directory.
+    """
+    model_config = _teacher_checkpoint(teacher).get("model_config") or {}
+    missing = [k for k in ("horizon", "obs_frames") if k not in model_config]
+    if missing:
+        raise ValueError(f"the teacher checkpoint's model_config lacks {missing}: it does not say its windows")
+    return int(model_config["horizon"]), int(model_config["obs_frames"])
+
+
 def check_fits_teacher(teacher: MPDDenoiser, t_norm: Normalizer, t_dt: float, info: DatasetInfo,
                        normalizer: Normalizer) -> None:
     """Raise ``ValueError`` unless the dataset is the one the teacher was trained on (dims, windows, dt, stats)."""
@@ -99,4 +116,5 @@ STAGE = Stage(
     name="distill", kind="student", config=DistillConfig, build=build, policy=FRMDActor,
     presets=PRESETS["distill"], inputs=("teacher",), method="frmd",
     evaluations={"frmd": {"label": "FRMD (1 step)"}},
-    description="distil an MPD teacher into the one-step FRMD consistency student (Algorithm 1)")
+    description="distil an MPD teacher into the one-step FRMD consistency student (Algorithm 1)",
+    windows=teacher_windows)

@@ -3,9 +3,10 @@
 The CLI (``frmd train-teacher``, ``frmd distill``, ``frmd train-dp``, ``frmd train STAGE``), the benchmark
 suite and the examples all train through it, so the sequence is written once::
 
-    stage = registry.get_stage(name)                      # imported on first use
+    stage = registry.get_stage(name)                      # once, at the entry point; then the object
     torch.manual_seed(cfg.seed)                            # identical model init on every rank
-    dataset = DemoDataset(data, ..., rank, world_size)     # this rank's shard; dataset.info
+    horizon, frame_stack = stage.data_windows(cfg, **inputs)  # the stage says which windows it trains on
+    dataset = DemoDataset(data, horizon, frame_stack, ...) # this rank's shard; dataset.info
     setup = stage.build(dataset, cfg, **inputs)            # loss, model, target updater, policy factory
     evaluate = rollout_evaluator(setup.policy_factory, ...) # validation-seed rollouts for best.pt
     Engine(setup..., kind=stage.kind).run(resume)
@@ -30,7 +31,7 @@ from torchrl_frmd.engine.state import check_run_dir
 from torchrl_frmd.envs import make_env
 from torchrl_frmd.presets import TrainConfig, check_finite_config
 from torchrl_frmd.registry import get_stage
-from torchrl_frmd.stages.base import TrainingSetup
+from torchrl_frmd.stages.base import Stage, TrainingSetup
 from torchrl_frmd.tasks import validation_seeds
 
 __all__ = ["run_stage", "build_engine", "BatchTooLargeError", "rollout_evaluator", "checkpoint_metadata",
@@ -82,16 +83,25 @@ def checkpoint_metadata(dataset) -> dict:
     return md
 
 
-def build_stage(name: str, dataset, cfg: TrainConfig, **inputs) -> TrainingSetup:
-    """``get_stage(name).build(dataset, cfg, **inputs)``, checking the config class and the named inputs."""
-    stage = get_stage(name)
+def _resolve(stage: Stage | str) -> Stage:
+    return stage if isinstance(stage, Stage) else get_stage(stage)
+
+
+def _check_inputs(stage: Stage, cfg: TrainConfig, inputs: dict) -> None:
     if not isinstance(cfg, stage.config):
-        raise TypeError(f"stage {name!r} trains from a {stage.config.__name__}, got a {type(cfg).__name__}")
+        raise TypeError(f"stage {stage.name!r} trains from a {stage.config.__name__}, got a {type(cfg).__name__}")
     missing = [i for i in stage.inputs if inputs.get(i) is None]
     unknown = sorted(set(inputs) - set(stage.inputs))
     if missing or unknown:
-        raise ValueError(f"stage {name!r} needs the inputs {list(stage.inputs)} (checkpoint paths); missing "
+        raise ValueError(f"stage {stage.name!r} needs the inputs {list(stage.inputs)} (checkpoint paths); missing "
                          f"{missing}, unknown {unknown}")
+
+
+def build_stage(stage: Stage | str, dataset, cfg: TrainConfig, **inputs) -> TrainingSetup:
+    """``stage.build(dataset, cfg, **inputs)`` (a :class:`Stage` or a registered name), checking the config
+    class and the named inputs."""
+    stage = _resolve(stage)
+    _check_inputs(stage, cfg, inputs)
     return TrainingSetup(*stage.build(dataset, cfg, **inputs))
 
 
@@ -99,8 +109,8 @@ class BatchTooLargeError(ValueError):
     """``batch_size`` exceeds the training windows of this rank's shard (each batch would repeat windows)."""
 
 
-def build_engine(name: str, data: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig | str | None = None, *,
-                 allow_large_batch: bool = True, **inputs) -> Engine:
+def build_engine(stage: Stage | str, data: str | os.PathLike, out: str | os.PathLike,
+                 cfg: TrainConfig | str | None = None, *, allow_large_batch: bool = True, **inputs) -> Engine:
     """Everything of :func:`run_stage` before the loop: seed, dataset, builder, evaluator, ``Engine`` (not run).
 
     Raises:
@@ -110,18 +120,19 @@ def build_engine(name: str, data: str | os.PathLike, out: str | os.PathLike, cfg
             (none, unknown, or not fitting the data: :meth:`~torchrl_frmd.data.dataset.DemoDataset.task_spec`).
         BatchTooLargeError: ``allow_large_batch=False`` and ``cfg.batch_size`` exceeds this rank's windows.
     """
-    stage = get_stage(name)
+    stage = _resolve(stage)
     if cfg is None or isinstance(cfg, str):
         cfg = stage.preset(cfg or "cpu-small")
     check_finite_config(cfg)
+    _check_inputs(stage, cfg, inputs)
     check_run_dir(out, data)  # before any work: a new directory or a run this project wrote, never the dataset
     ctx = current_dist()
     if cfg.num_threads > 0:
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)  # identical model init on every rank (and for every caller)
-    dataset = DemoDataset(data, batch_size=cfg.batch_size, horizon=getattr(cfg, "horizon", 12),
-                          frame_stack=getattr(cfg, "frame_stack", 3), rank=ctx.rank, world_size=ctx.world_size,
-                          seed=cfg.seed)
+    horizon, frame_stack = stage.data_windows(cfg, **inputs)
+    dataset = DemoDataset(data, batch_size=cfg.batch_size, horizon=horizon, frame_stack=frame_stack, rank=ctx.rank,
+                          world_size=ctx.world_size, seed=cfg.seed)
     windows = (len(dataset) - ctx.rank + ctx.world_size - 1) // ctx.world_size  # this rank's shard
     if cfg.batch_size > windows and not allow_large_batch:
         shard = " in this process's shard" if ctx.enabled else ""
@@ -129,14 +140,14 @@ def build_engine(name: str, data: str | os.PathLike, out: str | os.PathLike, cfg
             f"--batch-size {cfg.batch_size} is larger than the {windows} training windows{shard} of {data}: each "
             f"batch would repeat every window about {cfg.batch_size / max(windows, 1):.0f} times, for memory and "
             f"time but no new data. Use --batch-size {windows} or less, or pass --allow-large-batch")
-    setup = build_stage(name, dataset, cfg, **inputs)
+    setup = TrainingSetup(*stage.build(dataset, cfg, **inputs))
     info = dataset.info
     evaluate = None
     if setup.policy_factory is not None and cfg.eval_episodes > 0:
         # a dataset without a (fitting, registered) task would train without ever choosing a best.pt
         dataset.task_spec(hint="pass --eval-episodes 0 to train without evaluation")
         evaluate = rollout_evaluator(setup.policy_factory, info.task, episodes=cfg.eval_episodes,
-                                     obs_mode=info.obs_mode, frame_stack=getattr(cfg, "frame_stack", 3),
+                                     obs_mode=info.obs_mode, frame_stack=frame_stack,
                                      image_size=info.image_shape[-1] if info.image_shape else None,
                                      max_steps=cfg.eval_max_steps or None)
     return Engine(setup.loss_module, dataset, cfg, model=setup.model, run_dir=out, kind=stage.kind,
@@ -144,13 +155,14 @@ def build_engine(name: str, data: str | os.PathLike, out: str | os.PathLike, cfg
                   metadata=checkpoint_metadata(dataset), checkpoint_extra=setup.checkpoint_extra)
 
 
-def run_stage(name: str, data: str | os.PathLike, out: str | os.PathLike, cfg: TrainConfig | str | None = None, *,
-              resume: bool = False, allow_large_batch: bool = True, **inputs) -> TrainResult:
-    """Train stage ``name`` on the demo dataset ``data`` into the run directory ``out``.
+def run_stage(stage: Stage | str, data: str | os.PathLike, out: str | os.PathLike,
+              cfg: TrainConfig | str | None = None, *, resume: bool = False, allow_large_batch: bool = True,
+              **inputs) -> TrainResult:
+    """Train ``stage`` on the demo dataset ``data`` into the run directory ``out``.
 
     Args:
-        name: a registered stage (:func:`torchrl_frmd.registry.stage_names`: ``"teacher"``, ``"distill"``,
-            ``"dp"``, ...).
+        stage: a :class:`~torchrl_frmd.stages.base.Stage`, or the name of a registered one
+            (:func:`torchrl_frmd.registry.stage_names`: ``"teacher"``, ``"distill"``, ``"dp"``, ...), resolved once.
         data: demo dataset directory (``frmd collect``).
         out: run directory (``checkpoints/``, ``logs/``, ``config.json``, ``eval_history.jsonl``).
         cfg: the stage's config, or the name of one of its presets (default ``"cpu-small"``).
@@ -166,5 +178,5 @@ def run_stage(name: str, data: str | os.PathLike, out: str | os.PathLike, cfg: T
 
     Under ``torchrun`` (an initialised process group) each rank trains on its shard of the demos.
     """
-    engine = build_engine(name, data, out, cfg, allow_large_batch=allow_large_batch, **inputs)
+    engine = build_engine(stage, data, out, cfg, allow_large_batch=allow_large_batch, **inputs)
     return engine.run(resume=resume)
