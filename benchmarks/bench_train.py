@@ -68,10 +68,10 @@ def run_one(preset: str, obs: str, batch: int, steps: int, warmup: int, image_si
     import torch
 
     from torchrl_frmd.losses import MPDLoss
-    from torchrl_frmd.presets import get_preset
+    from torchrl_frmd.presets import TeacherConfig
     from torchrl_frmd.engine import Engine
 
-    cfg = get_preset("teacher", preset, steps=warmup + steps, batch_size=batch, eval_episodes=0, ckpt_every=0,
+    cfg = TeacherConfig.preset(preset, steps=warmup + steps, batch_size=batch, eval_episodes=0, ckpt_every=0,
                      logger="none", progress=False, device=device)
     torch.manual_seed(0)
     net = _model(cfg, obs, image_size)
@@ -117,10 +117,10 @@ def latency(preset: str, num_steps_list, calls: int, device: str, sampler: str) 
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from torchrl_frmd.normalize import Normalizer
-    from torchrl_frmd.presets import get_preset
+    from torchrl_frmd.presets import TeacherConfig
     from torchrl_frmd.teacher import MPDTeacher
 
-    cfg = get_preset("teacher", preset)
+    cfg = TeacherConfig.preset(preset)
     dev = engine_device(device)
     net = _model(cfg, "state", 0).to(dev).eval()
     norm = Normalizer.identity(OBS_DIM, ACTION_DIM).to(dev)

@@ -93,7 +93,7 @@ def main(argv=None) -> int:
     from torchrl_frmd.bench import example_input, time_policy
     from torchrl_frmd.data.collect import collect_demos
     from torchrl_frmd.eval import evaluate
-    from torchrl_frmd.presets import get_preset
+    from torchrl_frmd.presets import DistillConfig, TeacherConfig
     from torchrl_frmd.stages import run_stage
     from torchrl_frmd.teacher import MPDTeacher
 
@@ -121,8 +121,9 @@ def main(argv=None) -> int:
         print(f"\n=== reusing the teacher in {teacher_dir}")
     else:
         print(f"\n=== teacher training: {teacher_steps} steps into {teacher_dir}", flush=True)
-        run_stage("teacher", data_dir, teacher_dir, get_preset("teacher", cfg.preset, steps=teacher_steps,
-                                                               eval_every=max(teacher_steps // 3, 1), **common))
+        run_stage("teacher", data_dir, teacher_dir, TeacherConfig.preset(cfg.preset, steps=teacher_steps,
+                                                                          eval_every=max(teacher_steps // 3, 1),
+                                                                          **common))
 
     # -- 3. student (FRMD consistency distillation) --------------------------------------------------
     student_dir = work / "student"
@@ -130,8 +131,9 @@ def main(argv=None) -> int:
         print(f"\n=== reusing the student in {student_dir} (delete it to distil again)")
     else:
         print(f"\n=== consistency distillation: {distill_steps} steps into {student_dir}", flush=True)
-        run_stage("distill", data_dir, student_dir, get_preset("distill", cfg.preset, steps=distill_steps,
-                                                               eval_every=max(distill_steps // 3, 1), **common),
+        run_stage("distill", data_dir, student_dir, DistillConfig.preset(cfg.preset, steps=distill_steps,
+                                                                          eval_every=max(distill_steps // 3, 1),
+                                                                          **common),
                   teacher=teacher_dir)
 
     # -- 4. evaluation: FRMD (1 NFE) vs the teacher at K steps and at 1 step ----------------------------

@@ -302,7 +302,7 @@ def test_build_distillation_matches_the_engine_protocol():
 
     from torchrl_frmd.actor import build_distillation
     from torchrl_frmd.losses import ConsistencyDistillationLoss
-    from torchrl_frmd.presets import get_preset
+    from torchrl_frmd.presets import DistillConfig
 
     teacher = _net(dropout=0.3, seed=4)
     norm = _normalizer()
@@ -313,7 +313,7 @@ def test_build_distillation_matches_the_engine_protocol():
         normalizer, horizon = norm, H
         metadata = {"obs_dim": S_OBS, "action_dim": D, "dt": DT, "frame_stack": 3}
 
-    cfg = get_preset("distill", "micro", target_ema=0.9, student_dropout=0.1)
+    cfg = DistillConfig.preset("micro", target_ema=0.9, student_dropout=0.1)
     loss, model, updater, extra, factory = build_distillation(ckpt, Data(), cfg)
     assert isinstance(loss, ConsistencyDistillationLoss) and isinstance(updater, SoftUpdate)
     assert {id(p) for p in model.parameters()} == {id(p) for p in loss.parameters()}  # the engine optimises these

@@ -200,11 +200,11 @@ def _tiny_dataset(tmp_path):
 
 def test_builder_engine_checkpoint_round_trip(tmp_path):
     from torchrl_frmd.checkpoint import CheckpointError
-    from torchrl_frmd.presets import get_preset
+    from torchrl_frmd.presets import DPConfig
     from torchrl_frmd.train import Engine, TrainingSetup
 
     ds = _tiny_dataset(tmp_path)
-    cfg = get_preset("dp", "micro", steps=4, ckpt_every=4, eval_episodes=0, logger="none")
+    cfg = DPConfig.preset("micro", steps=4, ckpt_every=4, eval_episodes=0, logger="none")
     assert dp_size_for(cfg) == (16, 32, 64)
     setup = TrainingSetup(*build_training(ds, cfg))
     engine = Engine(setup.loss_module, ds, cfg, model=setup.model, run_dir=str(tmp_path / "run"), kind="dp",
@@ -220,22 +220,22 @@ def test_builder_engine_checkpoint_round_trip(tmp_path):
         from torchrl_frmd.teacher import MPDTeacher
         MPDTeacher.from_checkpoint(str(tmp_path / "run"))
     with pytest.raises(ValueError, match="horizon"):
-        build_training(ds, get_preset("dp", "micro", horizon=10, frame_stack=3))
+        build_training(ds, DPConfig.preset("micro", horizon=10, frame_stack=3))
 
 
 def test_down_dims_field_sets_the_unet_widths(tmp_path):
     """``DPConfig.down_dims`` (``--down-dims 8 16``) overrides the widths derived from ``d_model``."""
     import argparse
 
-    from torchrl_frmd.presets import DPConfig, add_config_args, config_from_args, get_preset
+    from torchrl_frmd.presets import DPConfig, add_config_args, config_from_args
 
     parser = argparse.ArgumentParser()
     add_config_args(parser, DPConfig)
-    cfg = config_from_args(get_preset("dp", "micro"), parser.parse_args(["--down-dims", "8", "16"]))
+    cfg = config_from_args(DPConfig.preset("micro"), parser.parse_args(["--down-dims", "8", "16"]))
     assert cfg.down_dims == (8, 16) and dp_size_for(cfg) == (8, 16)
-    assert dp_size_for(get_preset("dp", "micro")) == (16, 32, 64)  # empty: derived from d_model
+    assert dp_size_for(DPConfig.preset("micro")) == (16, 32, 64)  # empty: derived from d_model
     net = build_training(_tiny_dataset(tmp_path), cfg)[1]
     widths = [m.out_channels for m in net.modules() if isinstance(m, torch.nn.Conv1d)]
     assert max(widths) == 16 and 32 not in widths
     with pytest.raises(ValueError, match="down_dims"):
-        get_preset("dp", "micro", down_dims=(8, 0))
+        DPConfig.preset("micro", down_dims=(8, 0))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from typing import ClassVar
 
 import pytest
 import torch
@@ -32,11 +33,17 @@ SLUG = "metaworld_drawer-open-v3"
 # ---------------------------------------------------------------------------------------------------
 # the plugin: config, network, loss, policy, builder, Stage
 # ---------------------------------------------------------------------------------------------------
+_MICRO = dict(steps=20, batch_size=16, warmup_steps=2, eval_every=0, eval_episodes=1, ckpt_every=10, log_every=5,
+              progress=False)
+
+
 @dataclasses.dataclass
 class ToyConfig(TrainConfig):
     hidden: int = dataclasses.field(default=32, metadata={"help": "MLP width"})
     horizon: int = dataclasses.field(default=12, metadata={"help": "chunk length H"})
     frame_stack: int = dataclasses.field(default=3, metadata={"help": "observation frames m"})
+
+    PRESETS: ClassVar[dict] = {"micro": _MICRO, "cpu-small": {**_MICRO, "steps": 200}}
 
 
 class ToyNet(nn.Module):
@@ -99,10 +106,7 @@ def build(dataset, cfg: ToyConfig) -> TrainingSetup:
     return TrainingSetup(ToyLoss(net), net, None, {}, lambda m: ToyPolicy(m, normalizer, info.dt))
 
 
-_MICRO = dict(steps=20, batch_size=16, warmup_steps=2, eval_every=0, eval_episodes=1, ckpt_every=10, log_every=5,
-              progress=False)
 STAGE = Stage(name="toy", kind="toy-bc", config=ToyConfig, build=build, policy=ToyPolicy,
-              presets={"micro": _MICRO, "cpu-small": {**_MICRO, "steps": 200}},
               evaluations={"toy": {"label": "toy BC"}}, description="a behaviour-cloning MLP (test plugin)")
 
 

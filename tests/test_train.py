@@ -15,8 +15,8 @@ from torchrl.objectives import LossModule, SoftUpdate
 
 from torchrl_frmd import checkpoint as ckpt_mod
 from torchrl_frmd.checkpoint import FORMAT_VERSION, CheckpointError, load_checkpoint, save_checkpoint
-from torchrl_frmd.presets import (PRESETS, STAGES, DistillConfig, TeacherConfig, TrainConfig, add_config_args,
-                                  config_from_args, get_preset, resume_mismatches)
+from torchrl_frmd.presets import (DPConfig, DistillConfig, TeacherConfig, TrainConfig, add_config_args,
+                                  config_from_args, resume_mismatches)
 from torchrl_frmd.train import (Engine, NonFiniteLossError, ResumeError, build_teacher_training,
                                 check_dataset_fits, make_ema)
 
@@ -355,33 +355,33 @@ def test_presets_validate(cls, kw, field):
 
 
 def test_presets_cover_every_stage_and_have_help():
-    for stage, cls in STAGES.items():
-        assert set(PRESETS[stage]) == {"micro", "cpu-small", "paper"}
-        for name in PRESETS[stage]:
-            assert isinstance(get_preset(stage, name), cls)
+    for cls in (TeacherConfig, DistillConfig, DPConfig):
+        assert set(cls.PRESETS) == {"micro", "cpu-small", "paper"}
+        for name in cls.PRESETS:
+            assert isinstance(cls.preset(name), cls)
         assert all(f.metadata.get("help") for f in dataclasses.fields(cls))
-    paper = get_preset("teacher", "paper")
+    paper = TeacherConfig.preset("paper")
     assert (paper.n_layers, paper.n_heads, paper.d_model, paper.dropout_attn) == (6, 4, 256, 0.3)
     assert (paper.batch_size, paper.lr, paper.weight_decay, paper.steps, paper.warmup_steps) == \
         (128, 1e-4, 1e-6, 30_000, 500)
-    assert get_preset("distill", "paper").target_ema == 0.95 and paper.ema_decay == 0.999
-    small = get_preset("teacher", "cpu-small")
+    assert DistillConfig.preset("paper").target_ema == 0.95 and paper.ema_decay == 0.999
+    small = TeacherConfig.preset("cpu-small")
     assert (small.n_layers, small.d_model, small.n_heads, small.batch_size) == (4, 128, 4, 128)
     # docs/teacher.md: the cpu-small teacher is the full-attention encoder without dropout; the paper keeps MPD's
     assert (small.backbone, small.dropout_attn) == ("encoder", 0.0)
-    assert (paper.backbone, get_preset("teacher", "micro").backbone) == ("transformer", "transformer")
-    assert get_preset("dp", "cpu-small").d_model == 128
+    assert (paper.backbone, TeacherConfig.preset("micro").backbone) == ("transformer", "transformer")
+    assert DPConfig.preset("cpu-small").d_model == 128
     with pytest.raises(ValueError, match="unknown preset"):
-        get_preset("teacher", "huge")
+        TeacherConfig.preset("huge")
 
 
 def test_argparse_exposes_every_field():
     p = argparse.ArgumentParser()
     add_config_args(p, DistillConfig)
     ns = p.parse_args(["--skip", "3", "--betas", "0.9", "0.99", "--no-teacher-ema", "--metric", "pseudo_huber"])
-    cfg = config_from_args(get_preset("distill", "cpu-small"), ns)
+    cfg = config_from_args(DistillConfig.preset("cpu-small"), ns)
     assert (cfg.skip, cfg.betas, cfg.teacher_ema, cfg.metric) == (3, (0.9, 0.99), False, "pseudo_huber")
-    assert cfg.steps == PRESETS["distill"]["cpu-small"]["steps"]  # untouched fields keep the preset
+    assert cfg.steps == DistillConfig.PRESETS["cpu-small"]["steps"]  # untouched fields keep the preset
     flags = {a.dest for a in p._actions}
     assert {f.name for f in dataclasses.fields(DistillConfig)} <= flags
     with pytest.raises(SystemExit):
@@ -395,7 +395,7 @@ class _FakeDataset:
 
 
 def test_dataset_model_mismatch_raises_before_training():
-    cfg = get_preset("teacher", "micro")
+    cfg = TeacherConfig.preset("micro")
     with pytest.raises(ValueError, match="frame_stack=2"):
         check_dataset_fits(_FakeDataset(frame_stack=2), cfg)
     with pytest.raises(ValueError, match="horizon=8"):
@@ -428,7 +428,7 @@ def test_cli_train_teacher_end_to_end_and_resume_errors(tmp_path, capsys):
     ck = load_checkpoint(out, "teacher", which="last")
     assert ck["step"] == 6 and ck["config"]["n_layers"] == 2 and ck["metadata"]["obs_dim"] == 5
     teacher = MPDTeacher.from_checkpoint(out)  # the export path: EMA weights + normaliser + dt
-    assert teacher.num_steps == get_preset("teacher", "micro").eval_num_steps
+    assert teacher.num_steps == TeacherConfig.preset("micro").eval_num_steps
     # resuming with another architecture is refused with the differing field named
     assert cli_train_teacher(base + ["--steps", "6", "--resume", "--d-model", "64"]) == 1
     assert "d_model: 32 -> 64" in capsys.readouterr().err

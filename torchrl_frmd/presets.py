@@ -12,30 +12,31 @@ Every field carries a one-line ``help`` (shown by ``frmd <cmd> --help``), ``__po
 with a message naming the field, and fields marked ``resume_ok`` may differ when a run is resumed (all
 others must match the checkpoint's config: see :func:`resume_mismatches`).
 
-Presets (``PRESETS[stage][name]``):
+Presets: each config class holds its own, ``Config.PRESETS`` (preset name -> field overrides of the class
+defaults), and :meth:`TrainConfig.preset` builds one; a registered stage's presets are its config class's.
 
 =========  ===========================================================================================
 name       what it is
 =========  ===========================================================================================
 micro      seconds on a CPU: tests and CI smoke runs (2-layer 32-wide transformer, 30 steps)
-cpu-small  honestly smaller than the paper, for a 2-core CPU: the teacher is a 4-layer 128-wide 4-head
-           full-attention encoder read out at the sigma token, without dropout (``backbone="encoder"``;
-           ``docs/teacher.md`` shows why it replaces MPD's causal decoder at this budget), batch 128, lr
-           3e-4, 3000 steps (~0.15-0.2 s/step here), eval every 1000 steps on 20 validation episodes.
-           Diffusion Policy keeps d_model 128 for its U-Net widths (64, 128, 256).
+cpu-small  smaller than the paper, for a small CPU: the teacher is a 4-layer 128-wide 4-head full-attention
+           encoder read out at the sigma token, without dropout (``backbone="encoder"``; ``docs/teacher.md``
+           shows why it replaces MPD's causal decoder at this budget), batch 128, lr 3e-4, 3000 steps, eval every
+           1000 steps on 20 validation episodes. Diffusion Policy keeps d_model 128 for its U-Net widths
+           (64, 128, 256). Step times: ``docs/benchmarks.md``.
 paper      FRMD Sec. IV: 6 layers, 4 heads, 256 wide, attention dropout 0.3, batch 128, AdamW lr 1e-4,
            wd 1e-6, 30k steps, cosine with 500 warm-up steps, EMA 0.999 (teacher), target mu 0.95 (student).
-           Meant for a GPU (~0.7 s/step at batch 256 on this CPU).
+           Meant for a GPU.
 =========  ===========================================================================================
 
 Examples:
-    >>> cfg = get_preset("teacher", "cpu-small", steps=10)
+    >>> cfg = TeacherConfig.preset("cpu-small", steps=10)
     >>> (cfg.backbone, cfg.n_layers, cfg.d_model, cfg.dropout_attn, cfg.batch_size, cfg.steps)
     ('encoder', 4, 128, 0.0, 128, 10)
     >>> import argparse
     >>> p = argparse.ArgumentParser(); add_config_args(p, TeacherConfig)
     >>> ns = p.parse_args(["--lr", "3e-4", "--no-progress"])
-    >>> cfg = config_from_args(get_preset("teacher", "micro"), ns)
+    >>> cfg = config_from_args(TeacherConfig.preset("micro"), ns)
     >>> cfg.lr, cfg.progress, cfg.n_layers
     (0.0003, False, 2)
     >>> try:
@@ -52,10 +53,10 @@ import dataclasses
 import math
 import typing
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, ClassVar
 
-__all__ = ["TrainConfig", "TeacherConfig", "DistillConfig", "DPConfig", "PRESETS", "STAGES", "get_preset",
-           "add_config_args", "config_from_args", "resume_mismatches", "config_from_dict", "check_finite_config"]
+__all__ = ["TrainConfig", "TeacherConfig", "DistillConfig", "DPConfig", "add_config_args", "config_from_args",
+           "resume_mismatches", "config_from_dict", "check_finite_config"]
 
 
 def _f(default, help: str, *, choices=None, resume_ok: bool = False):
@@ -71,6 +72,19 @@ def _f(default, help: str, *, choices=None, resume_ok: bool = False):
 def _check(cond: bool, name: str, msg: str):
     if not cond:
         raise ValueError(f"invalid config: {name} {msg}")
+
+
+_MICRO = dict(steps=30, batch_size=32, warmup_steps=5, eval_every=0, eval_episodes=2, ckpt_every=10,
+              log_every=5, progress=False)
+_MICRO_NET = dict(n_layers=2, n_heads=2, d_model=32, dropout_attn=0.0)
+_CPU = dict(steps=3000, batch_size=128, lr=3e-4, eval_every=1000, eval_episodes=20, ckpt_every=500,
+            log_every=50)
+# the teacher: full-attention encoder read out at the sigma token, no dropout (docs/teacher.md: MPD's causal
+# decoder with dropout 0.1 learned several times slower at this budget; it stays `--backbone transformer`)
+_CPU_TEACHER_NET = dict(n_layers=4, n_heads=4, d_model=128, backbone="encoder", dropout_attn=0.0)
+_PAPER = dict(steps=30_000, batch_size=128, lr=1e-4, weight_decay=1e-6, warmup_steps=500, grad_clip=1.0,
+              eval_every=2000, eval_episodes=20, ckpt_every=2000)
+_PAPER_NET = dict(n_layers=6, n_heads=4, d_model=256, dropout_attn=0.3)
 
 
 @dataclass
@@ -110,6 +124,16 @@ class TrainConfig:
     device: str = _f("auto", "torch device: auto (cuda:LOCAL_RANK if available, else cpu), cpu, cuda, cuda:1...",
                      resume_ok=True)
     num_threads: int = _f(0, "torch.set_num_threads for this run; 0 keeps torch's default", resume_ok=True)
+
+    #: preset name -> field overrides of this class's defaults (module docstring); each subclass holds its own
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
+
+    @classmethod
+    def preset(cls, name: str = "cpu-small", **overrides) -> "TrainConfig":
+        """The config of preset ``name`` (a key of ``cls.PRESETS``) with ``overrides``, validated."""
+        if name not in cls.PRESETS:
+            raise ValueError(f"unknown preset {name!r} for {cls.__name__}; choose from {sorted(cls.PRESETS)}")
+        return cls(**{**cls.PRESETS[name], **overrides})
 
     def __post_init__(self):
         for f in fields(self):
@@ -170,6 +194,11 @@ class TeacherConfig(_ModelFields, TrainConfig):
                            choices=("euler", "heun", "ddim", "dpmpp_2m"), resume_ok=True)
     eval_num_steps: int = _f(10, "sampler steps during evaluation (paper: ~10)", resume_ok=True)
 
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
+        "micro": {**_MICRO, **_MICRO_NET, "eval_num_steps": 2},
+        "cpu-small": {**_CPU, **_CPU_TEACHER_NET},
+        "paper": {**_PAPER, **_PAPER_NET, "ema_decay": 0.999}}
+
     def __post_init__(self):
         TrainConfig.__post_init__(self)
         self._check_model()
@@ -206,6 +235,12 @@ class DistillConfig(TrainConfig):
     student_dropout: float = _f(0.0, "student attention dropout (the teacher runs in eval mode)")
     eval_num_steps: int = _f(1, "consistency sampling steps during evaluation (1 = FRMD)", resume_ok=True)
 
+    # a lower lr (the student starts from the teacher); evaluate the teacher-initialised student first
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
+        "micro": {**_MICRO, "num_scales": 10},
+        "cpu-small": {**_CPU, "steps": 2000, "lr": 1e-4, "eval_every": 500, "eval_at_start": True},
+        "paper": {**_PAPER, "target_ema": 0.95, "eval_at_start": True}}
+
     def __post_init__(self):
         TrainConfig.__post_init__(self)
         _check(self.num_scales >= 2, "num_scales", f"must be >= 2, got {self.num_scales}")
@@ -239,6 +274,12 @@ class DPConfig(TrainConfig):
                            choices=("ddim", "ddpm"), resume_ok=True)
     eval_num_steps: int = _f(10, "DDIM inference steps during evaluation", resume_ok=True)
 
+    # d_model picks the U-Net widths (micro 16-64, cpu-small 64-256, paper 256-1024)
+    PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
+        "micro": {**_MICRO, "d_model": 32, "num_train_timesteps": 10, "eval_num_steps": 2},
+        "cpu-small": {**_CPU, "d_model": 128},
+        "paper": {**_PAPER, "d_model": 256}}
+
     def __post_init__(self):
         TrainConfig.__post_init__(self)
         _check(self.horizon >= 1, "horizon", f"must be >= 1, got {self.horizon}")
@@ -253,36 +294,6 @@ class DPConfig(TrainConfig):
         _check(self.eval_num_steps >= 1, "eval_num_steps", f"must be >= 1, got {self.eval_num_steps}")
 
 
-STAGES = {"teacher": TeacherConfig, "distill": DistillConfig, "dp": DPConfig}
-
-_MICRO = dict(steps=30, batch_size=32, warmup_steps=5, eval_every=0, eval_episodes=2, ckpt_every=10,
-              log_every=5, progress=False)
-_MICRO_NET = dict(n_layers=2, n_heads=2, d_model=32, dropout_attn=0.0)
-_CPU = dict(steps=3000, batch_size=128, lr=3e-4, eval_every=1000, eval_episodes=20, ckpt_every=500,
-            log_every=50)
-# the teacher: full-attention encoder read out at the sigma token, no dropout (docs/teacher.md: MPD's causal
-# decoder with dropout 0.1 learned several times slower at this budget; it stays `--backbone transformer`)
-_CPU_TEACHER_NET = dict(n_layers=4, n_heads=4, d_model=128, backbone="encoder", dropout_attn=0.0)
-_PAPER = dict(steps=30_000, batch_size=128, lr=1e-4, weight_decay=1e-6, warmup_steps=500, grad_clip=1.0,
-              eval_every=2000, eval_episodes=20, ckpt_every=2000)
-_PAPER_NET = dict(n_layers=6, n_heads=4, d_model=256, dropout_attn=0.3)
-
-#: stage -> preset name -> field overrides of the stage's dataclass defaults
-PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    "teacher": {"micro": {**_MICRO, **_MICRO_NET, "eval_num_steps": 2},
-                "cpu-small": {**_CPU, **_CPU_TEACHER_NET},
-                "paper": {**_PAPER, **_PAPER_NET, "ema_decay": 0.999}},
-    # CD: lower lr (the student starts from the teacher), evaluate the teacher-initialised student first.
-    "distill": {"micro": {**_MICRO, "num_scales": 10},
-                "cpu-small": {**_CPU, "steps": 2000, "lr": 1e-4, "eval_every": 500, "eval_at_start": True},
-                "paper": {**_PAPER, "target_ema": 0.95, "eval_at_start": True}},
-    # Diffusion Policy: d_model picks the U-Net widths (micro 16-64, cpu-small 64-256, paper 256-1024)
-    "dp": {"micro": {**_MICRO, "d_model": 32, "num_train_timesteps": 10, "eval_num_steps": 2},
-           "cpu-small": {**_CPU, "d_model": 128},
-           "paper": {**_PAPER, "d_model": 256}},
-}
-
-
 def check_finite_config(cfg: TrainConfig) -> None:
     """Raise ``ValueError`` for a NaN/inf float field (``--lr inf`` would only fail after the first step)."""
     for f in fields(cfg):
@@ -290,15 +301,6 @@ def check_finite_config(cfg: TrainConfig) -> None:
         values = value if isinstance(value, tuple) else (value,)
         if any(isinstance(v, float) and not math.isfinite(v) for v in values):
             raise ValueError(f"invalid config: {f.name} must be finite, got {value}")
-
-
-def get_preset(stage: str, name: str, **overrides) -> TrainConfig:
-    """The config of ``stage`` (``"teacher"``, ``"distill"``, ``"dp"``) for preset ``name``, plus overrides."""
-    if stage not in STAGES:
-        raise ValueError(f"unknown stage {stage!r}; choose from {sorted(STAGES)}")
-    if name not in PRESETS[stage]:
-        raise ValueError(f"unknown preset {name!r} for {stage}; choose from {sorted(PRESETS[stage])}")
-    return STAGES[stage](**{**PRESETS[stage][name], **overrides})
 
 
 def config_from_dict(cls: type, data: dict) -> TrainConfig:

@@ -9,10 +9,10 @@ Examples:
     ...                                   "obs_mode": "state", "frame_stack": 3, "horizon": 12})
     >>> info.use_state, info.use_pixels, info.image_shape
     (True, False, None)
-    >>> from torchrl_frmd.presets import get_preset
-    >>> info.check(get_preset("teacher", "micro"))  # fits: returns None
+    >>> from torchrl_frmd.presets import TeacherConfig
+    >>> info.check(TeacherConfig.preset("micro"))  # fits: returns None
     >>> try:
-    ...     info.check(get_preset("teacher", "micro", horizon=8))
+    ...     info.check(TeacherConfig.preset("micro", horizon=8))
     ... except ValueError as e:
     ...     print(e)
     dataset horizon=12 but config horizon=8

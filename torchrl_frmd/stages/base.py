@@ -49,10 +49,10 @@ class Stage:
     Attributes:
         name: registry, preset and CLI name (``frmd train NAME``), e.g. ``"distill"``.
         kind: the ``kind`` of its checkpoints (checked on resume and load), e.g. ``"student"``.
-        config: its config dataclass (a :class:`~torchrl_frmd.presets.TrainConfig` subclass).
+        config: its config dataclass (a :class:`~torchrl_frmd.presets.TrainConfig` subclass), which holds the
+            stage's presets (``config.PRESETS``: ``micro``, ``cpu-small``, ``paper``).
         build: ``build(dataset, cfg, **inputs) -> TrainingSetup`` (module docstring).
         policy: the policy class its checkpoints rebuild (``policy.from_checkpoint_dict(ckpt, **overrides)``).
-        presets: preset name -> field overrides of ``config`` (``micro``, ``cpu-small``, ``paper``).
         inputs: stages whose selected checkpoint this one trains from, passed to ``build`` by name
             (distillation: ``("teacher",)``, so ``run_stage("distill", ..., teacher=PATH)``).
         method: name of its run directories and result rows in ``frmd bench suite`` (default: ``name``).
@@ -69,7 +69,6 @@ class Stage:
     config: type
     build: Callable[..., TrainingSetup]
     policy: type
-    presets: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
     inputs: tuple[str, ...] = ()
     method: str = ""
     evaluations: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
@@ -93,10 +92,8 @@ class Stage:
                 f"policy={self.policy.__name__}, inputs={self.inputs!r}, method={self.method!r})")
 
     def preset(self, name: str = "cpu-small", **overrides) -> TrainConfig:
-        """The config of preset ``name`` with ``overrides`` (validated by the config's ``__post_init__``)."""
-        if name not in self.presets:
-            raise ValueError(f"unknown preset {name!r} for {self.name}; choose from {sorted(self.presets)}")
-        return self.config(**{**self.presets[name], **overrides})
+        """``self.config.preset(name, **overrides)``: its config class's preset (validated)."""
+        return self.config.preset(name, **overrides)
 
     def data_windows(self, cfg: TrainConfig, **inputs) -> tuple[int, int]:
         """``(horizon, frame_stack)`` of the demo windows this stage trains on with ``cfg`` and ``inputs``."""

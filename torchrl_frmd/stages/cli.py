@@ -1,6 +1,6 @@
 """The training CLIs: ``frmd train STAGE``, and ``frmd train-teacher`` / ``distill`` / ``train-dp`` (its aliases).
 
-Every flag comes from the stage: ``--preset`` from ``Stage.presets``, one ``--field-name`` per field of
+Every flag comes from the stage: ``--preset`` from the config's ``PRESETS``, one ``--field-name`` per field of
 ``Stage.config`` (:func:`torchrl_frmd.presets.add_config_args`), one ``--<input>`` per ``Stage.inputs``; a new
 registered stage gets its command with no edit here. Under ``torchrun`` the process group is set up here
 (:func:`torchrl_frmd.engine.init_distributed`) and torn down at the end. SIGINT (Ctrl-C) and SIGTERM
@@ -35,7 +35,7 @@ def stage_parser(stage: Stage, prog: str | None = None) -> argparse.ArgumentPars
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--data", required=True, help="demo dataset directory (written by `frmd collect`)")
     p.add_argument("--out", required=True, help="run directory (checkpoints/, logs/, config.json)")
-    presets = sorted(stage.presets)
+    presets = sorted(stage.config.PRESETS)
     p.add_argument("--preset", default="cpu-small" if "cpu-small" in presets else (presets or [None])[0],
                    choices=presets or None,
                    help="field values to start from (see torchrl_frmd.presets); flags below override them")

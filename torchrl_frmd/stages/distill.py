@@ -12,7 +12,7 @@ from torchrl_frmd.data.info import DatasetInfo
 from torchrl_frmd.losses import ConsistencyDistillationLoss
 from torchrl_frmd.networks import ConsistencyModel, MPDDenoiser
 from torchrl_frmd.normalize import Normalizer
-from torchrl_frmd.presets import PRESETS, DistillConfig
+from torchrl_frmd.presets import DistillConfig
 from torchrl_frmd.stages.base import Stage, TrainingSetup
 from torchrl_frmd.teacher import MPDTeacher
 
@@ -113,8 +113,8 @@ def check_fits_teacher(teacher: MPDDenoiser, t_norm: Normalizer, t_dt: float, in
 
 
 STAGE = Stage(
-    name="distill", kind="student", config=DistillConfig, build=build, policy=FRMDActor,
-    presets=PRESETS["distill"], inputs=("teacher",), method="frmd",
+    name="distill", kind="student", config=DistillConfig, build=build, policy=FRMDActor, inputs=("teacher",),
+    method="frmd",
     evaluations={"frmd": {"label": "FRMD (1 step)"}},
     description="distil an MPD teacher into the one-step FRMD consistency student (Algorithm 1)",
     windows=teacher_windows)

@@ -6,7 +6,7 @@ from torch import nn
 
 from torchrl_frmd.baselines.diffusion_policy import DiffusionPolicy, DiffusionPolicyLoss, DiffusionUnet, dp_size_for
 from torchrl_frmd.data.info import DatasetInfo
-from torchrl_frmd.presets import PRESETS, DPConfig
+from torchrl_frmd.presets import DPConfig
 from torchrl_frmd.stages.base import Stage, TrainingSetup
 
 __all__ = ["build_training", "STAGE"]
@@ -40,6 +40,6 @@ def build_training(dataset, cfg: DPConfig) -> TrainingSetup:
 
 
 STAGE = Stage(
-    name="dp", kind="dp", config=DPConfig, build=build_training, policy=DiffusionPolicy, presets=PRESETS["dp"],
+    name="dp", kind="dp", config=DPConfig, build=build_training, policy=DiffusionPolicy,
     method="dp", evaluations={"dp": {"label": "Diffusion Policy"}},
     description="train the Diffusion Policy baseline (Chi et al. 2023: DDPM over chunks, 1-D conv U-Net)")

@@ -7,7 +7,7 @@ from torch import nn
 from torchrl_frmd.data.info import DatasetInfo
 from torchrl_frmd.losses import MPDLoss
 from torchrl_frmd.networks import MPDDenoiser
-from torchrl_frmd.presets import PRESETS, TeacherConfig
+from torchrl_frmd.presets import TeacherConfig
 from torchrl_frmd.stages.base import Stage, TrainingSetup
 from torchrl_frmd.teacher import MPDTeacher
 
@@ -34,7 +34,7 @@ def build_teacher_training(dataset, cfg: TeacherConfig) -> TrainingSetup:
 
 STAGE = Stage(
     name="teacher", kind="teacher", config=TeacherConfig, build=build_teacher_training, policy=MPDTeacher,
-    presets=PRESETS["teacher"], method="teacher",
+    method="teacher",
     # the same checkpoint at 1 step too: without that row nobody can tell what distillation added
     evaluations={"teacher": {"label": "MPD teacher"}, "teacher-1": {"label": "teacher, 1 step", "num_steps": 1}},
     description="train the MPD teacher (ProDMP transformer denoiser, EDM loss) on a demo dataset")
