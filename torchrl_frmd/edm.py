@@ -151,9 +151,8 @@ def consistency_scalings(sigma: torch.Tensor | float, sigma_min: float = 0.05, b
     as ``f = c_skip x + c_out D ~ (c_skip + c_out) x0`` near the boundary, i.e. off by ``c_skip + c_out - 1``
     (up to 0.25, near ``beta t = 0.7 gamma``). ``beta`` sets how much of the sigma range that bump covers: with the
     default ``beta`` = 100 only the first interval of the default CD grid (Karras, N = 40, [0.05, 10]) has a gap
-    above 0.05; with LCM's ``beta`` = 10 seven grid levels (sigma < 0.2) do, and distillation from such a
-    start degraded a drawer-open student from 100 % to 50 % success in 500 steps while ``beta`` = 100 kept 100 %
-    (``docs/frmd.md``). ``beta`` = 1 collapses it (``docs/calibration.md`` §Trap 1).
+    above 0.05; with LCM's ``beta`` = 10 seven grid levels (sigma < 0.2) do. What that start does to a distilled
+    student: ``docs/frmd.md`` §Choosing β and ``docs/calibration.md`` §Trap 1.
 
     Examples:
         >>> import torch

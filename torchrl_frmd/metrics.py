@@ -20,7 +20,7 @@ nonsmooth_count_robust    resample at constant arc length ds = 5 mm, lengths in 
                           k_max = 1 cm^-1 (a turn of > 29 deg between consecutive 5 mm chords)
 ========================= ===================================================================== =========
 
-The literal count saturates on scripted experts (53-100 % of points exceed 1 m^-1); the robust one is
+The literal count saturates on scripted experts (most of their points exceed 1 m^-1); the robust one is
 monotone in jitter and flags chunk-boundary jumps (``docs/protocol.md`` §Calibration on expert paths).
 Companion scale-free metrics: :func:`ldlj` (log dimensionless jerk, recommended) and :func:`sparc` (spectral
 arc length, secondary).

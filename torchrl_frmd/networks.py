@@ -181,8 +181,7 @@ class MPDDenoiser(nn.Module):
         alpha, alpha_phase, basis_bandwidth_factor, relative_goal: ProDMP constants (MPD's agent preset).
         auto_scale_basis: scale each basis column by ``1/max Phi`` so unit-size outputs make unit-size
             motions. Defaults to True: without it the head must emit weights in the hundreds (max Phi_w is
-            ~1e-3) and the loss plateaued ~6x higher on this CPU (``docs/calibration.md`` §Trap 3); MPD's
-            default is False.
+            ~1e-3) and its loss levels off much higher (``docs/calibration.md`` §Trap 3); MPD's default is False.
         image_shape: ``(3, h, w)`` to read pixels (ResNet18GN per camera), else ``None``.
         num_cameras, image_feature_dim: image encoder options (one ResNet per camera, 128-d each).
         encoder_kwargs: extra :class:`~torchrl_frmd.encoders.ObservationEncoder` arguments (e.g.

@@ -205,7 +205,7 @@ class ChunkPolicy(TensorDictModuleBase):
 
     Attributes:
         deterministic_latent: the initial latent under ``DETERMINISTIC``: ``"fixed"`` (default, a typical draw,
-            :func:`fixed_latent`) or ``"zero"`` (the prior's mode; the behaviour before 2026-12-15). Set it with
+            :func:`fixed_latent`) or ``"zero"`` (the prior's mode). Set it with
             :meth:`set_deterministic_latent`.
         obs_frames: the observation history length m the network was built for (``None``: any); a ``(*B, S)``
             observation is a single frame, accepted only when m = 1.
@@ -530,8 +530,8 @@ class ChunkPolicy(TensorDictModuleBase):
         Args:
             backend: ``"jit"`` (``torch.jit.trace`` + ``torch.jit.freeze``) or any ``torch.compile`` backend
                 (``"inductor"``, ``"aot_eager"``, ...). ``None`` (default) picks ``"jit"`` for a policy on the CPU
-                -- seconds to build, and faster than inductor there (``docs/benchmarks.md``: FRMD 1.58 vs 2.08 ms,
-                inductor compiling for minutes) -- and ``"inductor"`` on an accelerator. The graph is built lazily
+                -- seconds to build, and faster than inductor there (``docs/benchmarks.md``) -- and ``"inductor"``
+                on an accelerator. The graph is built lazily
                 at the first call's input shapes (and exploration type) and rebuilt when they change.
             **compile_kwargs: forwarded to ``torch.compile`` (``dynamic`` defaults to False).
 

@@ -226,9 +226,8 @@ class DistillConfig(TrainConfig):
     metric: str = _f("l2", "consistency distance d", choices=("l2", "pseudo_huber"))
     weighting: str = _f("uniform", "lambda(sigma_n): uniform or iCT's 1/(sigma_{n+k}-sigma_n)",
                         choices=("uniform", "ict"))
-    boundary_beta: float = _f(100.0, "beta of the boundary scalings: confines the start-up inconsistency of a "
-                              "teacher-initialised student to the lowest grid interval (10 degraded it, 1 "
-                              "collapses it)")
+    boundary_beta: float = _f(100.0, "beta of the boundary scalings (Eq. 11): confines the start-up inconsistency "
+                              "of a teacher-initialised student to the lowest grid interval (docs/frmd.md)")
     boundary_gamma: float = _f(0.5, "gamma of the boundary scalings")
     target_ema: float = _f(0.95, "mu of the EMA target theta- <- mu theta- + (1-mu) theta (TorchRL SoftUpdate eps)")
     teacher_ema: bool = _f(True, "initialise the student from (and distil) the teacher's EMA weights")

@@ -124,8 +124,8 @@ class ProDMPDecoder(nn.Module):
 
         # Stored grid in s with a step that divides the output step dt/tau (so outputs are grid points).
         # The integrals (4)-(5) run on a finer trapezoid grid (``quadrature_step`` in s, default 2e-4) and
-        # are subsampled onto it: MPD's plain 0.01 s trapezoid is ~5 % off the true DMP when tau is as short
-        # as Meta-World's 0.15 s, while this matches an RK4 integration of (1) to ~1e-5.
+        # are subsampled onto it: MPD's plain 0.01 s trapezoid is too coarse when tau is as short as Meta-World's
+        # 0.15 s (docs/prodmp.md, the quadrature row; the RK4 comparison is tested).
         out_step = dt / tau
         sub = max(1, math.ceil(out_step / (precompute_dt / tau) - 1e-9))
         ds = out_step / sub

@@ -39,10 +39,10 @@ Presets (:data:`SUITE_PRESETS`; stage presets from :mod:`torchrl_frmd.presets`):
 =========  ======================================================================================
 micro      seconds per task: 3 demos, micro networks (30 steps), 2 episodes of <= 40 steps, in-process
            latency with 5 calls. Tests and smoke runs only; its numbers mean nothing.
-cpu-small  this 2-core CPU: 100 demos, cpu-small stage presets with teacher 3000 steps, Diffusion Policy
+cpu-small  a small CPU: 100 demos, cpu-small stage presets with teacher 3000 steps, Diffusion Policy
            3000 (the same optimiser steps), distillation 1000 on top of the teacher; batch 128, 1 thread;
-           40 test episodes, 1 training seed, isolated latency (30 + 300 calls, 1 thread). Budget:
-           roughly 45-75 min of one core per task (training dominates).
+           40 test episodes, 1 training seed, isolated latency (30 + 300 calls, 1 thread). Its time per task:
+           ``docs/results.md``.
 paper      GPU: 100 demos, paper stage presets (30k steps, batch 128), 20 episodes, seeds 0, 1, 2.
 =========  ======================================================================================
 """
@@ -117,7 +117,7 @@ SUITE_PRESETS = {
                          latency_iters=5, latency_rounds=1, latency_isolated=False,
                          stage_overrides={"teacher": dict(_MICRO_STAGE), "distill": dict(_MICRO_STAGE),
                                           "dp": dict(_MICRO_STAGE)}),
-    # sized for a 2-core CPU: teacher and Diffusion Policy 3000 optimiser steps each, CD 1000 on top of the
+    # sized for a small CPU: teacher and Diffusion Policy 3000 optimiser steps each, CD 1000 on top of the
     # teacher, plus training-time (validation) and final (40 test episodes) evaluations (docs/results.md)
     "cpu-small": SuitePreset("cpu-small", num_demos=100, episodes=40, seeds=(0,),
                              stage_overrides={"distill": {"steps": 1000, "warmup_steps": 100, "eval_every": 500},

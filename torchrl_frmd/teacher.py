@@ -15,10 +15,9 @@ that meets the initial conditions; the written params are those of that last cal
 one fixed typical draw ``sigma_max * z*`` under ``DETERMINISTIC``/``MODE``/``MEAN``/``MEDIAN``
 (:func:`~torchrl_frmd.policy.fixed_latent`, the same for every call and batch element) and N(0, sigma_max^2 I)
 under ``RANDOM`` (from ``set_seed``'s generator if set). Not the zero latent (``set_deterministic_latent("zero")``,
-the behaviour before 2026-12-15, and what TorchRL's ``DiffusionActor`` does): zero is the prior's mode but not
-a typical point of it, and a denoiser at sigma_max fed exactly zero returns the average of the demo modes;
-on PushCube the zero latent cost this teacher 17.5 points at 10 steps and 67.5 at 1 step
-(``docs/teacher.md`` §Initial latent). Use ``RANDOM`` with ``set_seed`` for reproducible *samples* of the
+what TorchRL's ``DiffusionActor`` does): zero is the prior's mode but not a typical point of it, and a
+denoiser at sigma_max fed exactly zero returns the average of the demo modes (what that costs:
+``docs/teacher.md`` §Initial latent). Use ``RANDOM`` with ``set_seed`` for reproducible *samples* of the
 whole distribution.
 
 Sampling always runs the denoiser in eval mode (no attention dropout) and without gradients. The observation
