@@ -26,21 +26,29 @@ re-planning mask turns the batch into ``[1]`` and the cached chunk no longer lin
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import time
 
+import torch
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType
+from torchrl.modules import MultiStepActorWrapper
+
+from torchrl_frmd.actor import ConsistencyModel, FRMDActor
+from torchrl_frmd.checkpoint import load_checkpoint
+from torchrl_frmd.envs import make_batched_env, make_env
+from torchrl_frmd.networks import MPDDenoiser
+from torchrl_frmd.normalize import Normalizer
+from torchrl_frmd.tasks import get_task
+
+
 
 def make_policy(student: str | None, task: str):
-    from torchrl_frmd.actor import ConsistencyModel, FRMDActor
 
     if student is not None:
         return FRMDActor.from_checkpoint(student)
-    import torch
 
-    from torchrl_frmd.envs import make_env
-    from torchrl_frmd.networks import MPDDenoiser
-    from torchrl_frmd.normalize import Normalizer
-    from torchrl_frmd.tasks import get_task
 
     env = make_env(task, max_steps=2)
     obs_dim, act_dim = env.observation_spec["observation"].shape[-1], env.action_spec.shape[-1]
@@ -63,19 +71,9 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0, help="episode seed of the first env")
     a = p.parse_args(argv)
 
-    import functools
-
-    import torch
-    from torchrl.collectors import Collector
-    from torchrl.envs.utils import ExplorationType
-    from torchrl.modules import MultiStepActorWrapper
-
-    from torchrl_frmd.envs import make_batched_env
 
     task = a.task
     if task is None and a.student is not None:
-        from torchrl_frmd.checkpoint import load_checkpoint
-
         task = (load_checkpoint(a.student, expected_kind="student").get("metadata") or {}).get("task")
     task = task or "metaworld/drawer-open-v3"
     actor = make_policy(a.student, task).eval()

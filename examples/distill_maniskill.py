@@ -4,23 +4,89 @@
     python examples/distill_maniskill.py --task maniskill/PlugCharger-v1  # the paper's smoothness task
     python examples/distill_maniskill.py --preset micro --episodes 2      # smoke test
 
-The pipeline is the one of ``examples/distill_metaworld.py`` (read that file: every stage, flag and output is
-the same); only the defaults differ: a ManiSkill task (``pd_joint_pos`` control, 8-D joint-position actions,
-dt = 0.05 s), and ``WORKDIR = runs/distill_maniskill``. ManiSkill runs on its CPU backend here
-(``torchrl_frmd.envs`` wraps it for TorchRL; rendering is not needed for state observations).
+The steps of ``examples/distill_metaworld.py`` (which explains each), on a ManiSkill task: ``pd_joint_pos``
+control, 8-D joint-position actions, dt = 0.05 s. ManiSkill runs on its CPU backend (``torchrl_frmd.envs``
+wraps it for TorchRL; rendering is not needed for state observations). Every stage is skipped when its output
+already exists in ``--workdir``.
 """
 
 from __future__ import annotations
 
+import argparse
 import pathlib
 import sys
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
+import torch
 
-from distill_metaworld import main  # noqa: E402  (the shared pipeline)
+from torchrl_frmd.actor import FRMDActor
+from torchrl_frmd.bench import example_input, time_policy
+from torchrl_frmd.data.collect import collect_demos
+from torchrl_frmd.eval import evaluate
+from torchrl_frmd.presets import DistillConfig, TeacherConfig
+from torchrl_frmd.report import comparison_row, comparison_table, write_comparison
+from torchrl_frmd.stages import run_stage
+from torchrl_frmd.teacher import MPDTeacher
 
-DEFAULTS = ["--task", "maniskill/PushCube-v1", "--workdir", "runs/distill_maniskill"]
+# Training budgets per preset: (teacher steps, distillation steps, in-training eval episodes).
+BUDGETS = {"micro": (20, 10, 0), "cpu-small": (1500, 600, 10), "paper": (30_000, 30_000, 20)}
+
+
+def parse_args(argv=None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--task", default="maniskill/PushCube-v1")
+    p.add_argument("--preset", default="cpu-small", choices=sorted(BUDGETS))
+    p.add_argument("--workdir", default="runs/distill_maniskill")
+    p.add_argument("--num-demos", type=int, default=100)
+    p.add_argument("--episodes", type=int, default=20, help="held-out evaluation episodes per policy")
+    p.add_argument("--teacher-eval-steps", type=int, default=10)
+    p.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's)")
+    p.add_argument("--latency-iters", type=int, default=300)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--plots", action=argparse.BooleanOptionalAction, default=True)
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    a = parse_args(argv)
+    torch.set_num_threads(a.threads)
+    work = pathlib.Path(a.workdir)
+    data_dir, teacher_dir, student_dir = work / "data", work / "teacher", work / "student"
+    teacher_steps, distill_steps, train_eval = BUDGETS[a.preset]
+    common = dict(seed=a.seed, num_threads=a.threads, progress=False, eval_episodes=train_eval,
+                  eval_max_steps=a.max_steps or 0)
+
+    if not (data_dir / "metadata.json").is_file():  # 1. demos of the motion-planning expert
+        print(f"\n=== collecting {a.num_demos} expert demos of {a.task} into {data_dir}", flush=True)
+        collect_demos(a.task, a.num_demos, data_dir, progress=False)
+    if not (teacher_dir / "checkpoints" / "last.pt").is_file():  # 2. the MPD teacher
+        print(f"\n=== teacher training: {teacher_steps} steps into {teacher_dir}", flush=True)
+        run_stage("teacher", data_dir, teacher_dir, TeacherConfig.preset(a.preset, steps=teacher_steps, **common))
+    if not (student_dir / "checkpoints" / "last.pt").is_file():  # 3. consistency distillation
+        print(f"\n=== consistency distillation: {distill_steps} steps into {student_dir}", flush=True)
+        run_stage("distill", data_dir, student_dir, DistillConfig.preset(a.preset, steps=distill_steps, **common),
+                  teacher=teacher_dir)
+
+    policies = {"FRMD (1 step)": FRMDActor.from_checkpoint(student_dir),  # 4. evaluation, side by side
+                f"MPD teacher ({a.teacher_eval_steps} steps)": MPDTeacher.from_checkpoint(
+                    teacher_dir, num_steps=a.teacher_eval_steps),
+                "MPD teacher (1 step)": MPDTeacher.from_checkpoint(teacher_dir, num_steps=1)}
+    rows = {}
+    for name, policy in policies.items():
+        print(f"\n=== evaluating {name} on {a.episodes} held-out episodes", flush=True)
+        res = evaluate(policy, a.task, a.episodes, max_steps=a.max_steps, progress=False)
+        lat = time_policy(policy, example_input(policy), warmup=30, iters=a.latency_iters, threads=None,
+                          flops=False, name=name)
+        rows[name] = comparison_row(res, lat, nfe=getattr(policy, "nfe", None))
+
+    table = comparison_table(rows, title=f"\n## {a.task}: {a.episodes} held-out episodes per policy (preset "
+                                         f"{a.preset}, {torch.get_num_threads()} thread(s))")  # 5. report
+    print(table)
+    write_comparison(work, rows, table, {"task": a.task, "config": vars(a)},
+                     plots_dir=str(work / "plots") if a.plots else None, title=a.task)
+    return 0
+
 
 if __name__ == "__main__":
-    # later flags win in argparse, so anything given on the command line overrides these defaults
-    sys.exit(main(DEFAULTS + sys.argv[1:]))
+    sys.exit(main())

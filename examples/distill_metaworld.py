@@ -18,21 +18,33 @@ What it does, top to bottom (every stage is skipped when its output already exis
    teacher at **1** step -- without that last row nobody can tell what distillation added. Success (Wilson 95 %
    interval), latency per 12-action chunk (``torchrl_frmd.bench`` protocol: batch 1, inference mode, warm-up,
    p50), and smoothness of the end-effector path (``torchrl_frmd.metrics``).
-5. a markdown table on stdout, ``results.json`` and plots in ``WORKDIR/plots/``.
+5. a markdown table on stdout, ``results.json``/``results.md`` and plots in ``WORKDIR/plots/``
+   (``torchrl_frmd.report.comparison_table`` / ``write_comparison``).
 
 Budget: the default ``--preset cpu-small`` trains the teacher for ``--teacher-steps`` and distils for
-``--distill-steps`` optimiser steps, sized for a 2-core CPU; ``--preset paper`` uses the paper's 30k steps.
+``--distill-steps`` optimiser steps, sized for a small CPU (what it reaches: ``docs/calibration.md`` §Results);
+``--preset paper`` uses the paper's 30k steps. ``examples/distill_maniskill.py`` runs these steps on a
+ManiSkill task.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
-import os
 import pathlib
 import sys
 import time
+
+import torch
+
+from torchrl_frmd.actor import FRMDActor
+from torchrl_frmd.bench import example_input, time_policy
+from torchrl_frmd.data.collect import collect_demos
+from torchrl_frmd.eval import evaluate
+from torchrl_frmd.presets import DistillConfig, TeacherConfig
+from torchrl_frmd.report import comparison_row, comparison_table, write_comparison
+from torchrl_frmd.stages import run_stage
+from torchrl_frmd.teacher import MPDTeacher
 
 
 @dataclasses.dataclass
@@ -50,7 +62,7 @@ class Config:
     teacher_eval_steps: int = 10  # the teacher's sampler steps in the comparison
     max_steps: int | None = None  # episode limit (default: the task's)
     latency_iters: int = 300  # timed calls per policy (after 30 warm-up calls)
-    threads: int = 1  # torch threads for training and evaluation (1 is fastest on a shared 2-core box)
+    threads: int = 1  # torch threads for training and evaluation (1 is fastest on a shared small CPU)
     seed: int = 0
     plots: bool = True
 
@@ -62,8 +74,6 @@ class Config:
 
 
 # Training budgets of this example per preset: (teacher steps, distillation steps, in-training eval episodes).
-# cpu-small is sized so that the whole script fits a shared 2-core CPU; the calibration prototype reached
-# 100 % on drawer-open after ~1.5k teacher steps and kept it through distillation (docs/calibration.md §Results).
 BUDGETS = {"micro": (20, 10, 0), "cpu-small": (1500, 600, 10), "paper": (30_000, 30_000, 20)}
 
 
@@ -86,17 +96,7 @@ def has_checkpoint(run_dir: pathlib.Path) -> bool:
 
 def main(argv=None) -> int:
     cfg = parse_args(argv)
-    import torch
-
     torch.set_num_threads(cfg.threads)
-    from torchrl_frmd.actor import FRMDActor
-    from torchrl_frmd.bench import example_input, time_policy
-    from torchrl_frmd.data.collect import collect_demos
-    from torchrl_frmd.eval import evaluate
-    from torchrl_frmd.presets import DistillConfig, TeacherConfig
-    from torchrl_frmd.stages import run_stage
-    from torchrl_frmd.teacher import MPDTeacher
-
     work = pathlib.Path(cfg.workdir)
     work.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
@@ -121,9 +121,9 @@ def main(argv=None) -> int:
         print(f"\n=== reusing the teacher in {teacher_dir}")
     else:
         print(f"\n=== teacher training: {teacher_steps} steps into {teacher_dir}", flush=True)
-        run_stage("teacher", data_dir, teacher_dir, TeacherConfig.preset(cfg.preset, steps=teacher_steps,
-                                                                          eval_every=max(teacher_steps // 3, 1),
-                                                                          **common))
+        teacher_cfg = TeacherConfig.preset(cfg.preset, steps=teacher_steps, eval_every=max(teacher_steps // 3, 1),
+                                           **common)
+        run_stage("teacher", data_dir, teacher_dir, teacher_cfg)
 
     # -- 3. student (FRMD consistency distillation) --------------------------------------------------
     student_dir = work / "student"
@@ -131,10 +131,9 @@ def main(argv=None) -> int:
         print(f"\n=== reusing the student in {student_dir} (delete it to distil again)")
     else:
         print(f"\n=== consistency distillation: {distill_steps} steps into {student_dir}", flush=True)
-        run_stage("distill", data_dir, student_dir, DistillConfig.preset(cfg.preset, steps=distill_steps,
-                                                                          eval_every=max(distill_steps // 3, 1),
-                                                                          **common),
-                  teacher=teacher_dir)
+        student_cfg = DistillConfig.preset(cfg.preset, steps=distill_steps, eval_every=max(distill_steps // 3, 1),
+                                           **common)
+        run_stage("distill", data_dir, student_dir, student_cfg, teacher=teacher_dir)
 
     # -- 4. evaluation: FRMD (1 NFE) vs the teacher at K steps and at 1 step ----------------------------
     policies = {
@@ -149,75 +148,17 @@ def main(argv=None) -> int:
         res = evaluate(policy, cfg.task, cfg.episodes, max_steps=cfg.max_steps, progress=False)
         lat = time_policy(policy, example_input(policy), warmup=30, iters=cfg.latency_iters, threads=None,
                           flops=False, name=name)
-        metrics = res.metric_summary()
-        lo, hi = res.ci95
-        rows[name] = {"success_rate": res.success_rate, "ci95": [lo, hi], "nfe": getattr(policy, "nfe", None),
-                      "latency_p50_ms": lat.p50_ms, "latency_p90_ms": lat.quantile(0.9),
-                      "per_step_ms": lat.p50_ms / 12, "in_loop_p50_ms": res.call_time_quantiles()["p50"],
-                      "nonsmooth_robust": metrics.get("nonsmooth_robust/all"), "ldlj": metrics.get("ldlj/all"),
-                      "mean_length": sum(res.lengths) / len(res.lengths), "paths": res.paths}
+        rows[name] = comparison_row(res, lat, nfe=getattr(policy, "nfe", None))
 
     # -- 5. report -----------------------------------------------------------------------------------
-    frmd_ms = rows["FRMD (1 step)"]["latency_p50_ms"]
-    lines = [f"\n## {cfg.task}: {cfg.episodes} held-out episodes per policy (preset {cfg.preset}, "
-             f"{torch.get_num_threads()} thread(s))\n",
-             "| policy | NFE | success | 95% CI | latency / chunk p50 (ms) | speed-up vs FRMD | per env step (ms) | "
-             "non-smooth count | LDLJ | mean episode length |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
-    for name, r in rows.items():
-        ldlj = "n/a" if r["ldlj"] is None else f"{r['ldlj']:.2f}"
-        nsm = "n/a" if r["nonsmooth_robust"] is None else f"{r['nonsmooth_robust']:.1f}"
-        lines.append(f"| {name} | {r['nfe']} | {100 * r['success_rate']:.0f}% | {100 * r['ci95'][0]:.0f}-"
-                     f"{100 * r['ci95'][1]:.0f}% | {r['latency_p50_ms']:.2f} | {r['latency_p50_ms'] / frmd_ms:.2f}x | "
-                     f"{r['per_step_ms']:.3f} | {nsm} | {ldlj} | {r['mean_length']:.0f} |")
-    lines.append(f"\ntotal wall time {time.time() - t_start:.0f} s; runs in {work}")
-    report = "\n".join(lines)
-    print(report)
-    out = {name: {k: v for k, v in r.items() if k != "paths"} for name, r in rows.items()}
-    tmp = work / "results.json.tmp"
-    tmp.write_text(json.dumps({"task": cfg.task, "config": dataclasses.asdict(cfg), "results": out}, indent=1))
-    os.replace(tmp, work / "results.json")
-    (work / "results.md").write_text(report + "\n")
+    table = comparison_table(rows, title=f"\n## {cfg.task}: {cfg.episodes} held-out episodes per policy (preset "
+                                         f"{cfg.preset}, {torch.get_num_threads()} thread(s))")
+    print(table + f"\n\ntotal wall time {time.time() - t_start:.0f} s; runs in {work}")
+    write_comparison(work, rows, table, {"task": cfg.task, "config": dataclasses.asdict(cfg)},
+                     plots_dir=str(work / "plots") if cfg.plots else None, title=cfg.task)
     if cfg.plots:
-        save_plots(rows, work / "plots", cfg.task)
+        print(f"plots in {work / 'plots'}")
     return 0
-
-
-def save_plots(rows: dict, out_dir: pathlib.Path, task: str) -> None:
-    """Success/latency bars and the end-effector paths of the first episodes (x-y view)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out_dir.mkdir(parents=True, exist_ok=True)
-    names = list(rows)
-    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
-    axes[0].bar(names, [100 * rows[n]["success_rate"] for n in names], color=["C0", "C1", "C2"])
-    axes[0].set_ylabel("success (%)")
-    axes[0].set_ylim(0, 105)
-    axes[1].bar(names, [rows[n]["latency_p50_ms"] for n in names], color=["C0", "C1", "C2"])
-    axes[1].set_ylabel("latency per chunk, p50 (ms)")
-    for ax in axes:
-        ax.tick_params(axis="x", labelrotation=15, labelsize=8)
-    fig.suptitle(task)
-    fig.tight_layout()
-    fig.savefig(out_dir / "success_latency.png", dpi=120)
-    plt.close(fig)
-
-    fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3.5), sharex=True, sharey=True)
-    for ax, name in zip(axes, names):
-        for path in (rows[name]["paths"] or [])[:5]:
-            p = path.numpy()
-            ax.plot(p[:, 0], p[:, 1], lw=1)
-            ax.plot(p[0, 0], p[0, 1], "k.", ms=4)
-        ax.set_title(name, fontsize=9)
-        ax.set_xlabel("x (m)")
-    axes[0].set_ylabel("y (m)")
-    fig.tight_layout()
-    fig.savefig(out_dir / "ee_paths.png", dpi=120)
-    plt.close(fig)
-    print(f"plots in {out_dir}")
 
 
 if __name__ == "__main__":

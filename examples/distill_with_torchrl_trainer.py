@@ -31,12 +31,23 @@ from __future__ import annotations
 import argparse
 import sys
 
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.objectives import SoftUpdate
+from torchrl.trainers import Trainer, TargetNetUpdaterHook
+from torchrl.trainers.trainers import DefaultOptimizationStepper
+
+from torchrl_frmd.data import DemoDataset, OfflineCollector, OfflineReplayBufferTrainer
+from torchrl_frmd.losses import ConsistencyDistillationLoss
+from torchrl_frmd.networks import MPDDenoiser
+from torchrl_frmd.normalize import Normalizer
+from torchrl_frmd.teacher import MPDTeacher
+
 
 def synthetic_windows(n: int, obs_dim: int, action_dim: int, horizon: int = 12, frames: int = 3):
     """A replay buffer of random normalised windows (only to show the wiring without a dataset)."""
-    import torch
-    from tensordict import TensorDict
-    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
     g = torch.Generator().manual_seed(0)
     t = torch.linspace(0, 1, horizon)
@@ -60,18 +71,6 @@ def main(argv=None) -> int:
     p.add_argument("--mu", type=float, default=0.95, help="EMA rate of the target network")
     a = p.parse_args(argv)
 
-    import torch
-    from tensordict import TensorDict
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-    from torchrl.objectives import SoftUpdate
-    from torchrl.trainers import Trainer, TargetNetUpdaterHook
-    from torchrl.trainers.trainers import DefaultOptimizationStepper
-
-    from torchrl_frmd.data import DemoDataset, OfflineCollector, OfflineReplayBufferTrainer
-    from torchrl_frmd.losses import ConsistencyDistillationLoss
-    from torchrl_frmd.networks import MPDDenoiser
-    from torchrl_frmd.normalize import Normalizer
-    from torchrl_frmd.teacher import MPDTeacher
 
     torch.manual_seed(0)
     if a.teacher is not None:

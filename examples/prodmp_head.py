@@ -30,19 +30,30 @@ import argparse
 import os
 import sys
 
+import matplotlib
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.collectors import Collector
+from torchrl.envs.utils import ExplorationType
+from torchrl.modules import MultiStepActorWrapper, ProbabilisticActor, TanhNormal
+
+from torchrl_frmd import keys as K
+from torchrl_frmd.envs import make_batched_env
+from torchrl_frmd.modules import ChunkOutput, PolicyInputs, ProDMPDecoderModule
+from torchrl_frmd.normalize import Normalizer
+from torchrl_frmd.prodmp import ProDMPDecoder
+from torchrl_frmd.tasks import get_task
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402  (after choosing the headless backend)
+
+
 
 def make_policy(frames: int, obs_dim: int, act_dim: int, dt: float, *, hidden: int = 64, num_basis: int = 12,
                 horizon: int = 12, dist: str = "tanh_normal", weight_scale: float = 0.2):
     """The chunk policy as one ``TensorDictSequential`` (module docstring) and its ``ProDMPDecoder``."""
-    import torch
-    from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequential
-    from torch import nn
-    from torchrl.modules import ProbabilisticActor, TanhNormal
 
-    from torchrl_frmd import keys as K
-    from torchrl_frmd.modules import ChunkOutput, PolicyInputs, ProDMPDecoderModule
-    from torchrl_frmd.normalize import Normalizer
-    from torchrl_frmd.prodmp import ProDMPDecoder
 
     norm = Normalizer.identity(obs_dim, act_dim)  # MetaWorld actions already live in [-1, 1]
     decoder = ProDMPDecoder(act_dim, num_basis=num_basis, dt=dt, traj_steps=horizon, auto_scale_basis=True)
@@ -82,7 +93,6 @@ def check_boundary_conditions(calls, data, decoder, dt: float, replan: int) -> d
       of the last two (a chunk continues the motion where the previous one was cut);
     * ``executed``: the env's actions vs the chunk entries ``MultiStepActorWrapper`` should have sent.
     """
-    import torch
 
     executed = {}  # (episode seed, step) -> the action the env executed there
     rows = data.reshape(-1)
@@ -115,13 +125,7 @@ def check_boundary_conditions(calls, data, decoder, dt: float, replan: int) -> d
 
 def plot_chunks(calls, data, decoder, dt: float, upsample: int, num_chunks: int, out: str) -> str:
     """The first ``num_chunks`` chunks of env 0's first episode, one panel per DoF; returns the PNG path."""
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import torch
-
-    from torchrl_frmd.modules import ProDMPDecoderModule
 
     fine = ProDMPDecoderModule(decoder, upsample=upsample)
     seed0 = int(data["episode_seed"].reshape(-1)[0])
@@ -182,13 +186,6 @@ def main(argv=None) -> dict:
     p.add_argument("--out", default="runs/prodmp_head", help="output dir (chunks.png)")
     a = p.parse_args(argv)
 
-    import torch
-    from torchrl.collectors import Collector
-    from torchrl.envs.utils import ExplorationType
-    from torchrl.modules import MultiStepActorWrapper
-
-    from torchrl_frmd.envs import make_batched_env
-    from torchrl_frmd.tasks import get_task
 
     torch.manual_seed(a.seed)
     dt, horizon = get_task(a.task).dt, 12
@@ -231,8 +228,6 @@ def main(argv=None) -> dict:
           f"decoded samples clipped; max |a[t] - a[t-1]| = {float(steps.max()):.3f}")
     up_err = 0.0
     if a.upsample > 1:
-        from torchrl_frmd.modules import ProDMPDecoderModule
-
         fine = ProDMPDecoderModule(decoder, upsample=a.upsample)
         for c in calls:
             pos = fine(c.select(*fine.in_keys).clone())["mp", "positions"]

@@ -97,3 +97,20 @@ def test_torchrl_user_tour(tmp_path):
     assert "5. distillation: 6 optimiser steps; deployable FRMDActor, spec torch.Size([12, 4])" in out
     assert re.search(r"FRMD \(1 step\) +success \d/2", out)
     assert re.search(r"MPD teacher \(10 steps\) +success \d/2", out)
+
+
+def test_examples_read_top_to_bottom():
+    """Imports at the top of every example (none inside a function), and no example reuses another through
+    ``sys.path``: what they share comes from the package."""
+    import ast
+
+    stems = {p.stem for p in (ROOT / "examples").glob("*.py")}
+    for path in sorted((ROOT / "examples").glob("*.py")):
+        tree = ast.parse(path.read_text())
+        top = set(map(id, tree.body))
+        nested = [n.lineno for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom)) and id(n) not in top]
+        assert nested == [], f"{path.name}: imports inside functions at lines {nested}"
+        assert "sys.path" not in path.read_text(), f"{path.name} edits sys.path"
+        imported = {a.name.split(".")[0] for n in tree.body if isinstance(n, ast.Import) for a in n.names}
+        imported |= {n.module.split(".")[0] for n in tree.body if isinstance(n, ast.ImportFrom) and n.module}
+        assert not imported & stems, f"{path.name} imports another example: {imported & stems}"

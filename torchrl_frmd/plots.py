@@ -3,7 +3,8 @@
 * :func:`plot_learning_curves` -- success rate vs training step, mean +- std over training seeds (FRMD Fig. 2);
 * :func:`plot_trajectories` -- end-effector paths with the non-smooth points of the robust count marked
   (FRMD Fig. 3; :func:`torchrl_frmd.metrics.nonsmooth_points_robust`);
-* :func:`plot_latency` -- p50 per policy call with p90 whiskers, NFE annotated.
+* :func:`plot_latency` -- p50 per policy call with p90 whiskers, NFE annotated;
+* :func:`plot_success_latency` -- success and p50 latency side by side, one bar per policy (the examples).
 
 Every function returns the ``Figure`` (callers inspect or close it) and writes ``out`` when given.
 """
@@ -23,7 +24,7 @@ import torch  # noqa: E402
 from torchrl_frmd.files import remove_orphans, writer_tag  # noqa: E402
 from torchrl_frmd.metrics import nonsmooth_points_robust  # noqa: E402
 
-__all__ = ["plot_learning_curves", "plot_trajectories", "plot_latency", "METHOD_COLORS"]
+__all__ = ["plot_learning_curves", "plot_trajectories", "plot_latency", "plot_success_latency", "METHOD_COLORS"]
 
 #: fixed colours per method label prefix, so every figure reads the same way
 METHOD_COLORS = {"teacher": "tab:blue", "teacher-1": "tab:cyan", "frmd": "tab:red", "dp": "tab:green"}
@@ -155,4 +156,32 @@ def plot_latency(stats: Mapping[str, object], *, title: str = "", out: str | Non
         ax.set_yscale("log")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3, axis="y")
+    return _save(fig, out)
+
+
+def plot_success_latency(rows: Mapping[str, Mapping], *, title: str = "", out: str | None = None):
+    """Two bar panels: success (%) and p50 latency per chunk (ms), one bar per policy.
+
+    ``rows[name]`` holds ``success_rate`` and ``latency_p50_ms`` (:func:`torchrl_frmd.report.comparison_row`).
+
+    Examples:
+        >>> fig = plot_success_latency({"frmd": {"success_rate": 0.9, "latency_p50_ms": 1.5},
+        ...                             "teacher": {"success_rate": 1.0, "latency_p50_ms": 14.0}})
+        >>> [round(b.get_height(), 1) for b in fig.axes[0].patches], [b.get_height() for b in fig.axes[1].patches]
+        ([90.0, 100.0], [1.5, 14.0])
+        >>> plt.close(fig)
+    """
+    names = list(rows)
+    colors = [f"C{i % 10}" for i in range(len(names))]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.5))
+    axes[0].bar(names, [100 * rows[n]["success_rate"] for n in names], color=colors)
+    axes[0].set_ylabel("success (%)")
+    axes[0].set_ylim(0, 105)
+    axes[1].bar(names, [rows[n]["latency_p50_ms"] for n in names], color=colors)
+    axes[1].set_ylabel("latency per chunk, p50 (ms)")
+    for ax in axes:
+        ax.tick_params(axis="x", labelrotation=15, labelsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
     return _save(fig, out)

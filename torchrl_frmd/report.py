@@ -1,4 +1,5 @@
-"""The report of a ``frmd bench suite`` results directory: success aggregation, tables, plots.
+"""The report of a ``frmd bench suite`` results directory: success aggregation, tables, plots; and the
+side-by-side comparison of a few policies on one task that the examples print (:func:`comparison_table`).
 
 Everything here reads the ``*/task_result.json`` files the suite writes (:mod:`torchrl_frmd.suite`), so
 ``frmd bench report OUT`` rebuilds every table and plot without the stages that produced them. The rows are the
@@ -30,7 +31,8 @@ from torchrl_frmd.tasks import task_slug
 
 __all__ = ["METHODS", "LABELS", "SMOOTHNESS_METRICS", "SMOOTHNESS_RATIOS", "aggregate_success", "seed_std",
            "report_methods", "success_table", "latency_table", "smoothness_stats", "smoothness_ratio",
-           "task_smoothness", "load_task_evals", "smoothness_table", "write_report", "write_json"]
+           "task_smoothness", "load_task_evals", "smoothness_table", "write_report", "write_json",
+           "comparison_row", "comparison_table", "write_comparison"]
 
 #: the evaluation rows of the built-in stages (teacher, distill, dp); a suite run has one row per
 #: ``Stage.evaluations`` entry of every stage it trains (:func:`torchrl_frmd.suite.evaluation_rows`)
@@ -411,4 +413,58 @@ def write_report(out: str | os.PathLike) -> dict:
     report += [f"![{name}]({name})" for name in images]
     atomic_write_text(out / "report.md", "\n".join(report) + "\n")
     files["report.md"] = str(out / "report.md")
+    return files
+
+
+# ---------------------------------------------------------------------------------------------------
+# a few policies side by side on one task (the examples)
+# ---------------------------------------------------------------------------------------------------
+def comparison_row(res: EvalResult, latency, nfe: int | None = None, chunk: int = 12) -> dict:
+    """One policy's row: success with its Wilson interval, latency per chunk (``bench.LatencyStats``) and per
+    env step (``chunk`` actions per call), in-loop call time, smoothness and episode length; ``paths`` for plots."""
+    metrics = res.metric_summary()
+    return {"success_rate": res.success_rate, "ci95": list(res.ci95), "nfe": nfe,
+            "latency_p50_ms": latency.p50_ms, "latency_p90_ms": latency.quantile(0.9),
+            "per_step_ms": latency.p50_ms / chunk, "in_loop_p50_ms": res.call_time_quantiles()["p50"],
+            "nonsmooth_robust": metrics.get("nonsmooth_robust/all"), "ldlj": metrics.get("ldlj/all"),
+            "mean_length": sum(res.lengths) / len(res.lengths), "paths": res.paths}
+
+
+def comparison_table(rows: dict, *, title: str) -> str:
+    """Markdown: one line per :func:`comparison_row`; speed-ups are against the first row.
+
+    Examples:
+        >>> row = {"nfe": 1, "success_rate": 0.5, "ci95": [0.2, 0.8], "latency_p50_ms": 2.0, "per_step_ms": 0.17,
+        ...        "nonsmooth_robust": None, "ldlj": -5.0, "mean_length": 40}
+        >>> comparison_table({"FRMD": row}, title="## t").splitlines()[-1]
+        '| FRMD | 1 | 50% | 20-80% | 2.00 | 1.00x | 0.170 | n/a | -5.00 | 40 |'
+    """
+    ref = next(iter(rows.values()))["latency_p50_ms"] if rows else 1.0
+    lines = [title, "", "| policy | NFE | success | 95% CI | latency / chunk p50 (ms) | speed-up vs the first | "
+             "per env step (ms) | non-smooth count | LDLJ | mean episode length |", "|---" * 10 + "|"]
+    for name, r in rows.items():
+        ldlj = "n/a" if r["ldlj"] is None else f"{r['ldlj']:.2f}"
+        nsm = "n/a" if r["nonsmooth_robust"] is None else f"{r['nonsmooth_robust']:.1f}"
+        lines.append(f"| {name} | {r['nfe']} | {100 * r['success_rate']:.0f}% | {100 * r['ci95'][0]:.0f}-"
+                     f"{100 * r['ci95'][1]:.0f}% | {r['latency_p50_ms']:.2f} | {r['latency_p50_ms'] / ref:.2f}x | "
+                     f"{r['per_step_ms']:.3f} | {nsm} | {ldlj} | {r['mean_length']:.0f} |")
+    return "\n".join(lines)
+
+
+def write_comparison(out: str | os.PathLike, rows: dict, table: str, info: dict, *, plots_dir: str | None = None,
+                     title: str = "") -> list[str]:
+    """Write ``results.json`` (``info`` plus the rows without paths) and ``results.md`` (``table``) into ``out``,
+    atomically, and with ``plots_dir`` the success/latency bars and the end-effector path of every policy's first
+    episode; returns the files written."""
+    out = pathlib.Path(out)
+    write_json(out / "results.json", {**info, "results": {n: {k: v for k, v in r.items() if k != "paths"}
+                                                          for n, r in rows.items()}})
+    files = [str(out / "results.json"), str(atomic_write_text(out / "results.md", table + "\n"))]
+    if plots_dir is not None:
+        pdir = pathlib.Path(plots_dir)
+        plt.close(plots.plot_success_latency(rows, title=title, out=str(pdir / "success_latency.png")))
+        paths = {n: r["paths"][0] for n, r in rows.items() if r.get("paths")}
+        plt.close(plots.plot_trajectories(paths, title=f"{title}: end-effector path, x = robust non-smooth point",
+                                          out=str(pdir / "ee_paths.png")))
+        files += [str(pdir / "success_latency.png"), str(pdir / "ee_paths.png")]
     return files
