@@ -42,21 +42,6 @@ DEAD_PID = 2 ** 22 + 7  # above Linux's largest pid_max: never a live process
 
 
 # ------------------------------------------------------------------------------------------- fixtures
-def _episodes(lengths=(20, 25), seed=0):
-    rng = np.random.default_rng(seed)
-    return [{"action": rng.uniform(-1, 1, (n, 2)).astype(np.float32),
-             "observation": rng.normal(size=(n, 5)).astype(np.float32),
-             "next_observation": rng.normal(size=(n, 5)).astype(np.float32),
-             "ee_pos": np.zeros((n, 3), np.float32), "next_ee_pos": np.zeros((n, 3), np.float32),
-             "next_success": np.ones((n, 1), bool), "next_terminated": np.zeros((n, 1), bool),
-             "next_truncated": np.zeros((n, 1), bool), "seed": s} for s, n in enumerate(lengths)]
-
-
-def _dataset(path) -> Path:
-    """A 45-window toy dataset written by the project (obs 5, actions 2)."""
-    return C.write_dataset(path, C.episodes_to_tensordict(_episodes()), {"task": "toy", "dt": 0.1, "tier": None})
-
-
 def _fake_run_dir(path: Path) -> Path:
     (path / "checkpoints").mkdir(parents=True)
     save_checkpoint(path / "checkpoints" / "last.pt", {"kind": "teacher", "step": 5})
@@ -113,27 +98,22 @@ def test_overwrite_of_the_current_directory_is_refused_without_a_traceback(tmp_p
     assert "current directory" in capsys.readouterr().err and (tmp_path / "notes.txt").exists()
 
 
-def test_overwrite_keeps_user_files_inside_a_dataset(tmp_path):
-    ds = _dataset(tmp_path / "ds")
+def test_overwrite_keeps_user_files_inside_a_dataset(tmp_path, toy_dataset):
+    ds = toy_dataset(tmp_path / "ds")
     (ds / "README.txt").write_text("my notes on these demos")
     with pytest.raises(FileExistsError, match="README.txt"):
-        _dataset_overwrite(ds)
+        toy_dataset(ds, lengths=(9,), overwrite=True)
     assert (ds / "README.txt").exists() and (ds / "metadata.json").exists()
 
 
-def _dataset_overwrite(path):
-    return C.write_dataset(path, C.episodes_to_tensordict(_episodes((9,))), {"task": "toy", "dt": 0.1},
-                           overwrite=True)
-
-
-def test_overwrite_replaces_our_dataset_and_a_partial_one(tmp_path):
-    ds = _dataset(tmp_path / "ds")
+def test_overwrite_replaces_our_dataset_and_a_partial_one(tmp_path, toy_dataset):
+    ds = toy_dataset(tmp_path / "ds")
     assert json.loads((ds / "metadata.json").read_text())["written_by"] == "torchrl_frmd"
-    _dataset_overwrite(ds)
+    toy_dataset(ds, lengths=(9,), overwrite=True)
     assert json.loads((ds / "metadata.json").read_text())["num_steps"] == 9
     partial = tmp_path / f"ds2.tmp-{writer_tag()}"
     (partial / "data").mkdir(parents=True)
-    _dataset_overwrite(partial)
+    toy_dataset(partial, lengths=(9,), overwrite=True)
     assert (partial / "metadata.json").exists()
 
 
@@ -416,8 +396,8 @@ def test_a_second_ctrl_c_mid_step_keeps_the_last_consistent_checkpoint(tmp_path,
         "step_0000004.pt"]
 
 
-def test_ctrl_c_of_the_cli_prints_the_resume_command_and_exits_130(tmp_path):
-    data = _dataset(tmp_path / "data")
+def test_ctrl_c_of_the_cli_prints_the_resume_command_and_exits_130(tmp_path, toy_dataset):
+    data = toy_dataset(tmp_path / "data")
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "torchrl_frmd.cli", "train-teacher", "--data", str(data), "--out", str(out),
            "--preset", "micro", "--steps", "100000", "--eval-episodes", "0", "--log-every", "1", "--ckpt-every", "0"]
@@ -439,7 +419,7 @@ def test_ctrl_c_of_the_cli_prints_the_resume_command_and_exits_130(tmp_path):
 
 # ---------------------------------------------------------------------- 4. Ctrl-C during collection
 @pytest.fixture
-def fake_expert(monkeypatch):
+def fake_expert(monkeypatch, toy_episodes):
     """An expert episode without a simulator; Ctrl-C arrives during the episodes listed in ``press``."""
     state = {"press": {}, "calls": 0}
 
@@ -449,7 +429,7 @@ def fake_expert(monkeypatch):
             _press()
         for _ in range(1000):  # the rest of the episode: a second press raises in here
             pass
-        return {**_episodes((15,), seed=seed)[0], "seed": seed}
+        return {**toy_episodes((15,), seed=seed)[0], "seed": seed}
 
     monkeypatch.setattr(C, "run_expert_episode", episode)
     return state
@@ -481,8 +461,8 @@ def test_ctrl_c_before_any_demo_says_nothing_was_written(tmp_path, sigint_handle
     assert list(tmp_path.iterdir()) == []
 
 
-def test_an_interrupted_collection_never_replaces_a_dataset(tmp_path, sigint_handler, fake_expert):
-    ds = _dataset(tmp_path / "ds")
+def test_an_interrupted_collection_never_replaces_a_dataset(tmp_path, sigint_handler, fake_expert, toy_dataset):
+    ds = toy_dataset(tmp_path / "ds")
     before = _tree(ds)
     fake_expert["press"] = {1: 1}
     with pytest.raises(C.CollectionInterrupted, match="nothing was written"):
@@ -511,8 +491,8 @@ def test_a_refused_checkpoint_is_not_loaded_for_your_safety(tmp_path, content):
 
 
 # -------------------------------------------------------------------------- 6. --batch-size bounds
-def test_batch_larger_than_the_dataset_needs_allow_large_batch(tmp_path, capsys):
-    data = _dataset(tmp_path / "data")
+def test_batch_larger_than_the_dataset_needs_allow_large_batch(tmp_path, capsys, toy_dataset):
+    data = toy_dataset(tmp_path / "data")
     base = ["--data", str(data), "--preset", "micro", "--eval-episodes", "0", "--steps", "2", "--batch-size", "1000"]
     assert T.cli_train_teacher(base + ["--out", str(tmp_path / "a")]) == 2
     err = capsys.readouterr().err
@@ -522,7 +502,7 @@ def test_batch_larger_than_the_dataset_needs_allow_large_batch(tmp_path, capsys)
 
 
 # -------------------------------------------------------------------- 8. orphans, lr and the message
-def test_a_new_collect_removes_its_orphans_and_says_so(tmp_path, capsys):
+def test_a_new_collect_removes_its_orphans_and_says_so(tmp_path, capsys, toy_dataset):
     out = tmp_path / "ds"
     dead = tmp_path / f"ds.tmp-{writer_tag(DEAD_PID)}"
     (dead / "data").mkdir(parents=True)
@@ -532,7 +512,7 @@ def test_a_new_collect_removes_its_orphans_and_says_so(tmp_path, capsys):
     old_style.mkdir()
     other = tmp_path / f"other.tmp-{writer_tag(DEAD_PID)}"  # another output's temporary
     other.mkdir()
-    _dataset(out)
+    toy_dataset(out)
     err = capsys.readouterr().err
     assert not dead.exists() and f"removed {dead}" in err
     assert live.exists() and other.exists() and old_style.exists() and "not removed automatically" in err
@@ -550,8 +530,8 @@ def test_a_new_run_removes_orphaned_checkpoint_temporaries(tmp_path, capsys):
     assert not any(p.name.endswith(".tmp") and p != live for p in ckdir.iterdir())  # none of its own left
 
 
-def test_non_finite_lr_is_refused_up_front(tmp_path, capsys):
-    data = _dataset(tmp_path / "data")
+def test_non_finite_lr_is_refused_up_front(tmp_path, capsys, toy_dataset):
+    data = toy_dataset(tmp_path / "data")
     assert T.cli_train_teacher(["--data", str(data), "--out", str(tmp_path / "r"), "--preset", "micro",
                                 "--lr", "inf"]) == 2
     assert "lr must be finite" in capsys.readouterr().err

@@ -379,16 +379,7 @@ def _energy_distance(a, b):
     return float(2 * torch.cdist(a, b).mean() - torch.cdist(a, a).mean() - torch.cdist(b, b).mean())
 
 
-@pytest.fixture
-def one_thread():
-    """Tiny MLPs run faster single-threaded (and do not fight other jobs for the 2 cores)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def test_gaussian_mixture_one_step_student_matches_multistep_teacher(one_thread):
+def test_gaussian_mixture_one_step_student_matches_multistep_teacher():
     torch.manual_seed(0)
     teacher, student = GMMDenoiser(), ConsistencyModel(MLPDenoiser())
     # a from-scratch student (the closed-form teacher has no weights to copy), N = 20, k = 1, mu = 0.9

@@ -13,15 +13,6 @@ from torchrl_frmd.baselines.diffusion_policy import (DDPMSchedule, DiffusionPoli
 from torchrl_frmd.normalize import Normalizer
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Small convs on a shared 2-core box: 2 intra-op threads were >10x slower than 1 under load."""
-    prev = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(prev)
-
-
 def env_td(B, obs_dim=5, D=2, m=3):
     return TensorDict({"observation": torch.randn(B, m, obs_dim), ("mp", "prev_action"): torch.zeros(B, 2, D),
                        ("mp", "num_prev"): torch.zeros(B, 1, dtype=torch.int64)}, [B])
@@ -183,27 +174,19 @@ def test_toy_bimodal_samples_cover_both_modes():
     assert mid < 0.1, mid  # and (almost) nothing in between (measured: 0.015)
 
 
-def _tiny_dataset(tmp_path):
-    from torchrl_frmd.data.collect import episodes_to_tensordict, write_dataset
+@pytest.fixture
+def tiny_dataset(tmp_path, toy_dataset):
     from torchrl_frmd.data.dataset import DemoDataset
 
-    g = torch.Generator().manual_seed(0)
-    eps = [{"action": (torch.rand(n, 2, generator=g) * 2 - 1).numpy(),
-            "observation": torch.randn(n, 5, generator=g).numpy(),
-            "next_observation": torch.randn(n, 5, generator=g).numpy(), "ee_pos": torch.zeros(n, 3).numpy(),
-            "next_ee_pos": torch.zeros(n, 3).numpy(), "next_success": torch.ones(n, 1, dtype=torch.bool).numpy(),
-            "next_terminated": torch.zeros(n, 1, dtype=torch.bool).numpy(),
-            "next_truncated": torch.zeros(n, 1, dtype=torch.bool).numpy(), "seed": s} for s, n in enumerate([20, 25])]
-    d = write_dataset(str(tmp_path / "demo"), episodes_to_tensordict(eps), {"task": "toy", "dt": 0.1, "tier": None})
-    return DemoDataset(d, batch_size=16, horizon=12, seed=0)
+    return DemoDataset(toy_dataset(tmp_path / "demo"), batch_size=16, horizon=12, seed=0)
 
 
-def test_builder_engine_checkpoint_round_trip(tmp_path):
+def test_builder_engine_checkpoint_round_trip(tmp_path, tiny_dataset):
     from torchrl_frmd.checkpoint import CheckpointError
     from torchrl_frmd.presets import DPConfig
     from torchrl_frmd.train import Engine, TrainingSetup
 
-    ds = _tiny_dataset(tmp_path)
+    ds = tiny_dataset
     cfg = DPConfig.preset("micro", steps=4, ckpt_every=4, eval_episodes=0, logger="none")
     assert dp_size_for(cfg) == (16, 32, 64)
     setup = TrainingSetup(*build_training(ds, cfg))
@@ -223,7 +206,7 @@ def test_builder_engine_checkpoint_round_trip(tmp_path):
         build_training(ds, DPConfig.preset("micro", horizon=10, frame_stack=3))
 
 
-def test_down_dims_field_sets_the_unet_widths(tmp_path):
+def test_down_dims_field_sets_the_unet_widths(tiny_dataset):
     """``DPConfig.down_dims`` (``--down-dims 8 16``) overrides the widths derived from ``d_model``."""
     import argparse
 
@@ -234,7 +217,7 @@ def test_down_dims_field_sets_the_unet_widths(tmp_path):
     cfg = config_from_args(DPConfig.preset("micro"), parser.parse_args(["--down-dims", "8", "16"]))
     assert cfg.down_dims == (8, 16) and dp_size_for(cfg) == (8, 16)
     assert dp_size_for(DPConfig.preset("micro")) == (16, 32, 64)  # empty: derived from d_model
-    net = build_training(_tiny_dataset(tmp_path), cfg)[1]
+    net = build_training(tiny_dataset, cfg)[1]
     widths = [m.out_channels for m in net.modules() if isinstance(m, torch.nn.Conv1d)]
     assert max(widths) == 16 and 32 not in widths
     with pytest.raises(ValueError, match="down_dims"):

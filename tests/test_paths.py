@@ -12,7 +12,6 @@ import os
 import signal
 from pathlib import Path
 
-import numpy as np
 import pytest
 import torch
 from tensordict import NonTensorData, NonTensorStack, TensorDict
@@ -34,22 +33,6 @@ DEAD_PID = 2 ** 22 + 7  # above Linux's largest pid_max: never a live process
 
 
 # ------------------------------------------------------------------------------------------- fixtures
-def _episodes(lengths=(20, 25), seed=0, obs_dim=5, action_dim=2):
-    rng = np.random.default_rng(seed)
-    return [{"action": rng.uniform(-1, 1, (n, action_dim)).astype(np.float32),
-             "observation": rng.normal(size=(n, obs_dim)).astype(np.float32),
-             "next_observation": rng.normal(size=(n, obs_dim)).astype(np.float32),
-             "ee_pos": np.zeros((n, 3), np.float32), "next_ee_pos": np.zeros((n, 3), np.float32),
-             "next_success": np.ones((n, 1), bool), "next_terminated": np.zeros((n, 1), bool),
-             "next_truncated": np.zeros((n, 1), bool), "seed": s} for s, n in enumerate(lengths)]
-
-
-def _dataset(path, seed=0, task="toy", **kw) -> Path:
-    """A toy dataset written by the project (obs 5, actions 2 unless given)."""
-    return C.write_dataset(path, C.episodes_to_tensordict(_episodes(seed=seed, **kw)),
-                           {"task": task, "dt": 0.1, "tier": None})
-
-
 def _edit_metadata(ds: Path, **changes) -> None:
     meta = json.loads((ds / "metadata.json").read_text())
     meta.update(changes)
@@ -77,10 +60,10 @@ class _Planted:
 
 
 @pytest.fixture
-def planted(tmp_path):
+def planted(tmp_path, toy_dataset):
     """A toy dataset whose data/ carries a NonTensorStack leaf 'note' (meta.json + pickle.pkl), checksums recomputed
     as its author would; returns (dataset, the file its unpickling would create)."""
-    ds = _dataset(tmp_path / "ds")
+    ds = toy_dataset(tmp_path / "ds")
     marker = tmp_path / "code_ran"
     n = json.loads((ds / "metadata.json").read_text())["num_steps"]
     note = NonTensorStack(*[NonTensorData(_Planted(marker)) for _ in range(n)])
@@ -151,8 +134,8 @@ def test_an_evaluation_rewrites_its_own_file_and_removes_a_killed_writers_tempor
     assert not dead.exists() and live.exists()
 
 
-def test_train_out_never_replaces_a_users_config(tmp_path, capsys):
-    data = _dataset(tmp_path / "data")
+def test_train_out_never_replaces_a_users_config(tmp_path, capsys, toy_dataset):
+    data = toy_dataset(tmp_path / "data")
     out = tmp_path / "mine"
     out.mkdir()
     (out / "config.json").write_text('{"lr": 0.1, "my": "settings"}')
@@ -164,8 +147,8 @@ def test_train_out_never_replaces_a_users_config(tmp_path, capsys):
     assert _tree(out) == before
 
 
-def test_train_out_equal_to_or_inside_the_dataset_is_refused(tmp_path, capsys):
-    data = _dataset(tmp_path / "data")
+def test_train_out_equal_to_or_inside_the_dataset_is_refused(tmp_path, capsys, toy_dataset):
+    data = toy_dataset(tmp_path / "data")
     before = _tree(data)
     assert _train(data, data) == 1
     assert "dataset" in capsys.readouterr().err
@@ -174,8 +157,8 @@ def test_train_out_equal_to_or_inside_the_dataset_is_refused(tmp_path, capsys):
     assert _tree(data) == before
 
 
-def test_a_project_run_directory_is_still_continued(tmp_path):
-    data = _dataset(tmp_path / "data")
+def test_a_project_run_directory_is_still_continued(tmp_path, toy_dataset):
+    data = toy_dataset(tmp_path / "data")
     assert _train(data, tmp_path / "run") == 0
     cfg = json.loads((tmp_path / "run" / "config.json").read_text())
     assert cfg["written_by"] == "torchrl_frmd" and cfg["contents"] == "run"
@@ -186,8 +169,8 @@ def _collect_cli(out, *extra):
     return C.cli(["--task", "metaworld/reach-v3", "--num-demos", "1", "--out", str(out), "--no-progress", *extra])
 
 
-def test_collect_overwrite_keeps_a_user_file_inside_data(tmp_path, capsys):
-    ds = _dataset(tmp_path / "ds")
+def test_collect_overwrite_keeps_a_user_file_inside_data(tmp_path, capsys, toy_dataset):
+    ds = toy_dataset(tmp_path / "ds")
     (ds / "data" / "my_labels.csv").write_text("precious")
     assert _collect_cli(ds, "--overwrite") == 2
     err = capsys.readouterr().err
@@ -220,8 +203,8 @@ def test_collect_out_an_empty_current_directory_is_refused(tmp_path, monkeypatch
 
 
 # --------------------------------------------------------------------------- 3. resume the same run
-def test_resume_on_another_dataset_is_refused_naming_both(tmp_path, capsys):
-    a, b = _dataset(tmp_path / "a", seed=0), _dataset(tmp_path / "b", seed=1)
+def test_resume_on_another_dataset_is_refused_naming_both(tmp_path, capsys, toy_dataset):
+    a, b = toy_dataset(tmp_path / "a", seed=0), toy_dataset(tmp_path / "b", seed=1)
     assert _train(a, tmp_path / "run") == 0
     before = _tree(tmp_path / "run")
     assert _train(b, tmp_path / "run", "--resume") == 1
@@ -293,8 +276,8 @@ def test_ctrl_c_in_the_final_evaluation_then_resume_equals_the_uninterrupted_run
             assert torch.equal(cut["ema"][k], whole["ema"][k])
 
 
-def test_resume_without_last_pt_continues_the_newest_step_file(tmp_path, capsys):
-    data = _dataset(tmp_path / "data")
+def test_resume_without_last_pt_continues_the_newest_step_file(tmp_path, capsys, toy_dataset):
+    data = toy_dataset(tmp_path / "data")
     run = tmp_path / "run"
     assert _train(data, run) == 0
     for name in ("last.pt", "step_0000004.pt"):
@@ -310,8 +293,8 @@ def test_resume_without_last_pt_continues_the_newest_step_file(tmp_path, capsys)
 
 # ------------------------------------------------------------------------------- 4. metadata cases
 @pytest.mark.parametrize("case", ["no normalizer", "normalizer list", "metadata list"])
-def test_broken_metadata_gets_a_clear_error(tmp_path, case):
-    ds = _dataset(tmp_path / "ds")
+def test_broken_metadata_gets_a_clear_error(tmp_path, case, toy_dataset):
+    ds = toy_dataset(tmp_path / "ds")
     meta = json.loads((ds / "metadata.json").read_text())
     if case == "no normalizer":
         del meta["normalizer"]
@@ -324,8 +307,8 @@ def test_broken_metadata_gets_a_clear_error(tmp_path, case):
         DemoDataset(ds)
 
 
-def test_a_dataset_without_task_does_not_skip_evaluation_silently(tmp_path, capsys):
-    ds = _dataset(tmp_path / "ds")
+def test_a_dataset_without_task_does_not_skip_evaluation_silently(tmp_path, capsys, toy_dataset):
+    ds = toy_dataset(tmp_path / "ds")
     _edit_metadata(ds, task=None)
     assert _train(ds, tmp_path / "run", "--eval-episodes", "2") == 1
     err = capsys.readouterr().err
@@ -333,8 +316,8 @@ def test_a_dataset_without_task_does_not_skip_evaluation_silently(tmp_path, caps
     assert _train(ds, tmp_path / "run") == 0  # without evaluation, as asked
 
 
-def test_an_edited_task_that_does_not_fit_the_data_is_refused(tmp_path):
-    ds = _dataset(tmp_path / "ds")
+def test_an_edited_task_that_does_not_fit_the_data_is_refused(tmp_path, toy_dataset):
+    ds = toy_dataset(tmp_path / "ds")
     _edit_metadata(ds, task="metaworld/reach-v3")
     with pytest.raises(DatasetError, match="does not fit the data") as err:
         build_engine("teacher", ds, tmp_path / "run", "micro")
@@ -342,16 +325,16 @@ def test_an_edited_task_that_does_not_fit_the_data_is_refused(tmp_path):
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
-def test_device_cuda_without_cuda_is_one_line(tmp_path, capsys):
-    data = _dataset(tmp_path / "data")
+def test_device_cuda_without_cuda_is_one_line(tmp_path, capsys, toy_dataset):
+    data = toy_dataset(tmp_path / "data")
     assert _train(data, tmp_path / "run", "--device", "cuda") == 2
     err = capsys.readouterr().err.strip()
     assert "no CUDA device" in err and "--device cpu" in err and len(err.splitlines()) == 1
     assert not (tmp_path / "run").exists()
 
 
-def test_a_dataset_where_a_checkpoint_is_expected_and_back(tmp_path, capsys):
-    data = _dataset(tmp_path / "data")
+def test_a_dataset_where_a_checkpoint_is_expected_and_back(tmp_path, capsys, toy_dataset):
+    data = toy_dataset(tmp_path / "data")
     assert evaluate_cli([str(data), "--no-progress"]) == 1
     assert "is a dataset" in capsys.readouterr().err
     res = tmp_path / "res.json"

@@ -35,15 +35,6 @@ def _env_td(n: int, obs_dim: int = S, act_dim: int = D, seed: int = 0) -> Tensor
                        ("mp", "num_prev"): torch.full((n, 1), 2)}, [n])
 
 
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread():
-    """Tiny ops: extra threads only add overhead on a shared 2-core machine."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def trained():
     """Train the toy teacher once (300 steps, batch 64): returns (teacher, first losses, last losses)."""

@@ -8,7 +8,6 @@ from torchrl.objectives import SoftUpdate
 from torchrl.trainers import ReplayBufferTrainer, TargetNetUpdaterHook, Trainer
 
 from torchrl_frmd.data import DemoDataset, OfflineCollector, OfflineReplayBufferTrainer
-from torchrl_frmd.data.collect import episodes_to_tensordict, write_dataset
 from torchrl_frmd.losses import ConsistencyDistillationLoss
 from torchrl_frmd.networks import MPDDenoiser
 from torchrl_frmd.screen import MissingKeyError
@@ -18,16 +17,8 @@ S, D, BATCH = 5, 2, 8
 
 
 @pytest.fixture(scope="module")
-def demo_dir(tmp_path_factory):
-    g = torch.Generator().manual_seed(0)
-    eps = [{"action": torch.rand(n, D, generator=g).numpy(), "observation": torch.randn(n, S, generator=g).numpy(),
-            "next_observation": torch.randn(n, S, generator=g).numpy(), "ee_pos": torch.zeros(n, 3).numpy(),
-            "next_ee_pos": torch.zeros(n, 3).numpy(), "next_success": torch.ones(n, 1, dtype=torch.bool).numpy(),
-            "next_terminated": torch.zeros(n, 1, dtype=torch.bool).numpy(),
-            "next_truncated": torch.zeros(n, 1, dtype=torch.bool).numpy(), "seed": s}
-           for s, n in enumerate([20, 25])]
-    return write_dataset(tmp_path_factory.mktemp("demos") / "toy", episodes_to_tensordict(eps),
-                         {"task": "toy", "dt": 0.1, "tier": None})
+def demo_dir(tmp_path_factory, toy_dataset):
+    return toy_dataset(tmp_path_factory.mktemp("demos") / "toy", obs_dim=S, action_dim=D)
 
 
 def _setup(demo_dir, iterations, optim_steps):

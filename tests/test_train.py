@@ -404,24 +404,11 @@ def test_dataset_model_mismatch_raises_before_training():
         build_teacher_training(_FakeDataset(obs_dim=None), cfg)
 
 
-def _tiny_dataset(path):
-    from torchrl_frmd.data.collect import episodes_to_tensordict, write_dataset
-
-    rng = np.random.default_rng(0)
-    eps = [{"action": rng.uniform(-1, 1, (n, 2)).astype(np.float32),
-            "observation": rng.normal(size=(n, 5)).astype(np.float32),
-            "next_observation": rng.normal(size=(n, 5)).astype(np.float32),
-            "ee_pos": np.zeros((n, 3), np.float32), "next_ee_pos": np.zeros((n, 3), np.float32),
-            "next_success": np.ones((n, 1), bool), "next_terminated": np.zeros((n, 1), bool),
-            "next_truncated": np.zeros((n, 1), bool), "seed": s} for s, n in enumerate([20, 25])]
-    return write_dataset(str(path), episodes_to_tensordict(eps), {"task": "toy", "dt": 0.1, "tier": None})
-
-
-def test_cli_train_teacher_end_to_end_and_resume_errors(tmp_path, capsys):
+def test_cli_train_teacher_end_to_end_and_resume_errors(tmp_path, capsys, toy_dataset):
     from torchrl_frmd.teacher import MPDTeacher
     from torchrl_frmd.train import cli_train_teacher
 
-    data = _tiny_dataset(tmp_path / "data")
+    data = toy_dataset(tmp_path / "data")
     out = tmp_path / "run"
     base = ["--data", str(data), "--out", str(out), "--preset", "micro", "--eval-episodes", "0"]
     assert cli_train_teacher(base + ["--steps", "6", "--ckpt-every", "3"]) == 0
