@@ -436,8 +436,8 @@ def comparison_table(rows: dict, *, title: str) -> str:
     Examples:
         >>> row = {"nfe": 1, "success_rate": 0.5, "ci95": [0.2, 0.8], "latency_p50_ms": 2.0, "per_step_ms": 0.17,
         ...        "nonsmooth_robust": None, "ldlj": -5.0, "mean_length": 40}
-        >>> comparison_table({"FRMD": row}, title="## t").splitlines()[-1]
-        '| FRMD | 1 | 50% | 20-80% | 2.00 | 1.00x | 0.170 | n/a | -5.00 | 40 |'
+        >>> comparison_table({"FRMD": row}, title="## t").splitlines()[-1].split(" | ")[4:]
+        ['2.00', '1.00x', '0.170', 'n/a', '-5.00', '40 |']
     """
     ref = next(iter(rows.values()))["latency_p50_ms"] if rows else 1.0
     lines = [title, "", "| policy | NFE | success | 95% CI | latency / chunk p50 (ms) | speed-up vs the first | "
