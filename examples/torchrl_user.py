@@ -1,7 +1,7 @@
 """FRMD the way a TorchRL user works: stock Trainer, stock collectors, stock wrappers, renamed keys.
 
-    python examples/torchrl_user.py                  # reach-v3, a few minutes on a 2-core CPU
-    python examples/torchrl_user.py --quick          # seconds: the smoke test's sizes (its numbers mean nothing)
+    python examples/torchrl_user.py                  # reach-v3, small sizes (a recorded run: docs/frmd.md)
+    python examples/torchrl_user.py --quick          # the smoke test's sizes (its numbers mean nothing)
 
 Top to bottom:
 
