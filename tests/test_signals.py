@@ -141,8 +141,11 @@ def _spawn(argv, spec=None, **kw):
     env.pop("FRMD_TEST_SIGNAL", None)
     if spec:
         env["FRMD_TEST_SIGNAL"] = spec
+    # a runner without job control (nohup, `cmd &` in a script) starts us with SIGINT ignored, which children
+    # inherit and the CLI rightly keeps: give the command a terminal's default SIGINT, as a user's shell does
     return subprocess.Popen([sys.executable, "-m", "torchrl_frmd.cli", *map(str, argv)], env=env, text=True,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, **kw)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL), **kw)
 
 
 def _finish(proc, timeout=240):
