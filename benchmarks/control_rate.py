@@ -30,7 +30,7 @@ from torchrl.envs.utils import ExplorationType
 
 from torchrl_frmd import metrics as M
 from torchrl_frmd.envs import make_env
-from torchrl_frmd.eval import evaluate, load_policy, wilson_interval
+from torchrl_frmd.evaluation import evaluate, load_policy, wilson_interval
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.files import check_writable, marker
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds

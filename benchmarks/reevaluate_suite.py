@@ -21,7 +21,7 @@ import pathlib
 import torch
 from torchrl.envs.utils import ExplorationType
 
-from torchrl_frmd.eval import EvalResult, evaluate, load_policy, wilson_interval
+from torchrl_frmd.evaluation import EvalResult, evaluate, load_policy, wilson_interval
 from torchrl_frmd.tasks import eval_seeds
 
 METHODS = {"teacher": ("teacher", None), "teacher-1": ("teacher", 1), "frmd": ("frmd", None), "dp": ("dp", None)}

@@ -19,7 +19,7 @@ import torch
 from torchrl.envs.utils import ExplorationType
 
 from torchrl_frmd.checkpoint import atomic_write_text
-from torchrl_frmd.eval import evaluate, load_policy, wilson_interval
+from torchrl_frmd.evaluation import evaluate, load_policy, wilson_interval
 from torchrl_frmd.files import check_writable, marker
 from torchrl_frmd.tasks import validation_seeds
 

@@ -15,18 +15,20 @@ from pathlib import Path
 MODULES = [  # by floor, bottom first (docs/design.md, Module graph)
     "torchrl_frmd.keys", "torchrl_frmd.prodmp", "torchrl_frmd.edm", "torchrl_frmd.normalize", "torchrl_frmd.metrics",
     "torchrl_frmd.tasks", "torchrl_frmd.files", "torchrl_frmd.interrupt", "torchrl_frmd.checkpoint",
-    "torchrl_frmd.presets", "torchrl_frmd.registry", "torchrl_frmd.screen",
+    "torchrl_frmd.restore", "torchrl_frmd.presets", "torchrl_frmd.registry", "torchrl_frmd.screen",
     "torchrl_frmd.encoders", "torchrl_frmd.networks", "torchrl_frmd.fastpath", "torchrl_frmd.policy",
     "torchrl_frmd.modules",
     "torchrl_frmd.teacher", "torchrl_frmd.actor", "torchrl_frmd.baselines.diffusion_policy", "torchrl_frmd.losses",
     "torchrl_frmd.envs",
     "torchrl_frmd.data.info", "torchrl_frmd.data.collect", "torchrl_frmd.data.steps", "torchrl_frmd.data.dataset",
-    "torchrl_frmd.data.trainer", "torchrl_frmd.data.importers", "torchrl_frmd.eval",
+    "torchrl_frmd.data.trainer", "torchrl_frmd.data.importers",
+    "torchrl_frmd.evaluation.results", "torchrl_frmd.evaluation.rollout", "torchrl_frmd.evaluation.load",
+    "torchrl_frmd.evaluation.cli",
     "torchrl_frmd.engine", "torchrl_frmd.engine.loop", "torchrl_frmd.engine.state", "torchrl_frmd.engine.history",
     "torchrl_frmd.engine.optim", "torchrl_frmd.engine.distributed", "torchrl_frmd.stages", "torchrl_frmd.stages.base",
     "torchrl_frmd.stages.run", "torchrl_frmd.stages.teacher", "torchrl_frmd.stages.distill", "torchrl_frmd.stages.dp",
     "torchrl_frmd.stages.cli", "torchrl_frmd.bench", "torchrl_frmd.report", "torchrl_frmd.suite",
-    "torchrl_frmd.train", "torchrl_frmd.cli",
+    "torchrl_frmd.cli",
 ]
 OUT = Path(__file__).parent / "api.md"
 

@@ -92,7 +92,7 @@ def main(argv=None) -> int:
     from torchrl_frmd.actor import FRMDActor
     from torchrl_frmd.bench import example_input, time_policy
     from torchrl_frmd.data.collect import collect_demos
-    from torchrl_frmd.eval import evaluate
+    from torchrl_frmd.evaluation import evaluate
     from torchrl_frmd.presets import get_preset
     from torchrl_frmd.stages import run_stage
     from torchrl_frmd.teacher import MPDTeacher

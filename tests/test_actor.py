@@ -297,12 +297,12 @@ def test_actor_in_a_collector_with_multistep_wrapper_replans_every_12_steps():
     assert bool((calls[3][1] == 0).all())  # a new episode starts from rest
 
 
-def test_build_distillation_matches_the_engine_protocol():
+def test_the_distillation_builder_matches_the_engine_protocol():
     from torchrl.objectives import SoftUpdate
 
-    from torchrl_frmd.actor import build_distillation
     from torchrl_frmd.losses import ConsistencyDistillationLoss
     from torchrl_frmd.presets import get_preset
+    from torchrl_frmd.stages.distill import build
 
     teacher = _net(dropout=0.3, seed=4)
     norm = _normalizer()
@@ -314,7 +314,7 @@ def test_build_distillation_matches_the_engine_protocol():
         metadata = {"obs_dim": S_OBS, "action_dim": D, "dt": DT, "frame_stack": 3}
 
     cfg = get_preset("distill", "micro", target_ema=0.9, student_dropout=0.1)
-    loss, model, updater, extra, factory = build_distillation(ckpt, Data(), cfg)
+    loss, model, updater, extra, factory = build(Data(), cfg, teacher=ckpt)
     assert isinstance(loss, ConsistencyDistillationLoss) and isinstance(updater, SoftUpdate)
     assert {id(p) for p in model.parameters()} == {id(p) for p in loss.parameters()}  # the engine optimises these
     for k, v in teacher.state_dict().items():
@@ -327,8 +327,8 @@ def test_build_distillation_matches_the_engine_protocol():
         assert actor(_env_td())["action_chunk"].shape == (3, H, D)
     Data.metadata = {**Data.metadata, "obs_dim": 7}
     with pytest.raises(ValueError, match="obs_dim"):
-        build_distillation(ckpt, Data(), cfg)
+        build(Data(), cfg, teacher=ckpt)
     Data.metadata = {**Data.metadata, "obs_dim": S_OBS}
     Data.normalizer = Normalizer.identity(S_OBS, D)
     with pytest.raises(ValueError, match="normaliser"):
-        build_distillation(ckpt, Data(), cfg)
+        build(Data(), cfg, teacher=ckpt)

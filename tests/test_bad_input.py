@@ -33,8 +33,9 @@ from torchrl_frmd.networks import MPDDenoiser
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.policy import NonFiniteActionWarning
 from torchrl_frmd.presets import TrainConfig
+from torchrl_frmd.stages.cli import cli_train_teacher
 from torchrl_frmd.teacher import MPDTeacher
-from torchrl_frmd import train as T
+from torchrl_frmd.engine import Engine, NonFiniteLossError, TrainingInterrupted
 from torchrl_frmd.engine import state as engine_state  # where the engine writes checkpoints (patched below)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -143,7 +144,7 @@ def test_a_run_directory_as_data_says_so(tmp_path, capsys):
         DemoDataset(run)
     assert "--overwrite" not in str(err.value)
     before = _tree(run)
-    assert T.cli_train_teacher(["--data", str(run), "--out", str(tmp_path / "r2"), "--preset", "micro"]) == 1
+    assert cli_train_teacher(["--data", str(run), "--out", str(tmp_path / "r2"), "--preset", "micro"]) == 1
     msg = capsys.readouterr().err
     assert "this is a training run, not a dataset" in msg and "--overwrite" not in msg
     assert _tree(run) == before
@@ -330,7 +331,7 @@ def _engine(run_dir, *, steps=12, ckpt_every=4, press_at=None, evaluate=None, ev
     cfg = TrainConfig(steps=steps, batch_size=16, lr=1e-2, warmup_steps=2, ema_decay=0.9, eval_every=eval_every,
                       eval_episodes=1 if evaluate else 0, ckpt_every=ckpt_every, log_every=1, logger="none",
                       progress=False)
-    return T.Engine(_Loss(net, press_at, nan_at), _Data(), cfg, model=net, run_dir=run_dir, kind="toy",
+    return Engine(_Loss(net, press_at, nan_at), _Data(), cfg, model=net, run_dir=run_dir, kind="toy",
                     evaluate=evaluate, callbacks=callbacks)
 
 
@@ -341,7 +342,7 @@ def _steps_on_disk(run_dir):
 def test_ctrl_c_during_a_step_stops_at_its_end_and_resumes_exactly(tmp_path, sigint_handler):
     run = tmp_path / "run"
     engine = _engine(run, press_at={6: 1})  # today: RuntimeError "Converting a tensordict to boolean ..."
-    with pytest.raises(T.TrainingInterrupted) as err:
+    with pytest.raises(TrainingInterrupted) as err:
         engine.run()
     assert err.value.step == 6 and err.value.checkpoint_step == 6
     assert load_checkpoint(run, "toy", which="last")["step"] == 6
@@ -362,7 +363,7 @@ def test_ctrl_c_during_an_evaluation_abandons_it(tmp_path, sigint_handler):
 
     engine = _engine(tmp_path, evaluate=evaluate, eval_every=2)
     t0 = time.monotonic()
-    with pytest.raises(T.TrainingInterrupted) as err:
+    with pytest.raises(TrainingInterrupted) as err:
         engine.run()
     assert time.monotonic() - t0 < 25  # not a timing claim: the 30 s sleep was not waited for
     assert calls == [2, 4] and err.value.step == 4
@@ -384,7 +385,7 @@ def test_ctrl_c_during_a_checkpoint_write_lets_it_finish(tmp_path, sigint_handle
         return real(path, payload)
 
     monkeypatch.setattr(engine_state, "save_checkpoint", pressing_save)
-    with pytest.raises(T.TrainingInterrupted) as err:
+    with pytest.raises(TrainingInterrupted) as err:
         _engine(tmp_path).run()
     assert err.value.step == 4 and writes == ["step_0000004.pt"]  # written once: not again at the stop
     assert load_checkpoint(tmp_path, "toy", which="last")["step"] == 4
@@ -400,7 +401,7 @@ def test_ctrl_c_right_after_a_checkpoint_does_not_write_it_again(tmp_path, sigin
         if step == 8:
             _press()
 
-    with pytest.raises(T.TrainingInterrupted) as err:
+    with pytest.raises(TrainingInterrupted) as err:
         _engine(tmp_path, callbacks=[press_at_8]).run()
     assert err.value.step == 8 and writes == ["step_0000004.pt", "step_0000008.pt"]
     assert _steps_on_disk(tmp_path) == ["step_0000004.pt", "step_0000008.pt"]
@@ -408,7 +409,7 @@ def test_ctrl_c_right_after_a_checkpoint_does_not_write_it_again(tmp_path, sigin
 
 def test_a_second_ctrl_c_mid_step_keeps_the_last_consistent_checkpoint(tmp_path, sigint_handler):
     engine = _engine(tmp_path, press_at={6: 2})  # the second press cuts step 6 short
-    with pytest.raises(T.TrainingInterrupted) as err:
+    with pytest.raises(TrainingInterrupted) as err:
         engine.run()
     # step 6's half-applied update is not saved: last.pt still holds step 4
     assert err.value.step == 5 and err.value.checkpoint_step == 4
@@ -514,11 +515,11 @@ def test_a_refused_checkpoint_is_not_loaded_for_your_safety(tmp_path, content):
 def test_batch_larger_than_the_dataset_needs_allow_large_batch(tmp_path, capsys):
     data = _dataset(tmp_path / "data")
     base = ["--data", str(data), "--preset", "micro", "--eval-episodes", "0", "--steps", "2", "--batch-size", "1000"]
-    assert T.cli_train_teacher(base + ["--out", str(tmp_path / "a")]) == 2
+    assert cli_train_teacher(base + ["--out", str(tmp_path / "a")]) == 2
     err = capsys.readouterr().err
     assert "--batch-size 1000 is larger than the 45 training windows" in err and "--allow-large-batch" in err
     assert not (tmp_path / "a").exists()
-    assert T.cli_train_teacher(base + ["--out", str(tmp_path / "b"), "--allow-large-batch"]) == 0
+    assert cli_train_teacher(base + ["--out", str(tmp_path / "b"), "--allow-large-batch"]) == 0
 
 
 # -------------------------------------------------------------------- 8. orphans, lr and the message
@@ -552,14 +553,14 @@ def test_a_new_run_removes_orphaned_checkpoint_temporaries(tmp_path, capsys):
 
 def test_non_finite_lr_is_refused_up_front(tmp_path, capsys):
     data = _dataset(tmp_path / "data")
-    assert T.cli_train_teacher(["--data", str(data), "--out", str(tmp_path / "r"), "--preset", "micro",
+    assert cli_train_teacher(["--data", str(data), "--out", str(tmp_path / "r"), "--preset", "micro",
                                 "--lr", "inf"]) == 2
     assert "lr must be finite" in capsys.readouterr().err
 
 
 def test_nan_before_the_first_checkpoint_does_not_claim_one_is_kept(tmp_path):
-    with pytest.raises(T.NonFiniteLossError) as err:
+    with pytest.raises(NonFiniteLossError) as err:
         _engine(tmp_path, nan_at=1).run()
     assert "last good checkpoint is kept" not in str(err.value) and "No checkpoint had been written" in str(err.value)
-    with pytest.raises(T.NonFiniteLossError, match="The last good checkpoint is kept: .*last.pt"):
+    with pytest.raises(NonFiniteLossError, match="The last good checkpoint is kept: .*last.pt"):
         _engine(tmp_path / "later", nan_at=6).run()

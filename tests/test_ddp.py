@@ -14,7 +14,7 @@ from torchrl.objectives import LossModule
 
 from torchrl_frmd.checkpoint import load_checkpoint
 from torchrl_frmd.presets import TrainConfig
-from torchrl_frmd.train import Engine, ResumeError
+from torchrl_frmd.engine import Engine, ResumeError
 
 os.environ.setdefault("RL_WARNINGS", "0")
 PER_RANK, WORLD, STEPS = 16, 2, 4
@@ -64,7 +64,7 @@ def _cfg(batch):
 
 
 def _worker(rank, port, out_dir):
-    from torchrl_frmd.train import init_distributed
+    from torchrl_frmd.engine import init_distributed
 
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), WORLD_SIZE=str(WORLD), RANK=str(rank),
                       LOCAL_RANK=str(rank))

@@ -8,9 +8,10 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_frmd.baselines.diffusion_policy import (DDPMSchedule, DiffusionPolicy, DiffusionPolicyLoss,
-                                                     DiffusionUnet, build_training, dp_size_for,
+                                                     DiffusionUnet, dp_size_for,
                                                      squaredcos_cap_v2_betas)
 from torchrl_frmd.normalize import Normalizer
+from torchrl_frmd.stages.dp import build as build_dp
 
 
 @pytest.fixture(autouse=True)
@@ -201,12 +202,13 @@ def _tiny_dataset(tmp_path):
 def test_builder_engine_checkpoint_round_trip(tmp_path):
     from torchrl_frmd.checkpoint import CheckpointError
     from torchrl_frmd.presets import get_preset
-    from torchrl_frmd.train import Engine, TrainingSetup
+    from torchrl_frmd.engine import Engine
+    from torchrl_frmd.stages import TrainingSetup
 
     ds = _tiny_dataset(tmp_path)
     cfg = get_preset("dp", "micro", steps=4, ckpt_every=4, eval_episodes=0, logger="none")
     assert dp_size_for(cfg) == (16, 32, 64)
-    setup = TrainingSetup(*build_training(ds, cfg))
+    setup = TrainingSetup(*build_dp(ds, cfg))
     engine = Engine(setup.loss_module, ds, cfg, model=setup.model, run_dir=str(tmp_path / "run"), kind="dp",
                     normalizer=ds.normalizer, metadata=dict(ds.metadata))
     engine.run()
@@ -220,7 +222,7 @@ def test_builder_engine_checkpoint_round_trip(tmp_path):
         from torchrl_frmd.teacher import MPDTeacher
         MPDTeacher.from_checkpoint(str(tmp_path / "run"))
     with pytest.raises(ValueError, match="horizon"):
-        build_training(ds, get_preset("dp", "micro", horizon=10, frame_stack=3))
+        build_dp(ds, get_preset("dp", "micro", horizon=10, frame_stack=3))
 
 
 def test_down_dims_field_sets_the_unet_widths(tmp_path):
@@ -234,7 +236,7 @@ def test_down_dims_field_sets_the_unet_widths(tmp_path):
     cfg = config_from_args(get_preset("dp", "micro"), parser.parse_args(["--down-dims", "8", "16"]))
     assert cfg.down_dims == (8, 16) and dp_size_for(cfg) == (8, 16)
     assert dp_size_for(get_preset("dp", "micro")) == (16, 32, 64)  # empty: derived from d_model
-    net = build_training(_tiny_dataset(tmp_path), cfg)[1]
+    net = build_dp(_tiny_dataset(tmp_path), cfg)[1]
     widths = [m.out_channels for m in net.modules() if isinstance(m, torch.nn.Conv1d)]
     assert max(widths) == 16 and 32 not in widths
     with pytest.raises(ValueError, match="down_dims"):

@@ -84,8 +84,8 @@ def test_batched_env_seed_stride_for_several_workers():
 
 def test_in_training_rollouts_use_validation_seeds(monkeypatch):
     """The rollouts that pick best.pt must not see the final evaluation's episodes (selection bias)."""
-    import torchrl_frmd.eval as ev_mod
-    from torchrl_frmd.train import rollout_evaluator
+    import torchrl_frmd.evaluation.rollout as ev_mod
+    from torchrl_frmd.evaluation.rollout import rollout_evaluator
 
     seen = {}
 

@@ -11,7 +11,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
-from torchrl_frmd.eval import EvalResult, evaluate, wilson_interval
+from torchrl_frmd.evaluation import EvalResult, evaluate, wilson_interval
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.policy import ChunkPolicy
 
@@ -216,7 +216,7 @@ def test_evaluate_keeps_the_callers_thread_count():
 
 
 def test_cli_split_and_exploration_pick_the_seeds_and_the_noise(monkeypatch, capsys):
-    import torchrl_frmd.eval as ev_mod
+    import torchrl_frmd.evaluation.cli as ev_mod
     from torchrl.envs.utils import ExplorationType
 
     seen = {}
@@ -235,3 +235,33 @@ def test_cli_split_and_exploration_pick_the_seeds_and_the_noise(monkeypatch, cap
     assert ev_mod.cli(["ckpt.pt", "--episodes", "2", "--split", "validation", "--exploration", "random"]) == 0
     assert seen == {"seeds": [200000, 200001], "exploration": ExplorationType.RANDOM}
     assert "success 2/2" in capsys.readouterr().out
+
+
+def test_loading_a_checkpoint_imports_no_training_stage(tmp_path):
+    """``load_policy`` goes from the checkpoint's kind to its policy class (``torchrl_frmd.restore``): in a fresh
+    process, importing the evaluation package and loading a checkpoint of every built-in kind imports no stage
+    module and not the stage registry (no config, builder or loss of a training method)."""
+    import subprocess
+    import sys
+
+    from torchrl_frmd.baselines.diffusion_policy import DiffusionUnet
+    from torchrl_frmd.checkpoint import save_checkpoint
+    from torchrl_frmd.networks import ConsistencyModel, MPDDenoiser
+
+    torch.manual_seed(0)
+    den = MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32)
+    nets = {"teacher": den, "student": ConsistencyModel(den), "dp": DiffusionUnet(5, 2, down_dims=(16, 32, 64))}
+    for kind, net in nets.items():
+        save_checkpoint(tmp_path / f"{kind}.pt", {"kind": kind, "model_config": net.config, "model": net.state_dict(),
+                                                  "ema": net.state_dict(), "metadata": {"dt": 0.1},
+                                                  "normalizer": Normalizer.identity(5, 2).state_dict()})
+    code = ("import sys\n"
+            "from torchrl_frmd.evaluation import load_policy\n"
+            "names = [type(load_policy(sys.argv[1] + f'/{k}.pt')[0]).__name__ for k in ('teacher', 'student', 'dp')]\n"
+            "print(names)\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('torchrl_frmd.stages', 'torchrl_frmd.registry'))))\n")
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    names, stage_modules = out.stdout.strip().splitlines()[-2:]
+    assert names == "['MPDTeacher', 'FRMDActor', 'DiffusionPolicy']"
+    assert stage_modules == "[]"

@@ -256,7 +256,7 @@ def test_sequential_velocities_are_the_derivative_of_the_chunk():
 
 
 def test_evaluate_refuses_a_control_rate_the_policy_was_not_set_to():
-    from torchrl_frmd.eval import evaluate
+    from torchrl_frmd.evaluation import evaluate
 
     actor = FRMDActor(ConsistencyModel(_net()), _normalizer(), DT).eval()
     with pytest.raises(ValueError, match="set_upsample"):

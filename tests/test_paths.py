@@ -23,8 +23,8 @@ from torchrl_frmd.data import collect as C
 from torchrl_frmd.data.dataset import DatasetError, DemoDataset, cli_fit_report
 from torchrl_frmd.engine import Engine, TrainingInterrupted
 from torchrl_frmd.engine.history import read_eval_history
-from torchrl_frmd.eval import EvalResult
-from torchrl_frmd.eval import cli as evaluate_cli
+from torchrl_frmd.evaluation import EvalResult
+from torchrl_frmd.evaluation.cli import cli as evaluate_cli
 from torchrl_frmd.files import writer_tag
 from torchrl_frmd.presets import TrainConfig
 from torchrl_frmd.stages.cli import cli_train_teacher

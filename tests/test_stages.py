@@ -20,7 +20,8 @@ from torchrl_frmd import cli
 from torchrl_frmd.data.info import DatasetInfo
 from torchrl_frmd.policy import ChunkPolicy
 from torchrl_frmd.presets import TrainConfig
-from torchrl_frmd.registry import get_stage, register_stage, stage_for_kind, stage_names, unregister_stage
+from torchrl_frmd.registry import get_stage, register_stage, stage_names, unregister_stage
+from torchrl_frmd.restore import policy_class
 from torchrl_frmd.stages import Stage, TrainingSetup, run_stage
 
 pytest.importorskip("metaworld")
@@ -129,7 +130,7 @@ def suite_dir(registered, tmp_path_factory):
 
 
 def test_the_registry_finds_the_plugin_by_name_and_kind():
-    assert stage_names()[-1] == "toy" and get_stage("toy") is STAGE and stage_for_kind("toy-bc") is STAGE
+    assert stage_names()[-1] == "toy" and get_stage("toy") is STAGE and policy_class("toy-bc") is ToyPolicy
     with pytest.raises(ValueError, match="already registered"):
         register_stage("toy", STAGE)
     with pytest.raises(ValueError, match="unknown stage 'toi'"):

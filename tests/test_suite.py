@@ -133,7 +133,7 @@ def test_isolated_latency_of_checkpoints(suite_dir):
     ck = suite_dir / SLUG
     specs = {"frmd": {"path": str(ck / "frmd_s0"), "kind": "student"},
              "dp": {"path": str(ck / "dp_s0"), "kind": "dp"}}
-    stats = time_isolated("torchrl_frmd.bench:policies_from_checkpoints", {"checkpoints": specs}, threads=1,
+    stats = time_isolated("checkpoints", {"checkpoints": specs}, threads=1,
                           interleaved=True, warmup=2, iters=4, rounds=2)
     assert set(stats) == {"frmd", "dp"} and stats["dp"].nfe == 2 and stats["frmd"].nfe == 1
     assert len(stats["frmd"].times_ms) == 4 and stats["frmd"].threads == 1

@@ -17,8 +17,9 @@ from torchrl_frmd import checkpoint as ckpt_mod
 from torchrl_frmd.checkpoint import FORMAT_VERSION, CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_frmd.presets import (PRESETS, STAGES, DistillConfig, TeacherConfig, TrainConfig, add_config_args,
                                   config_from_args, get_preset, resume_mismatches)
-from torchrl_frmd.train import (Engine, NonFiniteLossError, ResumeError, build_teacher_training,
-                                check_dataset_fits, make_ema)
+from torchrl_frmd.data.info import DatasetInfo
+from torchrl_frmd.engine import Engine, NonFiniteLossError, ResumeError, make_ema
+from torchrl_frmd.stages.teacher import build as build_teacher
 
 os.environ.setdefault("RL_WARNINGS", "0")
 W_TRUE = torch.tensor([[1.0, -2.0, 0.5, 0.0]])
@@ -397,11 +398,11 @@ class _FakeDataset:
 def test_dataset_model_mismatch_raises_before_training():
     cfg = get_preset("teacher", "micro")
     with pytest.raises(ValueError, match="frame_stack=2"):
-        check_dataset_fits(_FakeDataset(frame_stack=2), cfg)
+        DatasetInfo.of(_FakeDataset(frame_stack=2)).check(cfg)
     with pytest.raises(ValueError, match="horizon=8"):
-        check_dataset_fits(_FakeDataset(horizon=8), cfg)
+        DatasetInfo.of(_FakeDataset(horizon=8)).check(cfg)
     with pytest.raises(ValueError, match="obs_dim"):
-        build_teacher_training(_FakeDataset(obs_dim=None), cfg)
+        build_teacher(_FakeDataset(obs_dim=None), cfg)
 
 
 def _tiny_dataset(path):
@@ -419,7 +420,7 @@ def _tiny_dataset(path):
 
 def test_cli_train_teacher_end_to_end_and_resume_errors(tmp_path, capsys):
     from torchrl_frmd.teacher import MPDTeacher
-    from torchrl_frmd.train import cli_train_teacher
+    from torchrl_frmd.stages.cli import cli_train_teacher
 
     data = _tiny_dataset(tmp_path / "data")
     out = tmp_path / "run"

@@ -31,7 +31,7 @@ _LAZY = {
     "ConsistencyDistillationLoss": "torchrl_frmd.losses",
     "make_env": "torchrl_frmd.envs",
     "DemoDataset": "torchrl_frmd.data.dataset",
-    "evaluate": "torchrl_frmd.eval",
+    "evaluate": "torchrl_frmd.evaluation",
     "run_stage": "torchrl_frmd.stages",
 }
 

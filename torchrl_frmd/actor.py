@@ -28,7 +28,6 @@ Dimensions: B batch, H chunk length, D action DoF, N ProDMP basis functions (par
 
 from __future__ import annotations
 
-import importlib
 from typing import Sequence
 
 import torch
@@ -259,11 +258,3 @@ class FRMDActor(ChunkPolicy):
         """The run's sampling steps (``DistillConfig.eval_num_steps``), if recorded."""
         run_cfg = ckpt.get("config") or {}
         return {} if run_cfg.get("eval_num_steps") is None else {"num_steps": int(run_cfg["eval_num_steps"])}
-
-
-def __getattr__(name: str):
-    """``build_distillation`` moved to :mod:`torchrl_frmd.stages.distill` (the stage floor, above the losses):
-    the old import path resolves there by name on first use, without an import edge from this floor upwards."""
-    if name == "build_distillation":
-        return getattr(importlib.import_module("torchrl_frmd.stages.distill"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -44,9 +44,9 @@ from tensordict import TensorDict, TensorDictBase
 
 from torchrl_frmd import keys as K
 from torchrl_frmd.envs import make_env
-from torchrl_frmd.eval import load_policy
+from torchrl_frmd.evaluation.load import load_policy
 from torchrl_frmd.fastpath import present_inputs, trace_frozen
-from torchrl_frmd.registry import register_stage, stage_names
+from torchrl_frmd.registry import get_stage, register_stage, stage_names
 
 __all__ = ["TracedNetwork", "LatencyStats", "time_policy", "time_interleaved", "count_flops", "set_threads",
            "example_input",
@@ -330,6 +330,7 @@ def policies_from_checkpoints(checkpoints: dict, *, task: str | None = None, fra
     for name, target in (stages or {}).items():
         if name not in stage_names():
             register_stage(name, target)
+        get_stage(name)  # imports the plugin's module, which defines its policy class (and so its kind)
     pols, fs = {}, frame_stack
     for name, spec in checkpoints.items():
         overrides = {k: v for k, v in spec.items() if k not in ("path", "kind")}  # num_steps, ...
@@ -340,26 +341,23 @@ def policies_from_checkpoints(checkpoints: dict, *, task: str | None = None, fra
     return pols, example_input(first, task=task, frame_stack=fs or 3)
 
 
-def _resolve(target: str):
-    import importlib
-
-    mod, _, fn = target.partition(":")
-    if not fn:
-        raise ValueError(f"builder must look like 'package.module:function', got {target!r}")
-    return getattr(importlib.import_module(mod), fn)
+#: the builders a :func:`time_isolated` worker may call, by name (they cross the process boundary as JSON)
+BUILDERS = {"checkpoint": policy_from_checkpoint, "checkpoints": policies_from_checkpoints}
 
 
-def time_isolated(builder: str = "torchrl_frmd.bench:policy_from_checkpoint", builder_kwargs: dict | None = None,
+def time_isolated(builder: str = "checkpoint", builder_kwargs: dict | None = None,
                   *, threads: int = 1, timeout: float = 900.0, interleaved: bool = False,
                   **timing_kwargs):
     """Run :func:`time_policy` in a fresh Python process with the thread variables set before import.
 
-    ``builder`` (``"module:function"``) is called there with ``builder_kwargs`` and must return
+    ``builder`` (a name of :data:`BUILDERS`) is called there with ``builder_kwargs`` and returns
     ``(policy, example_td)``; ``timing_kwargs`` go to :func:`time_policy`. With ``interleaved=True`` the
-    builder returns ``({name: policy}, example_td)`` (e.g. :func:`policies_from_checkpoints`), the policies
-    are timed by :func:`time_interleaved` and a ``{name: LatencyStats}`` dict is returned. Everything
-    crosses the process boundary as JSON, so builders must be importable by name.
+    builder returns ``({name: policy}, example_td)`` (``"checkpoints"``: :func:`policies_from_checkpoints`), the
+    policies are timed by :func:`time_interleaved` and a ``{name: LatencyStats}`` dict is returned. Everything
+    crosses the process boundary as JSON.
     """
+    if builder not in BUILDERS:
+        raise ValueError(f"unknown builder {builder!r}; choose from {sorted(BUILDERS)}")
     spec = {"builder": builder, "builder_kwargs": builder_kwargs or {}, "threads": int(threads),
             "timing": timing_kwargs, "interleaved": bool(interleaved)}
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
@@ -378,7 +376,7 @@ def time_isolated(builder: str = "torchrl_frmd.bench:policy_from_checkpoint", bu
 
 def _worker(spec: dict) -> dict:
     set_threads(spec["threads"])
-    built, example = _resolve(spec["builder"])(**spec["builder_kwargs"])
+    built, example = BUILDERS[spec["builder"]](**spec["builder_kwargs"])
     if spec.get("interleaved"):
         stats = time_interleaved(built, example, threads=spec["threads"], **spec["timing"])
         return {name: s.to_dict() for name, s in stats.items()}

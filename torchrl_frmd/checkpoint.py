@@ -15,7 +15,7 @@ unsupported ``format_version``) into a :class:`CheckpointError` that names the f
 returns a half-read payload, and never unpickles arbitrary objects.
 
 Payload written by the training engine (:mod:`torchrl_frmd.engine.state`); policies' ``from_checkpoint``
-(the template :meth:`torchrl_frmd.policy.ChunkPolicy.from_checkpoint_dict`) read the inference part
+(the template :meth:`torchrl_frmd.restore.RestoreTemplate.from_checkpoint_dict`) read the inference part
 (``kind``, ``model_config``, ``ema``, ``normalizer``, ``metadata``, ``config``):
 
 ================  ==================================================================================

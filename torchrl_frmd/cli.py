@@ -29,7 +29,7 @@ COMMANDS = {
     "train-teacher": ("torchrl_frmd.stages.cli:cli_train_teacher", "train the MPD teacher on a demo dataset"),
     "distill": ("torchrl_frmd.stages.cli:cli_distill", "distil a teacher into the one-step FRMD student"),
     "train-dp": ("torchrl_frmd.stages.cli:cli_train_dp", "train the Diffusion Policy baseline"),
-    "evaluate": ("torchrl_frmd.eval:cli", "roll out a checkpoint in its env and report success/smoothness"),
+    "evaluate": ("torchrl_frmd.evaluation.cli:cli", "roll out a checkpoint in its env and report success/smoothness"),
     "bench": ("torchrl_frmd.suite:cli", "benchmark suite: collect, train, distil, evaluate, report"),
 }
 

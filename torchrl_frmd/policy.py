@@ -45,28 +45,26 @@ screen pays for the per-element diagnosis (``docs/benchmarks.md``: its cost).
 
 from __future__ import annotations
 
-import os
 import warnings
-from typing import Any, Sequence
+from typing import Sequence
 
 import torch
-from torch import nn
 from tensordict import TensorDictBase
 from tensordict.nn import InteractionType, TensorDictModuleBase
 from tensordict.nn.probabilistic import interaction_type
 from tensordict.utils import unravel_key_list
 from torchrl.data import Composite
 
-from torchrl_frmd.checkpoint import load_checkpoint
 from torchrl_frmd.fastpath import CompiledCall
 from torchrl_frmd.normalize import Normalizer, init_conditions
 from torchrl_frmd.prodmp import check_factor
+from torchrl_frmd.restore import RestoreTemplate
 from torchrl_frmd.screen import (FAR_OBSERVATION, POLICY_KEYS, cached_chunk_space, chunk_report, input_report,
                                  nonfinite_rows, read_inputs, refusal, screen_passes, screen_values, where)
 
 __all__ = ["ChunkPolicy", "initial_noise", "fixed_latent", "DETERMINISTIC_LATENTS", "NonFiniteActionWarning",
-           "ON_NONFINITE", "ZERO_NOISE_TYPES", "checkpoint_weights",
-           "checkpoint_dt", "normalize_inputs"]
+           "ON_NONFINITE", "ZERO_NOISE_TYPES",
+           "normalize_inputs"]
 
 
 #: what a policy does when an input or its output chunk is not finite: raise a ValueError, or hold the last
@@ -170,7 +168,7 @@ def normalize_inputs(normalizer: Normalizer, prev_dt: float, obs: torch.Tensor |
     return obs, init_pos, init_vel
 
 
-class ChunkPolicy(TensorDictModuleBase):
+class ChunkPolicy(RestoreTemplate, TensorDictModuleBase):
     """Base class: raw env tensordict in, env-scale ``"action_chunk"`` out.
 
     Subclasses implement :meth:`_generate` (normalised inputs -> normalised chunk) and may return the
@@ -471,55 +469,6 @@ class ChunkPolicy(TensorDictModuleBase):
         chunk[rows] = held[rows].to(chunk.dtype).unsqueeze(1).expand(-1, chunk.shape[1], -1)
         return chunk
 
-    # -- persistence: the one checkpoint template of every policy -----------------------------------------
-    #: the checkpoint ``kind`` the class loads (``from_checkpoint`` refuses other kinds)
-    checkpoint_kind: str | None = None
-    #: the network class rebuilt from the checkpoint's ``model_config`` (``model_class.from_config``)
-    model_class: type | None = None
-
-    @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, *, use_ema: bool = True, **overrides) -> "ChunkPolicy":
-        """Rebuild the policy from a checkpoint file or a run directory (``best.pt``, else ``last.pt``).
-
-        ``overrides`` replace constructor options (``num_steps``, ``sampler``, ``clip``...; ``None`` values are
-        ignored); by default the run's evaluation settings (:meth:`checkpoint_options`) are used. ``use_ema``
-        picks the EMA weights (the ones to deploy) when the checkpoint has them. Raises
-        :class:`~torchrl_frmd.checkpoint.CheckpointError` on a missing, corrupt or other-kind file.
-        """
-        return cls.from_checkpoint_dict(load_checkpoint(path, expected_kind=cls.checkpoint_kind), use_ema=use_ema,
-                                        **overrides)
-
-    @classmethod
-    def from_checkpoint_dict(cls, ckpt: dict, *, use_ema: bool = True, **overrides) -> "ChunkPolicy":
-        """Like :meth:`from_checkpoint` on an already-loaded payload (:func:`torchrl_frmd.checkpoint.load_checkpoint`).
-
-        The template: the network from ``model_config`` (:meth:`model_from_checkpoint`), the normaliser
-        (``Normalizer.from_state_dict``), the control period (:func:`checkpoint_dt`), then
-        ``cls(network, normaliser, dt, **options)`` in eval mode.
-        """
-        model = cls.model_from_checkpoint(ckpt, use_ema=use_ema)
-        normalizer = Normalizer.from_state_dict(ckpt.get("normalizer"))
-        options = {**cls.checkpoint_options(ckpt), **{k: v for k, v in overrides.items() if v is not None}}
-        return cls(model, normalizer, checkpoint_dt(ckpt), **options).eval()
-
-    @classmethod
-    def model_from_checkpoint(cls, ckpt: dict, *, use_ema: bool = True) -> nn.Module:
-        """The network of a checkpoint: ``model_class.from_config(model_config)`` with its EMA (or raw) weights."""
-        config = ckpt.get("model_config") or (ckpt.get("config") or {}).get("model")
-        if not isinstance(config, dict) or cls.model_class is None:
-            raise ValueError(f"the checkpoint has no 'model_config': it was not written for a {cls.__name__}")
-        model = cls.model_class.from_config(config)
-        try:
-            model.load_state_dict(checkpoint_weights(ckpt, use_ema=use_ema))
-        except RuntimeError as e:
-            raise ValueError(f"the checkpoint's weights do not fit its model_config: {e}") from e
-        return model.eval()
-
-    @classmethod
-    def checkpoint_options(cls, ckpt: dict) -> dict[str, Any]:
-        """Constructor options recorded by the training run (e.g. its evaluation sampler); none by default."""
-        return {}
-
     # -- deployment fast path ------------------------------------------------------------------------
     _fast = None  # the compiled whole call (fastpath.CompiledCall), or None (eager); never a submodule/state_dict entry
     _latent_feed = None  # set only while the compiled graph runs or is traced
@@ -571,20 +520,3 @@ class ChunkPolicy(TensorDictModuleBase):
 def _like(t: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     """``t`` reshaped to ``ref``'s shape, without a reshape op when it already has it."""
     return t if t.shape == ref.shape else t.reshape(ref.shape)
-
-
-def checkpoint_weights(ckpt: dict, *, use_ema: bool = True) -> dict:
-    """The state dict to deploy from a checkpoint payload: ``ema`` when present and ``use_ema``, else ``model``."""
-    state = ckpt.get("ema") if use_ema and ckpt.get("ema") is not None else ckpt.get("model")
-    if state is None:
-        raise ValueError("the checkpoint has neither 'ema' nor 'model' weights")
-    return state
-
-
-def checkpoint_dt(ckpt: dict) -> float:
-    """The control period of a checkpoint: ``metadata["dt"]``, else the run config's or the model config's."""
-    meta, config = ckpt.get("metadata") or {}, ckpt.get("config") or {}
-    dt = meta.get("dt", config.get("dt", (ckpt.get("model_config") or {}).get("dt")))
-    if dt is None:
-        raise ValueError("the checkpoint records no control period 'dt' (metadata, config or model_config)")
-    return float(dt)

@@ -1,19 +1,18 @@
 """The stage registry: method name -> lazy import string of its :class:`~torchrl_frmd.stages.Stage`.
 
 A *stage* is one training method (the MPD teacher, FRMD distillation, Diffusion Policy, or yours). The engine
-entry point (:func:`torchrl_frmd.stages.run_stage`), the training CLI, ``frmd evaluate``
-(:func:`torchrl_frmd.eval.load_policy`) and ``frmd bench suite`` find a stage here by name, or by the
-checkpoint ``kind`` it writes, and import its module only then -- the pattern of :mod:`torchrl_frmd.cli`. This
-module imports nothing from the package, so any floor may consult it; a new method registers itself
-(:func:`register_stage`) and no other module changes (``docs/design.md``, *How to add a method*).
+entry point (:func:`torchrl_frmd.stages.run_stage`), the training CLI and ``frmd bench suite`` find a stage here
+by name and import its module only then -- the pattern of :mod:`torchrl_frmd.cli`; a new method registers itself
+(:func:`register_stage`) and no other module changes (``docs/design.md``, *How to add a method*). Importing this
+module imports no stage, but consulting it does: ``tests/test_layers.py`` counts its import strings as arrows to
+the stages, so only the stages and the floors above them use it (loading a policy goes by the checkpoint's kind,
+:mod:`torchrl_frmd.restore`, instead).
 
 Examples:
     >>> stage_names()[:3]
     ['teacher', 'distill', 'dp']
     >>> get_stage("distill").kind, get_stage("distill").method
     ('student', 'frmd')
-    >>> stage_for_kind("dp").name
-    'dp'
 """
 
 from __future__ import annotations
@@ -21,7 +20,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-__all__ = ["STAGE_TARGETS", "register_stage", "unregister_stage", "get_stage", "stage_names", "stage_for_kind"]
+__all__ = ["STAGE_TARGETS", "register_stage", "unregister_stage", "get_stage", "stage_names"]
 
 #: stage name -> ``"module:attribute"`` of its Stage object (or the object itself, once registered so)
 STAGE_TARGETS: dict[str, Any] = {
@@ -74,17 +73,3 @@ def get_stage(name: str):
             raise ValueError(f"stage registered as {name!r} calls itself {target.name!r}")
         _LOADED[name] = target
     return _LOADED[name]
-
-
-def stage_for_kind(kind: str):
-    """The stage whose checkpoints have ``kind`` (``"teacher"``, ``"student"``, ``"dp"``, ...).
-
-    Raises:
-        ValueError: no registered stage writes that kind.
-    """
-    for name in STAGE_TARGETS:
-        stage = get_stage(name)
-        if stage.kind == kind:
-            return stage
-    kinds = sorted(get_stage(n).kind for n in STAGE_TARGETS)
-    raise ValueError(f"no registered stage writes checkpoints of kind {kind!r} (known kinds: {', '.join(kinds)})")

@@ -24,7 +24,7 @@ import matplotlib.pyplot as plt
 from torchrl_frmd import plots
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.files import describe_entries
-from torchrl_frmd.eval import EvalResult, wilson_interval
+from torchrl_frmd.evaluation.results import EvalResult, wilson_interval
 from torchrl_frmd.tasks import task_slug
 
 __all__ = ["METHODS", "LABELS", "aggregate_success", "report_methods", "success_table", "latency_table",

@@ -64,7 +64,7 @@ from torchrl_frmd import bench, interrupt
 from torchrl_frmd.checkpoint import FORMAT_VERSION, load_checkpoint, resolve_checkpoint
 from torchrl_frmd.data.collect import collect_demos
 from torchrl_frmd.engine.history import learning_curve
-from torchrl_frmd.eval import EVAL_FORMAT_VERSION, EvalResult, evaluate, load_policy
+from torchrl_frmd.evaluation import EVAL_FORMAT_VERSION, EvalResult, evaluate, load_policy
 from torchrl_frmd.registry import STAGE_TARGETS, get_stage, stage_names
 from torchrl_frmd.report import (METHODS, aggregate_success, latency_table, smoothness_table, success_table,
                                  write_json, write_report)
@@ -227,7 +227,7 @@ def _selected(last: pathlib.Path) -> pathlib.Path:
 
 
 def _policy_specs(rows: dict, ckpts: dict) -> dict:
-    """``{row: {"path", "kind", **overrides}}``: what :func:`torchrl_frmd.eval.load_policy` rebuilds per row."""
+    """``{row: {"path", "kind", **overrides}}``: what :func:`torchrl_frmd.evaluation.load_policy` rebuilds per row."""
     out = {}
     for row, (stage, spec) in rows.items():
         out[row] = {"path": str(ckpts[stage.name]), "kind": stage.kind,
@@ -336,7 +336,7 @@ def measure_latency(specs: dict, preset: SuitePreset, *, log=_log, task: str | N
     log(f"latency: {', '.join(specs)} ({'isolated process, ' if preset.latency_isolated else ''}{threads} thread(s))")
     if preset.latency_isolated:
         plugins = {n: t for n, t in STAGE_TARGETS.items() if isinstance(t, str)}  # importable by the worker
-        return bench.time_isolated("torchrl_frmd.bench:policies_from_checkpoints",
+        return bench.time_isolated("checkpoints",
                                    {"checkpoints": specs, "stages": plugins}, threads=threads, interleaved=True, **kw)
     pols, example = bench.policies_from_checkpoints(specs)
     return bench.time_interleaved(pols, example, threads=threads, **kw)

@@ -38,7 +38,8 @@ from torchrl_frmd import edm
 from torchrl_frmd.modules import DenoisingSampler, policy_sequential
 from torchrl_frmd.networks import MPDDenoiser, conditioned_denoiser
 from torchrl_frmd.normalize import Normalizer
-from torchrl_frmd.policy import ChunkPolicy, checkpoint_dt
+from torchrl_frmd.policy import ChunkPolicy
+from torchrl_frmd.restore import checkpoint_dt
 from torchrl_frmd.screen import FAR_OBSERVATION
 
 __all__ = ["MPDTeacher", "SCHEDULES"]

@@ -42,13 +42,12 @@ source (``torchrl/modules/tensordict_module/actors.py``, ``torchrl/objectives/di
 What is reused instead: the :class:`~torchrl.objectives.LossModule` machinery (``_AcceptedKeys``,
 ``set_keys``, ``convert_to_functional``, ``_reduce_loss``), the project's :class:`ChunkPolicy` wiring (raw env
 keys in, env-scale ``"action_chunk"`` out, executed by ``MultiStepActorWrapper``), the shared encoder, the
-training engine (``frmd train-dp`` -> :func:`torchrl_frmd.stages.dp.build_training`) and
+training engine (``frmd train-dp`` -> :func:`torchrl_frmd.stages.dp.build`) and
 ``torchrl.modules.MLP``-free plain convs.
 """
 
 from __future__ import annotations
 
-import importlib
 import math
 from dataclasses import dataclass
 from typing import Sequence
@@ -533,11 +532,3 @@ def dp_size_for(cfg) -> tuple[int, int, int]:
         return tuple(int(c) for c in dims)
     d = int(getattr(cfg, "d_model", 256))
     return DP_SIZES["paper"] if d >= 256 else DP_SIZES["cpu-small"] if d >= 128 else DP_SIZES["micro"]
-
-
-def __getattr__(name: str):
-    """``build_training`` moved to :mod:`torchrl_frmd.stages.dp` (the stage floor, above the models): the old
-    import path resolves there by name on first use, without an import edge from this floor upwards."""
-    if name == "build_training":
-        return getattr(importlib.import_module("torchrl_frmd.stages.dp"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

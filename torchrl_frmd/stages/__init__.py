@@ -22,9 +22,9 @@ Examples:
     2
 """
 
-from torchrl_frmd.registry import get_stage, register_stage, stage_for_kind, stage_names, unregister_stage
+from torchrl_frmd.registry import get_stage, register_stage, stage_names, unregister_stage
 from torchrl_frmd.stages.base import Stage, TrainingSetup
-from torchrl_frmd.stages.run import build_stage, checkpoint_metadata, rollout_evaluator, run_stage
+from torchrl_frmd.stages.run import build_stage, checkpoint_metadata, run_stage
 
-__all__ = ["Stage", "TrainingSetup", "run_stage", "build_stage", "rollout_evaluator", "checkpoint_metadata",
-           "get_stage", "register_stage", "unregister_stage", "stage_names", "stage_for_kind"]
+__all__ = ["Stage", "TrainingSetup", "run_stage", "build_stage", "checkpoint_metadata",
+           "get_stage", "register_stage", "unregister_stage", "stage_names"]

@@ -16,22 +16,21 @@ from torchrl_frmd.presets import PRESETS, DistillConfig
 from torchrl_frmd.stages.base import Stage, TrainingSetup
 from torchrl_frmd.teacher import MPDTeacher
 
-__all__ = ["build", "build_distillation", "check_fits_teacher", "STAGE"]
+__all__ = ["build", "check_fits_teacher", "STAGE"]
 
 
 def build(dataset, cfg: DistillConfig, *, teacher) -> TrainingSetup:
-    """The stage builder (protocol of :mod:`torchrl_frmd.stages.base`): :func:`build_distillation`."""
-    return build_distillation(teacher, dataset, cfg)
-
-
-def build_distillation(teacher, dataset, cfg: DistillConfig) -> TrainingSetup:
     """Student, consistency-distillation loss, EMA target and ``FRMDActor`` factory from a teacher checkpoint.
 
+    The stage builder (protocol of :mod:`torchrl_frmd.stages.base`).
+
     Args:
-        teacher: a ``kind="teacher"`` checkpoint payload (:func:`torchrl_frmd.checkpoint.load_checkpoint`), or a
-            path to one / to a teacher run directory.
         dataset: the demo ``DemoDataset`` the teacher was trained on (``.normalizer``, ``.info``).
         cfg: a :class:`torchrl_frmd.presets.DistillConfig`.
+
+    Keyword Args:
+        teacher: a ``kind="teacher"`` checkpoint payload (:func:`torchrl_frmd.checkpoint.load_checkpoint`), or a
+            path to one / to a teacher run directory.
 
     Returns:
         ``TrainingSetup(loss_module, model, target_updater, checkpoint_extra, policy_factory)``: the

@@ -9,10 +9,10 @@ from torchrl_frmd.data.info import DatasetInfo
 from torchrl_frmd.presets import PRESETS, DPConfig
 from torchrl_frmd.stages.base import Stage, TrainingSetup
 
-__all__ = ["build_training", "STAGE"]
+__all__ = ["build", "STAGE"]
 
 
-def build_training(dataset, cfg: DPConfig) -> TrainingSetup:
+def build(dataset, cfg: DPConfig) -> TrainingSetup:
     """The builder of ``frmd train-dp`` (:mod:`torchrl_frmd.stages.base` builder protocol).
 
     Returns a :class:`~torchrl_frmd.stages.base.TrainingSetup`: (``DiffusionPolicyLoss``, the ``DiffusionUnet``
@@ -40,6 +40,6 @@ def build_training(dataset, cfg: DPConfig) -> TrainingSetup:
 
 
 STAGE = Stage(
-    name="dp", kind="dp", config=DPConfig, build=build_training, policy=DiffusionPolicy, presets=PRESETS["dp"],
+    name="dp", kind="dp", config=DPConfig, build=build, policy=DiffusionPolicy, presets=PRESETS["dp"],
     method="dp", evaluations={"dp": {"label": "Diffusion Policy"}},
     description="train the Diffusion Policy baseline (Chi et al. 2023: DDPM over chunks, 1-D conv U-Net)")

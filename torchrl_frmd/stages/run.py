@@ -13,62 +13,21 @@ suite and the examples all train through it, so the sequence is written once::
 
 from __future__ import annotations
 
-import functools
-import inspect
 import os
-from typing import Callable, Sequence
 
 import torch
-from torch import nn
 
-from torchrl_frmd import eval as rollouts
 from torchrl_frmd.data.dataset import DemoDataset
 from torchrl_frmd.data.info import DatasetInfo
 from torchrl_frmd.engine import Engine, TrainResult
 from torchrl_frmd.engine.distributed import current_dist
 from torchrl_frmd.engine.state import check_run_dir
-from torchrl_frmd.envs import make_env
+from torchrl_frmd.evaluation.rollout import rollout_evaluator
 from torchrl_frmd.presets import TrainConfig, check_finite_config
 from torchrl_frmd.registry import get_stage
 from torchrl_frmd.stages.base import TrainingSetup
-from torchrl_frmd.tasks import validation_seeds
 
-__all__ = ["run_stage", "build_engine", "BatchTooLargeError", "rollout_evaluator", "checkpoint_metadata",
-           "build_stage"]
-
-
-def rollout_evaluator(policy_factory: Callable[[nn.Module], nn.Module], task: str, *, episodes: int,
-                      obs_mode: str = "state", frame_stack: int = 3, image_size: int | None = None,
-                      max_steps: int | None = None, seeds: Sequence[int] | None = None,
-                      **eval_kwargs) -> Callable[[nn.Module, int], dict]:
-    """An ``evaluate(model, step)`` callback of the engine: build the policy around ``model`` and roll it out.
-
-    The rollouts go through :func:`torchrl_frmd.eval.evaluate` (looked up at each call). Episodes use the task's
-    validation seeds (:func:`torchrl_frmd.tasks.validation_seeds`, disjoint from the demo and the final
-    evaluation seeds, since these rollouts pick ``best.pt``) unless ``seeds`` is given, so every evaluation of a
-    run sees the same episodes. The env is built with the dataset's ``frame_stack`` and ``image_size`` so that
-    it produces the windows the model was trained on.
-    """
-
-    def evaluate(model: nn.Module, step: int) -> dict:
-        policy = policy_factory(model)
-        env_kw = {"obs": obs_mode, "frame_stack": frame_stack, "max_steps": max_steps, "terminate_on_success": True}
-        if image_size:
-            env_kw["image_size"] = int(image_size)
-        rollout = rollouts.evaluate
-        kw = {"obs": obs_mode, "max_steps": max_steps, "progress": False, "record": False,
-              "env_factory": functools.partial(make_env, task, **env_kw), **eval_kwargs}
-        accepted = inspect.signature(rollout).parameters
-        kw = {k: v for k, v in kw.items() if k in accepted}
-        ep_seeds = list(seeds) if seeds is not None else list(validation_seeds(episodes))
-        res = rollout(policy, task, len(ep_seeds), seeds=ep_seeds, **kw)
-        out = {"success_rate": float(res.success_rate)}
-        lengths = getattr(res, "lengths", None)
-        if lengths:
-            out["episode_length"] = float(sum(lengths) / len(lengths))
-        return out
-
-    return evaluate
+__all__ = ["run_stage", "build_engine", "BatchTooLargeError", "checkpoint_metadata", "build_stage"]
 
 
 def checkpoint_metadata(dataset) -> dict:

@@ -11,10 +11,10 @@ from torchrl_frmd.presets import PRESETS, TeacherConfig
 from torchrl_frmd.stages.base import Stage, TrainingSetup
 from torchrl_frmd.teacher import MPDTeacher
 
-__all__ = ["build_teacher_training", "STAGE"]
+__all__ = ["build", "STAGE"]
 
 
-def build_teacher_training(dataset, cfg: TeacherConfig) -> TrainingSetup:
+def build(dataset, cfg: TeacherConfig) -> TrainingSetup:
     """Denoiser + ``MPDLoss`` + teacher policy factory for a demo dataset (the teacher stage's builder)."""
     info = DatasetInfo.of(dataset)
     info.check(cfg)
@@ -33,7 +33,7 @@ def build_teacher_training(dataset, cfg: TeacherConfig) -> TrainingSetup:
 
 
 STAGE = Stage(
-    name="teacher", kind="teacher", config=TeacherConfig, build=build_teacher_training, policy=MPDTeacher,
+    name="teacher", kind="teacher", config=TeacherConfig, build=build, policy=MPDTeacher,
     presets=PRESETS["teacher"], method="teacher",
     # the same checkpoint at 1 step too: without that row nobody can tell what distillation added
     evaluations={"teacher": {"label": "MPD teacher"}, "teacher-1": {"label": "teacher, 1 step", "num_steps": 1}},

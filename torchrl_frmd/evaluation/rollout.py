@@ -1,4 +1,4 @@
-"""Evaluation harness: deterministic TorchRL rollouts of a chunk policy, success, paths and in-loop timings.
+"""The rollout harness: deterministic TorchRL rollouts of a chunk policy, success, paths and in-loop timings.
 
 One call to :func:`evaluate` runs ``episodes`` episodes of a task on fixed, per-episode seeds
 (``tasks.eval_seeds``, disjoint from the demo seeds; ``docs/protocol.md`` §Seeds, §Success and stopping) and
@@ -20,234 +20,36 @@ It is TorchRL's :class:`~torchrl.modules.MultiStepActorWrapper` with ``replan_in
 batched env (``SerialEnv``/``ParallelEnv``, one worker per episode of a group of ``num_envs``), under
 ``set_exploration_type(DETERMINISTIC)`` and ``torch.no_grad()``; every episode stops at its first success
 (any-step success, as MetaWorld and ManiSkill's ``success_once`` define it). Success rates come with a
-Wilson 95 % interval (:func:`wilson_interval`) because 10-20 episodes give wide binomial errors.
+Wilson 95 % interval (:func:`~torchrl_frmd.evaluation.results.wilson_interval`) because 10-20 episodes give wide
+binomial errors.
+
+The engine's in-training evaluation callback, :func:`rollout_evaluator`, lives here too: it rolls a model out
+through :func:`evaluate` on the validation seeds.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
+import functools
+import inspect
 import math
-import sys
 import time
-from dataclasses import dataclass, field
 from functools import partial
 from typing import Callable, Sequence
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torch import nn
 from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_frmd import keys as K, metrics as M
-from torchrl_frmd.checkpoint import CheckpointError, atomic_write_text, load_checkpoint
 from torchrl_frmd.envs import make_env
-from torchrl_frmd.files import check_writable, marker
+from torchrl_frmd.evaluation.results import EvalResult
 from torchrl_frmd.interrupt import children_ignore_sigint, signal_point
-from torchrl_frmd.registry import stage_for_kind
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
-__all__ = ["EvalResult", "evaluate", "wilson_interval", "load_policy", "cli"]
-
-#: bumped whenever the JSON layout written by :meth:`EvalResult.to_json` changes
-EVAL_FORMAT_VERSION = 1
-
-
-# ---------------------------------------------------------------------------------------------------
-# statistics
-# ---------------------------------------------------------------------------------------------------
-def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """Wilson score interval of a binomial proportion (Wilson 1927), 95 % by default.
-
-    ``centre = (p + z²/2n) / (1 + z²/n)``, ``half = z·sqrt(p(1-p)/n + z²/4n²) / (1 + z²/n)``, with
-    ``p = successes / n``. Unlike the normal approximation it stays inside [0, 1] and is not degenerate
-    at p = 0 or 1 (20/20 successes give [0.839, 1]).
-
-    Examples:
-        >>> lo, hi = wilson_interval(20, 20)
-        >>> round(lo, 3), hi
-        (0.839, 1.0)
-        >>> lo, hi = wilson_interval(5, 10)
-        >>> round(lo, 3), round(hi, 3)
-        (0.237, 0.763)
-    """
-    if n <= 0:
-        raise ValueError(f"wilson_interval needs n >= 1 trials, got {n}")
-    if not 0 <= successes <= n:
-        raise ValueError(f"successes must be in [0, n={n}], got {successes}")
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-# ---------------------------------------------------------------------------------------------------
-# results
-# ---------------------------------------------------------------------------------------------------
-@dataclass
-class EvalResult:
-    """Per-episode records of one :func:`evaluate` call.
-
-    Attributes:
-        task: task name.
-        seeds, success, lengths, first_success: per-episode lists (``first_success`` is -1 on failure).
-        paths: per-episode end-effector paths (T_i + 1, 3) in metres, or ``None`` if the env has no
-            ``"ee_pos"``.
-        actions: per-episode executed env-scale actions (T_i, D).
-        call_times: wall time (s) of every policy call made inside the rollout loop (including calls of
-            steps past a worker's last recorded episode, so ``len(call_times) >= sum(num_calls)``).
-        num_calls: per-episode number of policy calls (chunks started), ``ceil(T_i / n_exec)``.
-        metrics: per-episode smoothness metrics (name -> list of floats), see :mod:`torchrl_frmd.metrics`.
-        n_exec: actions executed per policy call; ``dt``: control period (s).
-        info: free-form metadata (policy class, NFE, wall time, ...).
-
-    Examples:
-        >>> import torch
-        >>> r = EvalResult("toy", seeds=[0, 1], success=[True, False], lengths=[3, 5], first_success=[2, -1],
-        ...                paths=[torch.zeros(4, 3), torch.zeros(6, 3)], actions=[torch.zeros(3, 2), torch.zeros(5, 2)],
-        ...                call_times=[1e-3, 2e-3], n_exec=12, dt=0.1)
-        >>> r.success_rate, r.num_episodes
-        (0.5, 2)
-        >>> td = r.to_tensordict()
-        >>> td.batch_size, td["path"].shape, bool(td["path_mask"][1].all()), int(td["path_mask"][0].sum())
-        (torch.Size([2]), torch.Size([2, 6, 3]), True, 4)
-    """
-
-    task: str
-    seeds: list
-    success: list
-    lengths: list
-    first_success: list
-    paths: list | None
-    actions: list
-    call_times: list
-    n_exec: int
-    dt: float
-    metrics: dict = field(default_factory=dict)
-    info: dict = field(default_factory=dict)
-    num_calls: list = field(default_factory=list)
-
-    # -- summaries ----------------------------------------------------------------------------------
-    @property
-    def num_episodes(self) -> int:
-        return len(self.success)
-
-    @property
-    def num_successes(self) -> int:
-        return int(sum(bool(s) for s in self.success))
-
-    @property
-    def success_rate(self) -> float:
-        return self.num_successes / self.num_episodes
-
-    @property
-    def ci95(self) -> tuple[float, float]:
-        """Wilson 95 % interval of :attr:`success_rate`."""
-        return wilson_interval(self.num_successes, self.num_episodes)
-
-    def call_time_quantiles(self, qs: Sequence[float] = (0.5, 0.9, 0.99)) -> dict:
-        """In-loop policy call time quantiles in milliseconds (``docs/protocol.md`` §In-loop cross-check)."""
-        if not self.call_times:
-            return {f"p{round(q * 100)}": float("nan") for q in qs}
-        t = torch.tensor(self.call_times, dtype=torch.float64) * 1e3
-        return {f"p{round(q * 100)}": float(torch.quantile(t, q)) for q in qs}
-
-    def metric_summary(self) -> dict:
-        """Mean of every per-episode metric over all / successful / failed episodes (NaNs ignored)."""
-        out = {}
-        succ = torch.tensor([bool(s) for s in self.success])
-        for name, vals in self.metrics.items():
-            v = torch.tensor([float("nan") if x is None else float(x) for x in vals], dtype=torch.float64)
-            for tag, mask in (("all", torch.ones_like(succ)), ("success", succ), ("failure", ~succ)):
-                sel = v[mask]
-                sel = sel[~torch.isnan(sel)]
-                out[f"{name}/{tag}"] = float(sel.mean()) if sel.numel() else float("nan")
-        return out
-
-    def summary(self) -> dict:
-        lo, hi = self.ci95
-        return {"task": self.task, "episodes": self.num_episodes, "successes": self.num_successes,
-                "success_rate": self.success_rate, "ci95": [lo, hi],
-                "mean_length": sum(self.lengths) / self.num_episodes, "n_exec": self.n_exec,
-                "call_ms": self.call_time_quantiles(), "num_calls": int(sum(self.num_calls)),
-                "metrics": self.metric_summary(), **{k: v for k, v in self.info.items() if _jsonable(v)}}
-
-    # -- containers ---------------------------------------------------------------------------------
-    def to_tensordict(self) -> TensorDict:
-        """All episodes as one TensorDict of batch [E]; paths/actions padded (last value) with masks."""
-        E = self.num_episodes
-        T = max(self.lengths) if self.lengths else 0
-        D = self.actions[0].shape[-1] if self.actions and self.actions[0].ndim == 2 else 0
-        act = torch.zeros(E, T, D)
-        amask = torch.zeros(E, T, dtype=torch.bool)
-        for i, a in enumerate(self.actions):
-            act[i, : a.shape[0]] = a
-            amask[i, : a.shape[0]] = True
-        data = {"seed": torch.tensor(self.seeds, dtype=torch.int64), "success": torch.tensor(self.success),
-                "length": torch.tensor(self.lengths, dtype=torch.int64),
-                "first_success": torch.tensor(self.first_success, dtype=torch.int64),
-                "action": act, "action_mask": amask}
-        if self.paths is not None:
-            path = torch.zeros(E, T + 1, 3)
-            pmask = torch.zeros(E, T + 1, dtype=torch.bool)
-            for i, p in enumerate(self.paths):
-                path[i, : p.shape[0]] = p
-                path[i, p.shape[0]:] = p[-1]
-                pmask[i, : p.shape[0]] = True
-            data.update(path=path, path_mask=pmask)
-        for name, vals in self.metrics.items():
-            data[("metrics", name)] = torch.tensor([float("nan") if x is None else x for x in vals],
-                                                   dtype=torch.float64)
-        td = TensorDict(batch_size=[E])
-        for k, v in data.items():
-            td.set(k, v)
-        return td
-
-    def to_dict(self) -> dict:
-        return {**marker("evaluation"), "format_version": EVAL_FORMAT_VERSION, "summary": self.summary(),
-                "task": self.task,
-                "seeds": list(map(int, self.seeds)), "success": [bool(s) for s in self.success],
-                "lengths": list(map(int, self.lengths)), "first_success": list(map(int, self.first_success)),
-                "paths": None if self.paths is None else [p.tolist() for p in self.paths],
-                "actions": [a.tolist() for a in self.actions], "call_times": list(map(float, self.call_times)),
-                "n_exec": int(self.n_exec), "dt": float(self.dt), "metrics": self.metrics,
-                "num_calls": list(map(int, self.num_calls)),
-                "info": {k: v for k, v in self.info.items() if _jsonable(v)}}
-
-    def to_json(self, path: str) -> str:
-        """Write :meth:`to_dict` as JSON atomically (temp file + ``os.replace``); returns ``path``. A
-        ``FileExistsError`` when ``path`` holds anything else than an evaluation result (``files.check_writable``)."""
-        check_writable(path, "evaluation")
-        atomic_write_text(path, json.dumps(self.to_dict()))
-        return path
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "EvalResult":
-        if d.get("format_version") != EVAL_FORMAT_VERSION:
-            raise ValueError(f"evaluation file has format_version {d.get('format_version')!r}, this version of "
-                             f"torchrl_frmd reads {EVAL_FORMAT_VERSION}: re-run the evaluation")
-        return cls(task=d["task"], seeds=d["seeds"], success=d["success"], lengths=d["lengths"],
-                   first_success=d["first_success"],
-                   paths=None if d["paths"] is None else [torch.tensor(p, dtype=torch.float32) for p in d["paths"]],
-                   actions=[torch.tensor(a, dtype=torch.float32).reshape(len(a), -1) for a in d["actions"]],
-                   call_times=d["call_times"], n_exec=d["n_exec"], dt=d["dt"], metrics=d.get("metrics", {}),
-                   info=d.get("info", {}), num_calls=d.get("num_calls", []))
-
-    @classmethod
-    def from_json(cls, path: str) -> "EvalResult":
-        with open(path) as f:
-            return cls.from_dict(json.load(f))
-
-
-def _jsonable(v) -> bool:
-    try:
-        json.dumps(v)
-        return True
-    except (TypeError, ValueError):
-        return False
-
+__all__ = ["evaluate", "rollout_evaluator"]
 
 # ---------------------------------------------------------------------------------------------------
 # rollout pieces
@@ -513,88 +315,37 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
                       call_times=list(timed.times), n_exec=int(n_exec), dt=dt, metrics=metrics, info=info,
                       num_calls=[r["num_calls"] for r in records])
 
-# ---------------------------------------------------------------------------------------------------
-# checkpoints and CLI
-# ---------------------------------------------------------------------------------------------------
-def load_policy(path: str, *, kind: str | None = None, num_steps: int | None = None, **overrides):
-    """Build the policy stored in checkpoint ``path``; returns ``(policy, checkpoint payload)``.
 
-    The checkpoint's ``kind`` names the stage that wrote it (:func:`torchrl_frmd.registry.stage_for_kind`:
-    ``"teacher"``, ``"student"``, ``"dp"``, or a registered plugin's), and that stage names the policy class.
-    ``kind`` checks the kind (clear error on mismatch); ``num_steps`` (and ``overrides``) replace the policy's
-    sampling options (``None`` keeps the run's).
+
+def rollout_evaluator(policy_factory: Callable[[nn.Module], nn.Module], task: str, *, episodes: int,
+                      obs_mode: str = "state", frame_stack: int = 3, image_size: int | None = None,
+                      max_steps: int | None = None, seeds: Sequence[int] | None = None,
+                      **eval_kwargs) -> Callable[[nn.Module, int], dict]:
+    """An ``evaluate(model, step)`` callback of the engine: build the policy around ``model`` and roll it out.
+
+    The rollouts go through :func:`evaluate` (looked up at each call). Episodes use the task's validation seeds
+    (:func:`torchrl_frmd.tasks.validation_seeds`, disjoint from the demo and the final evaluation seeds, since
+    these rollouts pick ``best.pt``) unless ``seeds`` is given, so every evaluation of a run sees the same
+    episodes. The env is built with the dataset's ``frame_stack`` and ``image_size`` so that it produces the
+    windows the model was trained on.
     """
-    ckpt = load_checkpoint(path, kind)
-    try:
-        stage = stage_for_kind(ckpt["kind"])
-    except ValueError as e:
-        raise ValueError(f"checkpoint {path} has unknown kind {ckpt['kind']!r}: {e}") from e
-    return stage.load_policy(ckpt, num_steps=num_steps, **overrides), ckpt
 
+    def evaluate_model(model: nn.Module, step: int) -> dict:
+        policy = policy_factory(model)
+        env_kw = {"obs": obs_mode, "frame_stack": frame_stack, "max_steps": max_steps, "terminate_on_success": True}
+        if image_size:
+            env_kw["image_size"] = int(image_size)
+        rollout = globals()["evaluate"]  # looked up per call: a test may replace it
+        kw = {"obs": obs_mode, "max_steps": max_steps, "progress": False, "record": False,
+              "env_factory": functools.partial(make_env, task, **env_kw), **eval_kwargs}
+        accepted = inspect.signature(rollout).parameters
+        kw = {k: v for k, v in kw.items() if k in accepted}
+        ep_seeds = list(seeds) if seeds is not None else list(validation_seeds(episodes))
+        res = rollout(policy, task, len(ep_seeds), seeds=ep_seeds, **kw)
+        out = {"success_rate": float(res.success_rate)}
+        lengths = getattr(res, "lengths", None)
+        if lengths:
+            out["episode_length"] = float(sum(lengths) / len(lengths))
+        return out
 
-def _ckpt_task(ckpt) -> str | None:
-    meta = ckpt.get("metadata") if isinstance(ckpt, dict) else None
-    if isinstance(meta, dict):
-        return meta.get("task")
-    return None
-
-
-def cli(argv: list[str] | None = None) -> int:
-    """``frmd evaluate CHECKPOINT [--task T] [--episodes 20] [--out results.json]``."""
-    p = argparse.ArgumentParser(prog="frmd evaluate", description=cli.__doc__)
-    p.add_argument("checkpoint", help="a .pt checkpoint or a run directory (of any registered stage: teacher, ...)")
-    p.add_argument("--kind", default=None, help="expected checkpoint kind, e.g. teacher, student, dp (else an error)")
-    p.add_argument("--task", default=None, help="task (default: the task the checkpoint was trained on)")
-    p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (seeds 100000, 100001, ...)")
-    p.add_argument("--split", choices=["test", "validation"], default="test",
-                   help="episode seeds: test (100000+, for reported numbers) or validation (200000+, the seeds "
-                        "that select best.pt and hyper-parameters)")
-    p.add_argument("--exploration", choices=["deterministic", "random"], default="deterministic",
-                   help="TorchRL exploration type: deterministic (the fixed initial latent) or random (sampled noise)")
-    p.add_argument("--num-steps", type=int, default=None,
-                   help="sampler steps (teacher, dp; the student's multistep consistency steps); default: the run's")
-    p.add_argument("--n-exec", type=int, default=12, help="actions executed per policy call (at the training rate)")
-    p.add_argument("--upsample", type=int, default=1,
-                   help="run the controller K times faster and the ProDMP chunk at dt/K (ManiSkill absolute "
-                        "controllers; docs/design.md, Control-rate upsampling)")
-    p.add_argument("--num-envs", type=int, default=1, help="episodes in parallel (ParallelEnv workers)")
-    p.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument("--out", default=None, help="write the full results as JSON here")
-    p.add_argument("--no-progress", action="store_true")
-    a = p.parse_args(argv)
-    torch.set_num_threads(a.threads)
-    try:
-        if a.out:  # before the evaluation: never a user's file, a checkpoint or a directory (results not lost)
-            check_writable(a.out, "evaluation", hint="give a new file name for --out")
-        policy, ckpt = load_policy(a.checkpoint, kind=a.kind, num_steps=a.num_steps)
-        if a.upsample != 1 and hasattr(policy, "set_upsample"):
-            policy.set_upsample(a.upsample)  # a policy without it is refused by evaluate, naming the reason
-        task = a.task or _ckpt_task(ckpt)
-        if task is None:
-            p.error("the checkpoint does not name its task: pass --task")
-        trained_on = _ckpt_task(ckpt)
-        if trained_on is not None and trained_on != task:
-            print(f"frmd evaluate: warning: the checkpoint was trained on {trained_on}, evaluating on {task}",
-                  file=sys.stderr)
-        seeds = (validation_seeds if a.split == "validation" else eval_seeds)(a.episodes)
-        exploration = ExplorationType.RANDOM if a.exploration == "random" else ExplorationType.DETERMINISTIC
-        res = evaluate(policy, task, a.episodes, seeds=seeds, max_steps=a.max_steps, num_envs=a.num_envs,
-                       n_exec=a.n_exec * a.upsample, exploration_type=exploration, progress=not a.no_progress,
-                       control_upsample=a.upsample)
-    except (CheckpointError, ValueError, FileExistsError) as e:
-        print(f"frmd evaluate: error: {e}", file=sys.stderr)
-        return 1
-    s = res.summary()
-    lo, hi = s["ci95"]
-    print(f"{task}: success {s['successes']}/{s['episodes']} = {s['success_rate']:.2f} "
-          f"(Wilson 95% [{lo:.2f}, {hi:.2f}]), mean length {s['mean_length']:.1f}, "
-          f"policy call p50 {s['call_ms']['p50']:.2f} ms")
-    m = s["metrics"]
-    if "nonsmooth_robust/all" in m:
-        print(f"  non-smooth (robust, 5 mm / cm^-1) {m['nonsmooth_robust/all']:.1f}, "
-              f"literal (m^-1) {m['nonsmooth_literal/all']:.1f}, LDLJ {m['ldlj/all']:.2f}")
-    if a.out:
-        res.to_json(a.out)
-        print(f"wrote {a.out}")
-    return 0
+    return evaluate_model
