@@ -76,7 +76,7 @@ def main(argv=None) -> int:
     if task is None and a.student is not None:
         from torchrl_frmd.checkpoint import load_checkpoint
 
-        task = (load_checkpoint(a.student, expected_kind="student").get("metadata") or {}).get("task")
+        task = (load_checkpoint(a.student, expected_kind="frmd").get("metadata") or {}).get("task")
     task = task or "metaworld/drawer-open-v3"
     actor = make_policy(a.student, task).eval()
     calls = []

@@ -243,7 +243,7 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
     ema = ConsistencyModel(_net(seed=1), beta=8.0)  # the EMA weights are what a checkpoint deploys
     norm = _normalizer()
     path = save_checkpoint(tmp_path / "checkpoints" / "best.pt", {
-        "kind": "student", "step": 5, "config": {"eval_num_steps": 1}, "model_config": cm.config,
+        "kind": "frmd", "step": 5, "config": {"eval_num_steps": 1}, "model_config": cm.config,
         "model": cm.state_dict(), "ema": ema.state_dict(), "normalizer": norm.state_dict(),
         "metadata": {"dt": DT, "obs_mode": "state", "task": "metaworld/reach-v3"}})
     loaded = FRMDActor.from_checkpoint(tmp_path)  # a run directory resolves to checkpoints/best.pt
@@ -257,7 +257,7 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
     save_checkpoint(tmp_path / "teacher.pt", {"kind": "teacher"})
     from torchrl_frmd.checkpoint import CheckpointError
 
-    with pytest.raises(CheckpointError, match="expected a 'student'"):
+    with pytest.raises(CheckpointError, match="expected a 'frmd'"):
         FRMDActor.from_checkpoint(tmp_path / "teacher.pt")
 
 

@@ -250,14 +250,14 @@ def test_loading_a_checkpoint_imports_no_training_stage(tmp_path):
 
     torch.manual_seed(0)
     den = MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32)
-    nets = {"teacher": den, "student": ConsistencyModel(den), "dp": DiffusionUnet(5, 2, down_dims=(16, 32, 64))}
+    nets = {"teacher": den, "frmd": ConsistencyModel(den), "dp": DiffusionUnet(5, 2, down_dims=(16, 32, 64))}
     for kind, net in nets.items():
         save_checkpoint(tmp_path / f"{kind}.pt", {"kind": kind, "model_config": net.config, "model": net.state_dict(),
                                                   "ema": net.state_dict(), "metadata": {"dt": 0.1},
                                                   "normalizer": Normalizer.identity(5, 2).state_dict()})
     code = ("import sys\n"
             "from torchrl_frmd.evaluation import load_policy\n"
-            "names = [type(load_policy(sys.argv[1] + f'/{k}.pt')[0]).__name__ for k in ('teacher', 'student', 'dp')]\n"
+            "names = [type(load_policy(sys.argv[1] + f'/{k}.pt')[0]).__name__ for k in ('teacher', 'frmd', 'dp')]\n"
             "print(names)\n"
             "print(sorted(m for m in sys.modules if m.startswith(('torchrl_frmd.stages', 'torchrl_frmd.registry'))))\n")
     out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=300)

@@ -131,7 +131,7 @@ def test_isolated_latency_of_checkpoints(suite_dir):
     from torchrl_frmd.bench import time_isolated
 
     ck = suite_dir / SLUG
-    specs = {"frmd": {"path": str(ck / "frmd_s0"), "kind": "student"},
+    specs = {"frmd": {"path": str(ck / "frmd_s0"), "kind": "frmd"},
              "dp": {"path": str(ck / "dp_s0"), "kind": "dp"}}
     stats = time_isolated("checkpoints", {"checkpoints": specs}, threads=1,
                           interleaved=True, warmup=2, iters=4, rounds=2)

@@ -198,7 +198,7 @@ def test_from_checkpoint_round_trip_and_errors(tmp_path):
         assert online.num_steps == 2
         reference = MPDTeacher(net, norm, dt=0.1, sampler="heun", num_steps=2)
         torch.testing.assert_close(online(td.clone())["action_chunk"], reference(td.clone())["action_chunk"])
-    save_checkpoint(tmp_path / "student.pt", {**payload, "kind": "student"})
+    save_checkpoint(tmp_path / "student.pt", {**payload, "kind": "frmd"})
     with pytest.raises(CheckpointError, match="expected a 'teacher'"):
         MPDTeacher.from_checkpoint(tmp_path / "student.pt")
     data = path.read_bytes()

@@ -237,8 +237,8 @@ def test_corrupt_truncated_and_wrong_checkpoints_raise(tmp_path):
     for name in ("trunc.pt", "garbage.pt", "empty.pt"):
         with pytest.raises(CheckpointError, match="truncated or corrupt"):
             load_checkpoint(tmp_path / name)
-    with pytest.raises(CheckpointError, match="expected a 'student'"):
-        load_checkpoint(good, expected_kind="student")
+    with pytest.raises(CheckpointError, match="expected a 'frmd'"):
+        load_checkpoint(good, expected_kind="frmd")
     with pytest.raises(CheckpointError, match="does not exist"):
         load_checkpoint(tmp_path / "missing.pt")
     torch.save({"kind": "teacher", "format_version": FORMAT_VERSION + 1}, tmp_path / "future.pt")

@@ -250,7 +250,7 @@ class FRMDActor(ChunkPolicy):
         return torch.export.export(self.consistency_model.eval(), tuple(args), kwargs)
 
     # -- persistence: ChunkPolicy.from_checkpoint / from_checkpoint_dict (the shared template) -----------
-    checkpoint_kind = "student"
+    checkpoint_kind = "frmd"
     model_class = ConsistencyModel
 
     @classmethod

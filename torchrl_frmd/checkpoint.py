@@ -21,7 +21,7 @@ Payload written by the training engine (:mod:`torchrl_frmd.engine.state`); polic
 ================  ==================================================================================
 key               content
 ================  ==================================================================================
-kind              the writing stage's kind: ``"teacher"`` | ``"student"`` | ``"dp"`` | a plugin's
+kind              the writing stage's kind: ``"teacher"`` | ``"frmd"`` | ``"dp"`` | a plugin's
 format_version    :data:`FORMAT_VERSION`
 step              optimizer steps taken
 config            the run's config dataclass as a plain dict (``dataclasses.asdict``)
@@ -171,7 +171,7 @@ def save_checkpoint(path: str | os.PathLike, payload: Mapping[str, Any]) -> path
         TypeError: a value cannot be stored (e.g. an arbitrary object).
     """
     if not isinstance(payload.get("kind"), str):
-        raise ValueError("a checkpoint payload needs a string 'kind' (e.g. 'teacher', 'student', 'dp')")
+        raise ValueError("a checkpoint payload needs a string 'kind' (e.g. 'teacher', 'frmd', 'dp')")
     data = to_plain(dict(payload))
     data["format_version"] = FORMAT_VERSION
     return atomic_torch_save(data, path)

@@ -12,7 +12,7 @@ Examples:
     >>> stage_names()[:3]
     ['teacher', 'distill', 'dp']
     >>> get_stage("distill").kind, get_stage("distill").method
-    ('student', 'frmd')
+    ('frmd', 'frmd')
 """
 
 from __future__ import annotations

@@ -30,7 +30,7 @@ from torch import nn
 from torchrl_frmd.checkpoint import load_checkpoint
 from torchrl_frmd.normalize import Normalizer
 
-__all__ = ["RestoreTemplate", "POLICY_KINDS", "policy_class", "checkpoint_weights", "checkpoint_dt"]
+__all__ = ["RestoreTemplate", "policy_class", "checkpoint_weights", "checkpoint_dt"]
 
 #: checkpoint ``kind`` -> the policy class that loads it (filled as the classes are defined)
 POLICY_KINDS: dict[str, type] = {}

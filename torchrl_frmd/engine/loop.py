@@ -177,7 +177,7 @@ class Engine:
     Keyword Args:
         model: the optimised module (shares its parameters with ``loss_module``).
         run_dir: output directory (``checkpoints/``, ``logs/``, ``config.json``, ``eval_history.jsonl``).
-        kind: checkpoint kind (``"teacher"``, ``"student"``, ``"dp"``...), checked on resume and load.
+        kind: checkpoint kind (``"teacher"``, ``"frmd"``, ``"dp"``...), checked on resume and load.
         target_updater: TorchRL ``SoftUpdate``/``HardUpdate``, stepped after every optimizer step.
         evaluate: ``evaluate(model, step) -> dict`` with ``"success_rate"``, run on the EMA model (eval mode,
             no grad, isolated RNG) every ``cfg.eval_every`` steps and at the end, on rank 0 only.

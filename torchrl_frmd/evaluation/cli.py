@@ -30,7 +30,7 @@ def cli(argv: list[str] | None = None) -> int:
     """``frmd evaluate CHECKPOINT [--task T] [--episodes 20] [--out results.json]``."""
     p = argparse.ArgumentParser(prog="frmd evaluate", description=cli.__doc__)
     p.add_argument("checkpoint", help="a .pt checkpoint or a run directory (of any registered stage: teacher, ...)")
-    p.add_argument("--kind", default=None, help="expected checkpoint kind, e.g. teacher, student, dp (else an error)")
+    p.add_argument("--kind", default=None, help="expected checkpoint kind, e.g. teacher, frmd, dp (else an error)")
     p.add_argument("--task", default=None, help="task (default: the task the checkpoint was trained on)")
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (seeds 100000, 100001, ...)")
     p.add_argument("--split", choices=["test", "validation"], default="test",

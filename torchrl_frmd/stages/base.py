@@ -48,7 +48,7 @@ class Stage:
 
     Attributes:
         name: registry, preset and CLI name (``frmd train NAME``), e.g. ``"distill"``.
-        kind: the ``kind`` of its checkpoints (checked on resume and load), e.g. ``"student"``.
+        kind: the ``kind`` of its checkpoints (checked on resume and load), e.g. ``"frmd"``.
         config: its config dataclass (a :class:`~torchrl_frmd.presets.TrainConfig` subclass).
         build: ``build(dataset, cfg, **inputs) -> TrainingSetup`` (module docstring).
         policy: the policy class its checkpoints rebuild (``policy.from_checkpoint_dict(ckpt, **overrides)``).
