@@ -137,6 +137,13 @@ def test_the_registry_finds_the_plugin_by_name_and_kind():
         get_stage("toi")
 
 
+def test_a_stage_and_its_policy_name_the_same_kind():
+    """The kind a stage writes is the kind its policy class loads (``frmd evaluate`` finds the class by it)."""
+    with pytest.raises(ValueError, match="writes checkpoints of kind 'toy' but its policy ToyPolicy loads kind "
+                                         "'toy-bc'"):
+        dataclasses.replace(STAGE, kind="toy")
+
+
 def test_suite_trains_evaluates_and_reports_the_plugin(suite_dir):
     res = json.loads((suite_dir / SLUG / "task_result.json").read_text())
     assert list(res["methods"]) == ["toy"] and res["labels"] == {"toy": "toy BC"}

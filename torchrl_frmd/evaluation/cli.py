@@ -1,5 +1,6 @@
 """``frmd evaluate``: load a checkpoint (:func:`~torchrl_frmd.evaluation.load.load_policy`), roll it out
-(:func:`~torchrl_frmd.evaluation.rollout.evaluate`) and print or write its :class:`EvalResult`."""
+(:func:`~torchrl_frmd.evaluation.rollout.evaluate`) and print or write its
+:class:`~torchrl_frmd.evaluation.results.EvalResult`."""
 
 from __future__ import annotations
 
@@ -11,12 +12,11 @@ from torchrl.envs.utils import ExplorationType
 
 from torchrl_frmd.checkpoint import CheckpointError
 from torchrl_frmd.evaluation.load import load_policy
-from torchrl_frmd.evaluation.results import EvalResult
 from torchrl_frmd.evaluation.rollout import evaluate
 from torchrl_frmd.files import check_writable
 from torchrl_frmd.tasks import eval_seeds, validation_seeds
 
-__all__ = ["cli", "EvalResult"]
+__all__ = ["cli"]
 
 
 def _ckpt_task(ckpt) -> str | None:

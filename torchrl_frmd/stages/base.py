@@ -51,7 +51,8 @@ class Stage:
         kind: the ``kind`` of its checkpoints (checked on resume and load), e.g. ``"frmd"``.
         config: its config dataclass (a :class:`~torchrl_frmd.presets.TrainConfig` subclass).
         build: ``build(dataset, cfg, **inputs) -> TrainingSetup`` (module docstring).
-        policy: the policy class its checkpoints rebuild (``policy.from_checkpoint_dict(ckpt, **overrides)``).
+        policy: the policy class its checkpoints rebuild (``policy.from_checkpoint_dict(ckpt, **overrides)``);
+            its ``checkpoint_kind`` must be ``kind``.
         presets: preset name -> field overrides of ``config`` (``micro``, ``cpu-small``, ``paper``).
         inputs: stages whose selected checkpoint this one trains from, passed to ``build`` by name
             (distillation: ``("teacher",)``, so ``run_stage("distill", ..., teacher=PATH)``).
@@ -75,6 +76,10 @@ class Stage:
     def __post_init__(self):
         if not (isinstance(self.config, type) and issubclass(self.config, TrainConfig)):
             raise TypeError(f"stage {self.name!r}: config must be a TrainConfig subclass, got {self.config!r}")
+        declared = getattr(self.policy, "checkpoint_kind", None)
+        if declared is not None and declared != self.kind:  # one name: what the stage writes is what loads it
+            raise ValueError(f"stage {self.name!r} writes checkpoints of kind {self.kind!r} but its policy "
+                             f"{self.policy.__name__} loads kind {declared!r}")
         if not self.method:
             object.__setattr__(self, "method", self.name)
         if not self.evaluations:
@@ -89,7 +94,3 @@ class Stage:
         if name not in self.presets:
             raise ValueError(f"unknown preset {name!r} for {self.name}; choose from {sorted(self.presets)}")
         return self.config(**{**self.presets[name], **overrides})
-
-    def load_policy(self, ckpt: dict, **overrides) -> nn.Module:
-        """The env policy of a loaded checkpoint payload of this stage (``None`` overrides are ignored)."""
-        return self.policy.from_checkpoint_dict(ckpt, **overrides)
