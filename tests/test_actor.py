@@ -301,7 +301,7 @@ def test_the_distillation_builder_matches_the_engine_protocol():
     from torchrl.objectives import SoftUpdate
 
     from torchrl_frmd.losses import ConsistencyDistillationLoss
-    from torchrl_frmd.presets import get_preset
+    from torchrl_frmd.presets import DistillConfig
     from torchrl_frmd.stages.distill import build
 
     teacher = _net(dropout=0.3, seed=4)
@@ -313,7 +313,7 @@ def test_the_distillation_builder_matches_the_engine_protocol():
         normalizer, horizon = norm, H
         metadata = {"obs_dim": S_OBS, "action_dim": D, "dt": DT, "frame_stack": 3}
 
-    cfg = get_preset("distill", "micro", target_ema=0.9, student_dropout=0.1)
+    cfg = DistillConfig.preset("micro", target_ema=0.9, student_dropout=0.1)
     loss, model, updater, extra, factory = build(Data(), cfg, teacher=ckpt)
     assert isinstance(loss, ConsistencyDistillationLoss) and isinstance(updater, SoftUpdate)
     assert {id(p) for p in model.parameters()} == {id(p) for p in loss.parameters()}  # the engine optimises these

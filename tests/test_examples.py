@@ -85,3 +85,32 @@ def test_distill_with_torchrl_trainer(iterations, optim_steps):
     source = (ROOT / "examples" / "distill_with_torchrl_trainer.py").read_text()
     assert "OfflineReplayBufferTrainer(" in source and "class OfflineCollector" not in source
     assert "deployable FRMDActor: action_chunk (1, 12, 4), holds the optimised weights: True" in out
+
+
+def test_torchrl_user_tour(tmp_path):
+    out = _run("torchrl_user.py", "--quick", "--workdir", str(tmp_path / "tu"))
+    assert "1. 3 demos of metaworld/reach-v3" in out
+    assert "2. teacher: 10 optimiser steps in a torchrl Trainer" in out
+    # a ParallelEnv in a Collector, replanning through MultiStepActorWrapper (the cached chunk in the batch)
+    assert "3. Collector on a ParallelEnv: batch (2, 12), keys action_chunk (2, 12, 12, 4)" in out
+    assert "policy in_keys ['state', ('mp', 'prev_action'), ('mp', 'num_prev')]; rollout (1, 36) steps" in out
+    assert "5. distillation: 6 optimiser steps; deployable FRMDActor, spec torch.Size([12, 4])" in out
+    assert re.search(r"FRMD \(1 step\) +success \d/2", out)
+    assert re.search(r"MPD teacher \(10 steps\) +success \d/2", out)
+
+
+def test_examples_read_top_to_bottom():
+    """Imports at the top of every example (none inside a function), and no example reuses another through
+    ``sys.path``: what they share comes from the package."""
+    import ast
+
+    stems = {p.stem for p in (ROOT / "examples").glob("*.py")}
+    for path in sorted((ROOT / "examples").glob("*.py")):
+        tree = ast.parse(path.read_text())
+        top = set(map(id, tree.body))
+        nested = [n.lineno for n in ast.walk(tree) if isinstance(n, (ast.Import, ast.ImportFrom)) and id(n) not in top]
+        assert nested == [], f"{path.name}: imports inside functions at lines {nested}"
+        assert "sys.path" not in path.read_text(), f"{path.name} edits sys.path"
+        imported = {a.name.split(".")[0] for n in tree.body if isinstance(n, ast.Import) for a in n.names}
+        imported |= {n.module.split(".")[0] for n in tree.body if isinstance(n, ast.ImportFrom) and n.module}
+        assert not imported & stems, f"{path.name} imports another example: {imported & stems}"

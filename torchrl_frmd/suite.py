@@ -29,19 +29,20 @@ the format versions and the preset: a results directory written by another versi
 with a clear error.
 
 Report (``OUT/``): ``success_table.md`` (per task with Wilson 95 % intervals; per tier; overall as **both**
-the mean of tier means -- FRMD's 64.8 % convention -- and the mean over tasks), ``latency_table.md``,
-``smoothness_table.md``, ``results.json``, ``report.md`` and the plots ``learning_curves_<slug>.png``,
-``trajectories_<slug>.png``, ``latency_<slug>.png``.
+the mean of tier means -- FRMD's 64.8 % convention -- and the mean over tasks; with several training seeds
+mean ± std over seeds beside the pooled interval), ``latency_table.md``, ``smoothness_table.md`` (from the
+per-episode values of ``eval/``: successful and all episodes, FRMD / DP ratio), ``results.json``, ``report.md``
+and the plots ``learning_curves_<slug>.png``, ``trajectories_<slug>.png``, ``latency_<slug>.png``.
 
 Presets (:data:`SUITE_PRESETS`; stage presets from :mod:`torchrl_frmd.presets`):
 
 =========  ======================================================================================
 micro      seconds per task: 3 demos, micro networks (30 steps), 2 episodes of <= 40 steps, in-process
            latency with 5 calls. Tests and smoke runs only; its numbers mean nothing.
-cpu-small  this 2-core CPU: 100 demos, cpu-small stage presets with teacher 3000 steps, Diffusion Policy
+cpu-small  a small CPU: 100 demos, cpu-small stage presets with teacher 3000 steps, Diffusion Policy
            3000 (the same optimiser steps), distillation 1000 on top of the teacher; batch 128, 1 thread;
-           40 test episodes, 1 training seed, isolated latency (30 + 300 calls, 1 thread). Budget:
-           roughly 45-75 min of one core per task (training dominates).
+           40 test episodes, 1 training seed, isolated latency (30 + 300 calls, 1 thread). Its time per task:
+           ``docs/results.md``.
 paper      GPU: 100 demos, paper stage presets (30k steps, batch 128), 20 episodes, seeds 0, 1, 2.
 =========  ======================================================================================
 """
@@ -116,7 +117,7 @@ SUITE_PRESETS = {
                          latency_iters=5, latency_rounds=1, latency_isolated=False,
                          stage_overrides={"teacher": dict(_MICRO_STAGE), "distill": dict(_MICRO_STAGE),
                                           "dp": dict(_MICRO_STAGE)}),
-    # sized for a 2-core CPU: teacher and Diffusion Policy 3000 optimiser steps each, CD 1000 on top of the
+    # sized for a small CPU: teacher and Diffusion Policy 3000 optimiser steps each, CD 1000 on top of the
     # teacher, plus training-time (validation) and final (40 test episodes) evaluations (docs/results.md)
     "cpu-small": SuitePreset("cpu-small", num_demos=100, episodes=40, seeds=(0,),
                              stage_overrides={"distill": {"steps": 1000, "warmup_steps": 100, "eval_every": 500},
@@ -214,7 +215,7 @@ def _train_stage(stage, data_dir: pathlib.Path, run_dir: pathlib.Path, cfg, inpu
     resume = last.exists()
     if resume and int(load_checkpoint(last, stage.kind)["step"]) >= cfg.steps:
         return _selected(last)
-    run_stage(stage.name, data_dir, run_dir, cfg, resume=resume, **inputs)
+    run_stage(stage, data_dir, run_dir, cfg, resume=resume, **inputs)
     if not last.exists():
         raise SuiteError(f"training {stage.name} in {run_dir} finished without writing {last}")
     return _selected(last)
@@ -413,7 +414,7 @@ def cli(argv: list[str] | None = None) -> int:
     if a.command == "report":
         try:
             files = write_report(a.out)
-        except FileExistsError as e:
+        except (FileExistsError, ValueError) as e:
             print(f"frmd bench report: error: {e}", file=sys.stderr)
             return 2
         for name, path in files.items():

@@ -40,11 +40,11 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from torchrl.envs import EnvBase, ParallelEnv, SerialEnv
+from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_frmd import keys as K, metrics as M
-from torchrl_frmd.envs import make_env
+from torchrl_frmd.envs import batched_env, make_env
 from torchrl_frmd.evaluation.results import EvalResult
 from torchrl_frmd.interrupt import children_ignore_sigint, signal_point
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
@@ -102,14 +102,12 @@ def _seed_plan(seeds: list[int], num_envs: int) -> list[tuple[list[int], int, li
 
 def _make_batched(factory: Callable[..., EnvBase], starts: list[int], stride: int, parallel: bool) -> EnvBase:
     fns = [partial(factory, seed=int(s), seed_stride=int(stride)) for s in starts]
-    if parallel and len(fns) > 1:
-        # use_buffers=False: the shared-buffer path drops non-spec keys between steps, i.e. the
-        # MultiStepActorWrapper cache ("action_chunk", "counter"), and fails with "partial is_init signal"
-        env = ParallelEnv(len(fns), fns, use_buffers=False)
+    parallel = parallel and len(fns) > 1
+    env = batched_env(fns, parallel=parallel)
+    if parallel:
         with children_ignore_sigint():  # a terminal's Ctrl-C reaches only this process (torchrl_frmd.interrupt)
             env.start()
-        return env
-    return SerialEnv(len(fns), fns)
+    return env
 
 
 def _run_episodes(env: EnvBase, actor, quotas: list[int], starts: list[int], stride: int, max_steps: int,
@@ -259,8 +257,9 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
     max_steps = int(max_steps if max_steps is not None else (k * spec.max_steps if spec is not None else 500))
     dt = float(dt if dt is not None else (spec.dt / k if spec is not None else 1.0))
     if env_factory is None:
+        frames = getattr(policy, "obs_frames", None)  # the env stacks the history the policy was trained on
         env_factory = partial(make_env, task, obs=obs, max_steps=max_steps, terminate_on_success=True,
-                              control_upsample=k)
+                              control_upsample=k, **({"frame_stack": int(frames)} if frames else {}))
     parallel = num_envs > 1 if parallel is None else parallel
 
     timed = _TimedPolicy(policy)
@@ -314,7 +313,6 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
                       actions=[r["action"] for r in records] if record else [],
                       call_times=list(timed.times), n_exec=int(n_exec), dt=dt, metrics=metrics, info=info,
                       num_calls=[r["num_calls"] for r in records])
-
 
 
 def rollout_evaluator(policy_factory: Callable[[nn.Module], nn.Module], task: str, *, episodes: int,

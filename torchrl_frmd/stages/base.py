@@ -49,17 +49,20 @@ class Stage:
     Attributes:
         name: registry, preset and CLI name (``frmd train NAME``), e.g. ``"distill"``.
         kind: the ``kind`` of its checkpoints (checked on resume and load), e.g. ``"frmd"``.
-        config: its config dataclass (a :class:`~torchrl_frmd.presets.TrainConfig` subclass).
+        config: its config dataclass (a :class:`~torchrl_frmd.presets.TrainConfig` subclass), which holds the
+            stage's presets (``config.PRESETS``: ``micro``, ``cpu-small``, ``paper``).
         build: ``build(dataset, cfg, **inputs) -> TrainingSetup`` (module docstring).
         policy: the policy class its checkpoints rebuild (``policy.from_checkpoint_dict(ckpt, **overrides)``);
             its ``checkpoint_kind`` must be ``kind``.
-        presets: preset name -> field overrides of ``config`` (``micro``, ``cpu-small``, ``paper``).
         inputs: stages whose selected checkpoint this one trains from, passed to ``build`` by name
             (distillation: ``("teacher",)``, so ``run_stage("distill", ..., teacher=PATH)``).
         method: name of its run directories and result rows in ``frmd bench suite`` (default: ``name``).
         evaluations: the suite's evaluation rows of one trained run, ``{row: {"label": ..., **overrides}}``
             (``overrides`` go to the policy, e.g. ``{"num_steps": 1}``); default: one row ``method``.
         description: one line, shown by ``frmd train --help``.
+        windows: ``windows(cfg, **inputs) -> (horizon, frame_stack)``, the demo windows (chunk length H,
+            observation frames m) it trains on; default (``None``): the config's ``horizon`` and ``frame_stack``
+            fields. Distillation reads them from the teacher checkpoint, whose network the student copies.
     """
 
     name: str
@@ -67,15 +70,19 @@ class Stage:
     config: type
     build: Callable[..., TrainingSetup]
     policy: type
-    presets: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
     inputs: tuple[str, ...] = ()
     method: str = ""
     evaluations: Mapping[str, Mapping[str, Any]] = dataclasses.field(default_factory=dict)
     description: str = ""
+    windows: Callable[..., tuple[int, int]] | None = None
 
     def __post_init__(self):
         if not (isinstance(self.config, type) and issubclass(self.config, TrainConfig)):
             raise TypeError(f"stage {self.name!r}: config must be a TrainConfig subclass, got {self.config!r}")
+        names = {f.name for f in dataclasses.fields(self.config)}
+        if self.windows is None and not {"horizon", "frame_stack"} <= names:
+            raise TypeError(f"stage {self.name!r}: {self.config.__name__} has no horizon/frame_stack fields, so the "
+                            "stage must say which demo windows it trains on (windows=...)")
         declared = getattr(self.policy, "checkpoint_kind", None)
         if declared is not None and declared != self.kind:  # one name: what the stage writes is what loads it
             raise ValueError(f"stage {self.name!r} writes checkpoints of kind {self.kind!r} but its policy "
@@ -90,7 +97,12 @@ class Stage:
                 f"policy={self.policy.__name__}, inputs={self.inputs!r}, method={self.method!r})")
 
     def preset(self, name: str = "cpu-small", **overrides) -> TrainConfig:
-        """The config of preset ``name`` with ``overrides`` (validated by the config's ``__post_init__``)."""
-        if name not in self.presets:
-            raise ValueError(f"unknown preset {name!r} for {self.name}; choose from {sorted(self.presets)}")
-        return self.config(**{**self.presets[name], **overrides})
+        """``self.config.preset(name, **overrides)``: its config class's preset (validated)."""
+        return self.config.preset(name, **overrides)
+
+    def data_windows(self, cfg: TrainConfig, **inputs) -> tuple[int, int]:
+        """``(horizon, frame_stack)`` of the demo windows this stage trains on with ``cfg`` and ``inputs``."""
+        if self.windows is None:
+            return int(cfg.horizon), int(cfg.frame_stack)
+        horizon, frame_stack = self.windows(cfg, **inputs)
+        return int(horizon), int(frame_stack)

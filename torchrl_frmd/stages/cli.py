@@ -1,6 +1,6 @@
 """The training CLIs: ``frmd train STAGE``, and ``frmd train-teacher`` / ``distill`` / ``train-dp`` (its aliases).
 
-Every flag comes from the stage: ``--preset`` from ``Stage.presets``, one ``--field-name`` per field of
+Every flag comes from the stage: ``--preset`` from the config's ``PRESETS``, one ``--field-name`` per field of
 ``Stage.config`` (:func:`torchrl_frmd.presets.add_config_args`), one ``--<input>`` per ``Stage.inputs``; a new
 registered stage gets its command with no edit here. Under ``torchrun`` the process group is set up here
 (:func:`torchrl_frmd.engine.init_distributed`) and torn down at the end. SIGINT (Ctrl-C) and SIGTERM
@@ -23,19 +23,19 @@ from torchrl_frmd.engine.distributed import destroy_distributed, init_distribute
 from torchrl_frmd.interrupt import sigint_guard
 from torchrl_frmd.presets import add_config_args, check_finite_config, config_from_args
 from torchrl_frmd.registry import get_stage, stage_names
+from torchrl_frmd.stages.base import Stage
 from torchrl_frmd.stages.run import BatchTooLargeError, build_engine
 
 __all__ = ["train_cli", "cli_train", "cli_train_teacher", "cli_distill", "cli_train_dp", "stage_parser"]
 
 
-def stage_parser(name: str, prog: str | None = None) -> argparse.ArgumentParser:
-    """The argparse parser of stage ``name`` (module docstring)."""
-    stage = get_stage(name)
-    p = argparse.ArgumentParser(prog=prog or f"frmd train {name}", description=stage.description or None,
+def stage_parser(stage: Stage, prog: str | None = None) -> argparse.ArgumentParser:
+    """The argparse parser of ``stage`` (module docstring)."""
+    p = argparse.ArgumentParser(prog=prog or f"frmd train {stage.name}", description=stage.description or None,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--data", required=True, help="demo dataset directory (written by `frmd collect`)")
     p.add_argument("--out", required=True, help="run directory (checkpoints/, logs/, config.json)")
-    presets = sorted(stage.presets)
+    presets = sorted(stage.config.PRESETS)
     p.add_argument("--preset", default="cpu-small" if "cpu-small" in presets else (presets or [None])[0],
                    choices=presets or None,
                    help="field values to start from (see torchrl_frmd.presets); flags below override them")
@@ -58,8 +58,8 @@ def train_cli(name: str, argv: Sequence[str], prog: str | None = None) -> int:
     """
     prog = prog or f"frmd train {name}"
     argv = list(argv)
-    stage = get_stage(name)
-    args = stage_parser(name, prog).parse_args(argv)
+    stage = get_stage(name)  # resolved once; the object goes down
+    args = stage_parser(stage, prog).parse_args(argv)
     try:
         base = stage.preset(args.preset) if args.preset else stage.config()
         cfg = config_from_args(base, args)
@@ -74,7 +74,7 @@ def train_cli(name: str, argv: Sequence[str], prog: str | None = None) -> int:
     with sigint_guard() as guard:
         try:
             with guard.interruptible():  # nothing to save yet: a signal stops here at once
-                engine = build_engine(name, args.data, args.out, cfg, allow_large_batch=args.allow_large_batch,
+                engine = build_engine(stage, args.data, args.out, cfg, allow_large_batch=args.allow_large_batch,
                                       **inputs)
                 if guard.requested:  # a signal that a library swallowed during the set-up
                     raise KeyboardInterrupt

@@ -12,11 +12,11 @@ from torchrl_frmd.data.info import DatasetInfo
 from torchrl_frmd.losses import ConsistencyDistillationLoss
 from torchrl_frmd.networks import ConsistencyModel, MPDDenoiser
 from torchrl_frmd.normalize import Normalizer
-from torchrl_frmd.presets import PRESETS, DistillConfig
+from torchrl_frmd.presets import DistillConfig
 from torchrl_frmd.stages.base import Stage, TrainingSetup
 from torchrl_frmd.teacher import MPDTeacher
 
-__all__ = ["build", "check_fits_teacher", "STAGE"]
+__all__ = ["build", "check_fits_teacher", "teacher_windows", "STAGE"]
 
 
 def build(dataset, cfg: DistillConfig, *, teacher) -> TrainingSetup:
@@ -42,9 +42,7 @@ def build(dataset, cfg: DistillConfig, *, teacher) -> TrainingSetup:
     Raises:
         ValueError: the dataset does not fit the teacher (dims, dt, horizon, frame stack, normalisation).
     """
-    teacher_ckpt = teacher if isinstance(teacher, dict) else load_checkpoint(teacher, expected_kind="teacher")
-    if teacher_ckpt.get("kind") != "teacher":
-        raise ValueError(f"expected a teacher checkpoint, got kind={teacher_ckpt.get('kind')!r}")
+    teacher_ckpt = _teacher_checkpoint(teacher)
     net, t_norm, t_dt = MPDTeacher.parts_from_checkpoint(teacher_ckpt, use_ema=cfg.teacher_ema)
     info = DatasetInfo.of(dataset)
     info.check(cfg)
@@ -77,6 +75,25 @@ def build(dataset, cfg: DistillConfig, *, teacher) -> TrainingSetup:
     return TrainingSetup(loss, student, updater, extra, policy_factory)
 
 
+def _teacher_checkpoint(teacher) -> dict:
+    ckpt = teacher if isinstance(teacher, dict) else load_checkpoint(teacher, expected_kind="teacher")
+    if ckpt.get("kind") != "teacher":
+        raise ValueError(f"expected a teacher checkpoint, got kind={ckpt.get('kind')!r}")
+    return ckpt
+
+
+def teacher_windows(cfg: DistillConfig, *, teacher) -> tuple[int, int]:
+    """``(horizon, frame_stack)`` of the teacher's network: the student copies it, so it trains on its windows.
+
+    ``teacher`` is a teacher checkpoint payload or a path to one / to its run directory.
+    """
+    model_config = _teacher_checkpoint(teacher).get("model_config") or {}
+    missing = [k for k in ("horizon", "obs_frames") if k not in model_config]
+    if missing:
+        raise ValueError(f"the teacher checkpoint's model_config lacks {missing}: it does not say its windows")
+    return int(model_config["horizon"]), int(model_config["obs_frames"])
+
+
 def check_fits_teacher(teacher: MPDDenoiser, t_norm: Normalizer, t_dt: float, info: DatasetInfo,
                        normalizer: Normalizer) -> None:
     """Raise ``ValueError`` unless the dataset is the one the teacher was trained on (dims, windows, dt, stats)."""
@@ -95,7 +112,8 @@ def check_fits_teacher(teacher: MPDDenoiser, t_norm: Normalizer, t_dt: float, in
 
 
 STAGE = Stage(
-    name="distill", kind="frmd", config=DistillConfig, build=build, policy=FRMDActor,
-    presets=PRESETS["distill"], inputs=("teacher",), method="frmd",
+    name="distill", kind="frmd", config=DistillConfig, build=build, policy=FRMDActor, inputs=("teacher",),
+    method="frmd",
     evaluations={"frmd": {"label": "FRMD (1 step)"}},
-    description="distil an MPD teacher into the one-step FRMD consistency student (Algorithm 1)")
+    description="distil an MPD teacher into the one-step FRMD consistency student (Algorithm 1)",
+    windows=teacher_windows)
