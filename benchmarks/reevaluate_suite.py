@@ -27,7 +27,7 @@ import torch
 from torchrl.envs.utils import ExplorationType
 
 from torchrl_frmd.checkpoint import atomic_write_text
-from torchrl_frmd.eval import EvalResult, evaluate, load_policy
+from torchrl_frmd.evaluation import EvalResult, evaluate, load_policy
 from torchrl_frmd.report import load_task_evals, smoothness_table, success_table, task_smoothness
 from torchrl_frmd.suite import evaluation_rows, suite_stages
 from torchrl_frmd.tasks import eval_seeds, task_slug

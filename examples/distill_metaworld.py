@@ -40,7 +40,7 @@ import torch
 from torchrl_frmd.actor import FRMDActor
 from torchrl_frmd.bench import example_input, time_policy
 from torchrl_frmd.data.collect import collect_demos
-from torchrl_frmd.eval import evaluate
+from torchrl_frmd.evaluation import evaluate
 from torchrl_frmd.presets import DistillConfig, TeacherConfig
 from torchrl_frmd.report import comparison_row, comparison_table, write_comparison
 from torchrl_frmd.stages import run_stage

@@ -39,7 +39,7 @@ from torchrl.trainers import TargetNetUpdaterHook, Trainer
 from torchrl_frmd.data import DemoDataset, OfflineCollector, OfflineReplayBufferTrainer
 from torchrl_frmd.data.collect import collect_demos
 from torchrl_frmd.envs import make_batched_env
-from torchrl_frmd.eval import evaluate, wilson_interval
+from torchrl_frmd.evaluation import evaluate, wilson_interval
 from torchrl_frmd.losses import ConsistencyDistillationLoss, MPDLoss
 from torchrl_frmd.networks import MPDDenoiser
 from torchrl_frmd.tasks import eval_seeds

@@ -243,7 +243,7 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
     ema = ConsistencyModel(_net(seed=1), beta=8.0)  # the EMA weights are what a checkpoint deploys
     norm = _normalizer()
     path = save_checkpoint(tmp_path / "checkpoints" / "best.pt", {
-        "kind": "student", "step": 5, "config": {"eval_num_steps": 1}, "model_config": cm.config,
+        "kind": "frmd", "step": 5, "config": {"eval_num_steps": 1}, "model_config": cm.config,
         "model": cm.state_dict(), "ema": ema.state_dict(), "normalizer": norm.state_dict(),
         "metadata": {"dt": DT, "obs_mode": "state", "task": "metaworld/reach-v3"}})
     loaded = FRMDActor.from_checkpoint(tmp_path)  # a run directory resolves to checkpoints/best.pt
@@ -257,7 +257,7 @@ def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
     save_checkpoint(tmp_path / "teacher.pt", {"kind": "teacher"})
     from torchrl_frmd.checkpoint import CheckpointError
 
-    with pytest.raises(CheckpointError, match="expected a 'student'"):
+    with pytest.raises(CheckpointError, match="expected a 'frmd'"):
         FRMDActor.from_checkpoint(tmp_path / "teacher.pt")
 
 
@@ -297,12 +297,12 @@ def test_actor_in_a_collector_with_multistep_wrapper_replans_every_12_steps():
     assert bool((calls[3][1] == 0).all())  # a new episode starts from rest
 
 
-def test_build_distillation_matches_the_engine_protocol():
+def test_the_distillation_builder_matches_the_engine_protocol():
     from torchrl.objectives import SoftUpdate
 
-    from torchrl_frmd.actor import build_distillation
     from torchrl_frmd.losses import ConsistencyDistillationLoss
     from torchrl_frmd.presets import DistillConfig
+    from torchrl_frmd.stages.distill import build
 
     teacher = _net(dropout=0.3, seed=4)
     norm = _normalizer()
@@ -314,7 +314,7 @@ def test_build_distillation_matches_the_engine_protocol():
         metadata = {"obs_dim": S_OBS, "action_dim": D, "dt": DT, "frame_stack": 3}
 
     cfg = DistillConfig.preset("micro", target_ema=0.9, student_dropout=0.1)
-    loss, model, updater, extra, factory = build_distillation(ckpt, Data(), cfg)
+    loss, model, updater, extra, factory = build(Data(), cfg, teacher=ckpt)
     assert isinstance(loss, ConsistencyDistillationLoss) and isinstance(updater, SoftUpdate)
     assert {id(p) for p in model.parameters()} == {id(p) for p in loss.parameters()}  # the engine optimises these
     for k, v in teacher.state_dict().items():
@@ -327,8 +327,8 @@ def test_build_distillation_matches_the_engine_protocol():
         assert actor(_env_td())["action_chunk"].shape == (3, H, D)
     Data.metadata = {**Data.metadata, "obs_dim": 7}
     with pytest.raises(ValueError, match="obs_dim"):
-        build_distillation(ckpt, Data(), cfg)
+        build(Data(), cfg, teacher=ckpt)
     Data.metadata = {**Data.metadata, "obs_dim": S_OBS}
     Data.normalizer = Normalizer.identity(S_OBS, D)
     with pytest.raises(ValueError, match="normaliser"):
-        build_distillation(ckpt, Data(), cfg)
+        build(Data(), cfg, teacher=ckpt)

@@ -8,9 +8,10 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_frmd.baselines.diffusion_policy import (DDPMSchedule, DiffusionPolicy, DiffusionPolicyLoss,
-                                                     DiffusionUnet, build_training, dp_size_for,
+                                                     DiffusionUnet, dp_size_for,
                                                      squaredcos_cap_v2_betas)
 from torchrl_frmd.normalize import Normalizer
+from torchrl_frmd.stages.dp import build as build_dp
 
 
 def env_td(B, obs_dim=5, D=2, m=3):
@@ -184,12 +185,13 @@ def tiny_dataset(tmp_path, toy_dataset):
 def test_builder_engine_checkpoint_round_trip(tmp_path, tiny_dataset):
     from torchrl_frmd.checkpoint import CheckpointError
     from torchrl_frmd.presets import DPConfig
-    from torchrl_frmd.train import Engine, TrainingSetup
+    from torchrl_frmd.engine import Engine
+    from torchrl_frmd.stages import TrainingSetup
 
     ds = tiny_dataset
     cfg = DPConfig.preset("micro", steps=4, ckpt_every=4, eval_episodes=0, logger="none")
     assert dp_size_for(cfg) == (16, 32, 64)
-    setup = TrainingSetup(*build_training(ds, cfg))
+    setup = TrainingSetup(*build_dp(ds, cfg))
     engine = Engine(setup.loss_module, ds, cfg, model=setup.model, run_dir=str(tmp_path / "run"), kind="dp",
                     normalizer=ds.normalizer, metadata=dict(ds.metadata))
     engine.run()
@@ -203,7 +205,7 @@ def test_builder_engine_checkpoint_round_trip(tmp_path, tiny_dataset):
         from torchrl_frmd.teacher import MPDTeacher
         MPDTeacher.from_checkpoint(str(tmp_path / "run"))
     with pytest.raises(ValueError, match="horizon"):
-        build_training(ds, DPConfig.preset("micro", horizon=10, frame_stack=3))
+        build_dp(ds, DPConfig.preset("micro", horizon=10, frame_stack=3))
 
 
 def test_down_dims_field_sets_the_unet_widths(tiny_dataset):
@@ -217,7 +219,7 @@ def test_down_dims_field_sets_the_unet_widths(tiny_dataset):
     cfg = config_from_args(DPConfig.preset("micro"), parser.parse_args(["--down-dims", "8", "16"]))
     assert cfg.down_dims == (8, 16) and dp_size_for(cfg) == (8, 16)
     assert dp_size_for(DPConfig.preset("micro")) == (16, 32, 64)  # empty: derived from d_model
-    net = build_training(tiny_dataset, cfg)[1]
+    net = build_dp(tiny_dataset, cfg)[1]
     widths = [m.out_channels for m in net.modules() if isinstance(m, torch.nn.Conv1d)]
     assert max(widths) == 16 and 32 not in widths
     with pytest.raises(ValueError, match="down_dims"):

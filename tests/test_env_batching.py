@@ -199,6 +199,6 @@ def _write_pushcube_student(path: pathlib.Path) -> None:
     cm = ConsistencyModel(MPDDenoiser(obs_dim, spec.action_dim, dt=spec.dt, n_layers=1, d_model=16, n_heads=2))
     norm = Normalizer.identity(obs_dim, spec.action_dim)
     path.parent.mkdir(parents=True)
-    save_checkpoint(path, {"kind": "student", "step": 1, "config": {"eval_num_steps": 1}, "model_config": cm.config,
+    save_checkpoint(path, {"kind": "frmd", "step": 1, "config": {"eval_num_steps": 1}, "model_config": cm.config,
                            "model": cm.state_dict(), "ema": cm.state_dict(), "normalizer": norm.state_dict(),
                            "metadata": {"dt": spec.dt}})

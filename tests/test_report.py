@@ -7,7 +7,7 @@ import math
 import pytest
 
 from torchrl_frmd import report as R
-from torchrl_frmd.eval import EvalResult, wilson_interval
+from torchrl_frmd.evaluation import EvalResult, wilson_interval
 from torchrl_frmd.suite import cli
 
 TASK, SLUG = "metaworld/reach-v3", "metaworld_reach-v3"

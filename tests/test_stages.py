@@ -21,7 +21,8 @@ from torchrl_frmd import cli
 from torchrl_frmd.data.info import DatasetInfo
 from torchrl_frmd.policy import ChunkPolicy
 from torchrl_frmd.presets import TrainConfig
-from torchrl_frmd.registry import get_stage, register_stage, stage_for_kind, stage_names, unregister_stage
+from torchrl_frmd.registry import get_stage, register_stage, stage_names, unregister_stage
+from torchrl_frmd.restore import policy_class
 from torchrl_frmd.stages import Stage, TrainingSetup, run_stage
 
 pytest.importorskip("metaworld")
@@ -133,11 +134,18 @@ def suite_dir(registered, tmp_path_factory):
 
 
 def test_the_registry_finds_the_plugin_by_name_and_kind():
-    assert stage_names()[-1] == "toy" and get_stage("toy") is STAGE and stage_for_kind("toy-bc") is STAGE
+    assert stage_names()[-1] == "toy" and get_stage("toy") is STAGE and policy_class("toy-bc") is ToyPolicy
     with pytest.raises(ValueError, match="already registered"):
         register_stage("toy", STAGE)
     with pytest.raises(ValueError, match="unknown stage 'toi'"):
         get_stage("toi")
+
+
+def test_a_stage_and_its_policy_name_the_same_kind():
+    """The kind a stage writes is the kind its policy class loads (``frmd evaluate`` finds the class by it)."""
+    with pytest.raises(ValueError, match="writes checkpoints of kind 'toy' but its policy ToyPolicy loads kind "
+                                         "'toy-bc'"):
+        dataclasses.replace(STAGE, kind="toy")
 
 
 def test_suite_trains_evaluates_and_reports_the_plugin(suite_dir):

@@ -31,7 +31,7 @@ def test_distilling_a_teacher_of_other_windows_runs_end_to_end(demos, tmp_path, 
     micro = ["--data", str(data), "--preset", "micro", "--steps", "2", "--eval-episodes", "0", "--logger", "none"]
     assert cli.main(["train-teacher", *micro, "--out", str(teacher), "--horizon", "16", "--frame-stack", "2"]) == 0
     assert cli.main(["distill", *micro, "--out", str(student), "--teacher", str(teacher)]) == 0, capsys.readouterr()
-    ckpt = load_checkpoint(student, expected_kind="student", which="last")
+    ckpt = load_checkpoint(student, expected_kind="frmd", which="last")
     assert (ckpt["metadata"]["horizon"], ckpt["metadata"]["frame_stack"]) == (16, 2)
     capsys.readouterr()
     assert cli.main(["evaluate", str(student), "--episodes", "1", "--max-steps", "16", "--n-exec", "16",

@@ -26,7 +26,7 @@ from torchrl_frmd import metrics as M
 from torchrl_frmd import plots
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.files import describe_entries
-from torchrl_frmd.eval import EvalResult, wilson_interval
+from torchrl_frmd.evaluation.results import EvalResult, wilson_interval
 from torchrl_frmd.tasks import task_slug
 
 __all__ = ["METHODS", "LABELS", "SMOOTHNESS_METRICS", "SMOOTHNESS_RATIOS", "aggregate_success", "seed_std",
@@ -231,7 +231,7 @@ def latency_table(results: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
-#: the per-episode metrics of the smoothness table (:func:`torchrl_frmd.eval.evaluate`)
+#: the per-episode metrics of the smoothness table (:func:`torchrl_frmd.evaluation.evaluate`)
 SMOOTHNESS_METRICS = ("nonsmooth_robust", "ldlj", "nonsmooth_robust_per_m", "nonsmooth_literal")
 #: ``(numerator, denominator)`` rows of the smoothness ratios: FRMD against Diffusion Policy (the paper's claim)
 SMOOTHNESS_RATIOS = (("frmd", "dp"),)

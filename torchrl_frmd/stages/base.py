@@ -48,11 +48,12 @@ class Stage:
 
     Attributes:
         name: registry, preset and CLI name (``frmd train NAME``), e.g. ``"distill"``.
-        kind: the ``kind`` of its checkpoints (checked on resume and load), e.g. ``"student"``.
+        kind: the ``kind`` of its checkpoints (checked on resume and load), e.g. ``"frmd"``.
         config: its config dataclass (a :class:`~torchrl_frmd.presets.TrainConfig` subclass), which holds the
             stage's presets (``config.PRESETS``: ``micro``, ``cpu-small``, ``paper``).
         build: ``build(dataset, cfg, **inputs) -> TrainingSetup`` (module docstring).
-        policy: the policy class its checkpoints rebuild (``policy.from_checkpoint_dict(ckpt, **overrides)``).
+        policy: the policy class its checkpoints rebuild (``policy.from_checkpoint_dict(ckpt, **overrides)``);
+            its ``checkpoint_kind`` must be ``kind``.
         inputs: stages whose selected checkpoint this one trains from, passed to ``build`` by name
             (distillation: ``("teacher",)``, so ``run_stage("distill", ..., teacher=PATH)``).
         method: name of its run directories and result rows in ``frmd bench suite`` (default: ``name``).
@@ -82,6 +83,10 @@ class Stage:
         if self.windows is None and not {"horizon", "frame_stack"} <= names:
             raise TypeError(f"stage {self.name!r}: {self.config.__name__} has no horizon/frame_stack fields, so the "
                             "stage must say which demo windows it trains on (windows=...)")
+        declared = getattr(self.policy, "checkpoint_kind", None)
+        if declared is not None and declared != self.kind:  # one name: what the stage writes is what loads it
+            raise ValueError(f"stage {self.name!r} writes checkpoints of kind {self.kind!r} but its policy "
+                             f"{self.policy.__name__} loads kind {declared!r}")
         if not self.method:
             object.__setattr__(self, "method", self.name)
         if not self.evaluations:
@@ -101,7 +106,3 @@ class Stage:
             return int(cfg.horizon), int(cfg.frame_stack)
         horizon, frame_stack = self.windows(cfg, **inputs)
         return int(horizon), int(frame_stack)
-
-    def load_policy(self, ckpt: dict, **overrides) -> nn.Module:
-        """The env policy of a loaded checkpoint payload of this stage (``None`` overrides are ignored)."""
-        return self.policy.from_checkpoint_dict(ckpt, **overrides)

@@ -16,22 +16,21 @@ from torchrl_frmd.presets import DistillConfig
 from torchrl_frmd.stages.base import Stage, TrainingSetup
 from torchrl_frmd.teacher import MPDTeacher
 
-__all__ = ["build", "build_distillation", "check_fits_teacher", "teacher_windows", "STAGE"]
+__all__ = ["build", "check_fits_teacher", "teacher_windows", "STAGE"]
 
 
 def build(dataset, cfg: DistillConfig, *, teacher) -> TrainingSetup:
-    """The stage builder (protocol of :mod:`torchrl_frmd.stages.base`): :func:`build_distillation`."""
-    return build_distillation(teacher, dataset, cfg)
-
-
-def build_distillation(teacher, dataset, cfg: DistillConfig) -> TrainingSetup:
     """Student, consistency-distillation loss, EMA target and ``FRMDActor`` factory from a teacher checkpoint.
 
+    The stage builder (protocol of :mod:`torchrl_frmd.stages.base`).
+
     Args:
-        teacher: a ``kind="teacher"`` checkpoint payload (:func:`torchrl_frmd.checkpoint.load_checkpoint`), or a
-            path to one / to a teacher run directory.
         dataset: the demo ``DemoDataset`` the teacher was trained on (``.normalizer``, ``.info``).
         cfg: a :class:`torchrl_frmd.presets.DistillConfig`.
+
+    Keyword Args:
+        teacher: a ``kind="teacher"`` checkpoint payload (:func:`torchrl_frmd.checkpoint.load_checkpoint`), or a
+            path to one / to a teacher run directory.
 
     Returns:
         ``TrainingSetup(loss_module, model, target_updater, checkpoint_extra, policy_factory)``: the
@@ -113,7 +112,7 @@ def check_fits_teacher(teacher: MPDDenoiser, t_norm: Normalizer, t_dt: float, in
 
 
 STAGE = Stage(
-    name="distill", kind="student", config=DistillConfig, build=build, policy=FRMDActor, inputs=("teacher",),
+    name="distill", kind="frmd", config=DistillConfig, build=build, policy=FRMDActor, inputs=("teacher",),
     method="frmd",
     evaluations={"frmd": {"label": "FRMD (1 step)"}},
     description="distil an MPD teacher into the one-step FRMD consistency student (Algorithm 1)",
