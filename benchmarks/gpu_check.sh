@@ -45,7 +45,7 @@ stamp "teacher: paper preset, $STEPS steps"
 frmd train teacher "${common[@]}" --out "$OUT/teacher" --steps "$STEPS" --warmup-steps $((STEPS / 10)) \
   --ckpt-every "$STEPS"
 stamp "FRMD: distil $((STEPS / 3 + 1)) steps"
-frmd train distill "${common[@]}" --teacher "$OUT/teacher/checkpoints/last.pt" --out "$OUT/frmd" \
+frmd train frmd "${common[@]}" --teacher "$OUT/teacher/checkpoints/last.pt" --out "$OUT/frmd" \
   --steps $((STEPS / 3 + 1)) --warmup-steps 0 --ckpt-every $((STEPS / 3 + 1)) --no-eval-at-start
 stamp "Diffusion Policy: paper preset, $STEPS steps"
 frmd train dp "${common[@]}" --out "$OUT/dp" --steps "$STEPS" --warmup-steps $((STEPS / 10)) --ckpt-every "$STEPS"

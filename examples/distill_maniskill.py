@@ -65,7 +65,7 @@ def main(argv=None) -> int:
         run_stage("teacher", data_dir, teacher_dir, TeacherConfig.preset(a.preset, steps=teacher_steps, **common))
     if not (student_dir / "checkpoints" / "last.pt").is_file():  # 3. consistency distillation
         print(f"\n=== consistency distillation: {distill_steps} steps into {student_dir}", flush=True)
-        run_stage("distill", data_dir, student_dir, DistillConfig.preset(a.preset, steps=distill_steps, **common),
+        run_stage("frmd", data_dir, student_dir, DistillConfig.preset(a.preset, steps=distill_steps, **common),
                   teacher=teacher_dir)
 
     policies = {"FRMD (1 step)": FRMDActor.from_checkpoint(student_dir),  # 4. evaluation, side by side

@@ -11,7 +11,7 @@ What it does, top to bottom (every stage is skipped when its output already exis
 1. **demos**: ``--num-demos`` scripted-expert episodes (``torchrl_frmd.data.collect.collect_demos``).
 2. **teacher**: the MPD teacher, trained by the project's engine (``run_stage("teacher", ...)``, what
    ``frmd train-teacher`` runs).
-3. **student**: consistency distillation (Algorithm 1 of FRMD) by the same engine (``run_stage("distill", ...,
+3. **student**: consistency distillation (Algorithm 1 of FRMD) by the same engine (``run_stage("frmd", ...,
    teacher=...)``, i.e. ``frmd distill``); the engine keeps the checkpoint with the best rollout success.
 4. **evaluation** on ``--episodes`` held-out seeds (``torchrl_frmd.tasks.eval_seeds``, disjoint from the demo
    seeds): FRMD (1 network evaluation per chunk), the teacher at ``--teacher-eval-steps`` (10) steps, and the
@@ -133,7 +133,7 @@ def main(argv=None) -> int:
         print(f"\n=== consistency distillation: {distill_steps} steps into {student_dir}", flush=True)
         student_cfg = DistillConfig.preset(cfg.preset, steps=distill_steps, eval_every=max(distill_steps // 3, 1),
                                            **common)
-        run_stage("distill", data_dir, student_dir, student_cfg, teacher=teacher_dir)
+        run_stage("frmd", data_dir, student_dir, student_cfg, teacher=teacher_dir)
 
     # -- 4. evaluation: FRMD (1 NFE) vs the teacher at K steps and at 1 step ----------------------------
     policies = {

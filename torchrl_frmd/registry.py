@@ -10,8 +10,8 @@ the stages, so only the stages and the floors above them use it (loading a polic
 
 Examples:
     >>> stage_names()[:3]
-    ['teacher', 'distill', 'dp']
-    >>> get_stage("distill").kind, get_stage("distill").method
+    ['teacher', 'frmd', 'dp']
+    >>> get_stage("frmd").kind, get_stage("frmd").method
     ('frmd', 'frmd')
 """
 
@@ -25,7 +25,7 @@ __all__ = ["STAGE_TARGETS", "register_stage", "unregister_stage", "get_stage", "
 #: stage name -> ``"module:attribute"`` of its Stage object (or the object itself, once registered so)
 STAGE_TARGETS: dict[str, Any] = {
     "teacher": "torchrl_frmd.stages.teacher:STAGE",
-    "distill": "torchrl_frmd.stages.distill:STAGE",
+    "frmd": "torchrl_frmd.stages.distill:STAGE",
     "dp": "torchrl_frmd.stages.dp:STAGE",
 }
 _LOADED: dict[str, Any] = {}

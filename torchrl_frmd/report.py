@@ -34,7 +34,7 @@ __all__ = ["METHODS", "LABELS", "SMOOTHNESS_METRICS", "SMOOTHNESS_RATIOS", "aggr
            "task_smoothness", "load_task_evals", "smoothness_table", "write_report", "write_json",
            "comparison_row", "comparison_table", "write_comparison"]
 
-#: the evaluation rows of the built-in stages (teacher, distill, dp); a suite run has one row per
+#: the evaluation rows of the built-in stages (teacher, frmd, dp); a suite run has one row per
 #: ``Stage.evaluations`` entry of every stage it trains (:func:`torchrl_frmd.suite.evaluation_rows`)
 METHODS = ("teacher", "teacher-1", "frmd", "dp")
 #: row labels of results written before task_result.json recorded its own (``"labels"``)

@@ -95,7 +95,7 @@ class SuitePreset:
         threads: ``torch.set_num_threads`` for training and evaluation.
         latency_warmup, latency_iters, latency_rounds: latency protocol sizes (``docs/protocol.md`` §Timing
         procedure); latency_isolated: fresh process.
-        stage_overrides: ``{"teacher"|"distill"|"dp": {field: value}}`` on top of the stage presets.
+        stage_overrides: ``{"teacher"|"frmd"|"dp": {field: value}}`` on top of the stage presets.
     """
 
     stage_preset: str
@@ -115,12 +115,12 @@ _MICRO_STAGE = {"eval_max_steps": 40, "progress": False}
 SUITE_PRESETS = {
     "micro": SuitePreset("micro", num_demos=3, episodes=2, seeds=(0,), eval_max_steps=40, latency_warmup=2,
                          latency_iters=5, latency_rounds=1, latency_isolated=False,
-                         stage_overrides={"teacher": dict(_MICRO_STAGE), "distill": dict(_MICRO_STAGE),
+                         stage_overrides={"teacher": dict(_MICRO_STAGE), "frmd": dict(_MICRO_STAGE),
                                           "dp": dict(_MICRO_STAGE)}),
     # sized for a small CPU: teacher and Diffusion Policy 3000 optimiser steps each, CD 1000 on top of the
     # teacher, plus training-time (validation) and final (40 test episodes) evaluations (docs/results.md)
     "cpu-small": SuitePreset("cpu-small", num_demos=100, episodes=40, seeds=(0,),
-                             stage_overrides={"distill": {"steps": 1000, "warmup_steps": 100, "eval_every": 500},
+                             stage_overrides={"frmd": {"steps": 1000, "warmup_steps": 100, "eval_every": 500},
                                               "dp": {"eval_every": 1000}}),
     "paper": SuitePreset("paper", num_demos=100, episodes=20, seeds=(0, 1, 2), threads=0),
 }

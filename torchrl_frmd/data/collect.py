@@ -33,9 +33,8 @@ What may be replaced (``overwrite=True`` / ``--overwrite``, the rule of :mod:`to
 dataset this project wrote (its ``metadata.json`` carries the dataset marker ``"written_by": "torchrl_frmd",
 "contents": "dataset"``, or has the full layout of an older one) or a partial one (a ``*.tmp-*`` directory),
 holding nothing but ``data/`` and ``metadata.json``, and below ``data/`` nothing its checksum does not list.
-Anything else is refused with a message naming what is there; a training run directory gets its own message. The
-current directory is never an ``--out``, even empty (the dataset is renamed into place). Orphaned temporaries of this
-``DIR`` (``DIR.tmp-*``/``DIR.old-*`` of a writer that is gone) are removed, and reported, before a new write.
+Anything else is refused, naming what is there (a training run directory: its own message). ``.`` is never an
+``--out``, even empty (the dataset is renamed into place). Orphans of ``DIR`` (``DIR.tmp-*``/``DIR.old-*``) are removed.
 
 Ctrl-C or SIGTERM: the current episode is finished (a second signal, or any with several workers, abandons the
 episodes in progress), then the demos so far are written as a valid dataset with ``"interrupted": true`` when
@@ -50,6 +49,7 @@ import datetime
 import hashlib
 import json
 import multiprocessing as mp
+from concurrent.futures import ProcessPoolExecutor
 import os
 import shutil
 import sys
@@ -474,15 +474,14 @@ def _run_episodes(jobs: list, spec: TaskSpec, num_demos: int, workers: int, prog
 
         bar = tqdm(total=num_demos, desc=f"collect {spec.task_id}", unit="demo", dynamic_ncols=True)
     episodes, failed, attempts, t0, ep_time = [], [], 0, time.perf_counter(), 0.0
-    interrupted = False
-    pool, waiting = None, contextlib.nullcontext()
+    pool, waiting, interrupted = None, contextlib.nullcontext(), False
     try:
         if workers == 1:
             results = map(_episode_job, jobs)
         else:  # the workers ignore SIGINT (a terminal sends it to them too): this process decides, and stops
-            with children_ignore_sigint():  # at once -- the episodes in progress run elsewhere
-                pool = mp.get_context("spawn").Pool(workers)
-            results, waiting = pool.imap(_episode_job, jobs, chunksize=1), guard.interruptible()
+            with children_ignore_sigint():  # at once -- the episodes in progress run elsewhere. An executor, not a
+                pool = ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"))  # Pool: a worker killed by
+                results, waiting = pool.map(_episode_job, jobs), guard.interruptible()  # a group SIGTERM breaks it
         with waiting:
             for seed, ep, dt_ep in results:
                 attempts += 1
@@ -504,9 +503,10 @@ def _run_episodes(jobs: list, spec: TaskSpec, num_demos: int, workers: int, prog
         interrupted = True  # a second signal (or the first where it raised directly): episode abandoned
     finally:
         with guard.critical():
-            if pool is not None:
-                pool.terminate()
-                pool.join()
+            if pool is not None:  # abandon the episodes in progress (Pool.terminate hangs on a worker killed
+                for proc in list((pool._processes or {}).values()):  # while holding its queue lock), cancel the rest
+                    proc.terminate()
+                pool.shutdown(cancel_futures=True)
             if bar is not None:
                 bar.close()
     return episodes, failed, attempts, interrupted, t0, ep_time

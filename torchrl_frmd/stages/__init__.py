@@ -4,7 +4,7 @@
 stage (registry)   kind       method     what it trains
 =================  =========  =========  ======================================================================
 ``teacher``        teacher    teacher    the MPD teacher (:mod:`.teacher`)
-``distill``        frmd       frmd       the one-step FRMD student from a teacher checkpoint (:mod:`.distill`)
+``frmd``           frmd       frmd       the one-step FRMD student from a teacher checkpoint (:mod:`.distill`)
 ``dp``             dp         dp         the Diffusion Policy baseline (:mod:`.dp`)
 =================  =========  =========  ======================================================================
 

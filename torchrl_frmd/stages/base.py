@@ -47,7 +47,7 @@ class Stage:
     """One training method, as a plugin of the engine, the CLI, ``frmd evaluate`` and the suite.
 
     Attributes:
-        name: registry, preset and CLI name (``frmd train NAME``), e.g. ``"distill"``.
+        name: registry, preset and CLI name (``frmd train NAME``), e.g. ``"frmd"``.
         kind: the ``kind`` of its checkpoints (checked on resume and load), e.g. ``"frmd"``.
         config: its config dataclass (a :class:`~torchrl_frmd.presets.TrainConfig` subclass), which holds the
             stage's presets (``config.PRESETS``: ``micro``, ``cpu-small``, ``paper``).
@@ -55,7 +55,7 @@ class Stage:
         policy: the policy class its checkpoints rebuild (``policy.from_checkpoint_dict(ckpt, **overrides)``);
             its ``checkpoint_kind`` must be ``kind``.
         inputs: stages whose selected checkpoint this one trains from, passed to ``build`` by name
-            (distillation: ``("teacher",)``, so ``run_stage("distill", ..., teacher=PATH)``).
+            (distillation: ``("teacher",)``, so ``run_stage("frmd", ..., teacher=PATH)``).
         method: name of its run directories and result rows in ``frmd bench suite`` (default: ``name``).
         evaluations: the suite's evaluation rows of one trained run, ``{row: {"label": ..., **overrides}}``
             (``overrides`` go to the policy, e.g. ``{"num_steps": 1}``); default: one row ``method``.

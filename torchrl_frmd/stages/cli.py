@@ -132,7 +132,7 @@ def cli_train_teacher(argv: Sequence[str]) -> int:
 
 def cli_distill(argv: Sequence[str]) -> int:
     """``frmd distill --teacher RUN_DIR --data DIR --out RUN_DIR [--preset ...] [--resume]``."""
-    return train_cli("distill", argv, "frmd distill")
+    return train_cli("frmd", argv, "frmd distill")
 
 
 def cli_train_dp(argv: Sequence[str]) -> int:

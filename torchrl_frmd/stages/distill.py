@@ -112,7 +112,7 @@ def check_fits_teacher(teacher: MPDDenoiser, t_norm: Normalizer, t_dt: float, in
 
 
 STAGE = Stage(
-    name="distill", kind="frmd", config=DistillConfig, build=build, policy=FRMDActor, inputs=("teacher",),
+    name="frmd", kind="frmd", config=DistillConfig, build=build, policy=FRMDActor, inputs=("teacher",),
     method="frmd",
     evaluations={"frmd": {"label": "FRMD (1 step)"}},
     description="distil an MPD teacher into the one-step FRMD consistency student (Algorithm 1)",

@@ -122,7 +122,7 @@ def run_stage(stage: Stage | str, data: str | os.PathLike, out: str | os.PathLik
 
     Args:
         stage: a :class:`~torchrl_frmd.stages.base.Stage`, or the name of a registered one
-            (:func:`torchrl_frmd.registry.stage_names`: ``"teacher"``, ``"distill"``, ``"dp"``, ...), resolved once.
+            (:func:`torchrl_frmd.registry.stage_names`: ``"teacher"``, ``"frmd"``, ``"dp"``, ...), resolved once.
         data: demo dataset directory (``frmd collect``).
         out: run directory (``checkpoints/``, ``logs/``, ``config.json``, ``eval_history.jsonl``).
         cfg: the stage's config, or the name of one of its presets (default ``"cpu-small"``).
