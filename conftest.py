@@ -40,7 +40,7 @@ def _toy_episodes(lengths=(20, 25), seed=0, obs_dim=5, action_dim=2) -> list[dic
 
 def _toy_dataset(path, *, lengths=(20, 25), seed=0, obs_dim=5, action_dim=2, task="toy", overwrite=False,
                  **metadata) -> pathlib.Path:
-    from torchrl_frmd.data.collect import episodes_to_tensordict, write_dataset
+    from torchrl_frmd.data.store import episodes_to_tensordict, write_dataset
 
     episodes = episodes_to_tensordict(_toy_episodes(lengths, seed, obs_dim, action_dim))
     return pathlib.Path(write_dataset(path, episodes, {"task": task, "dt": 0.1, "tier": None, **metadata},

@@ -2,8 +2,8 @@
 
 Every training configuration runs in its own subprocess (so that peak RSS is that configuration's), through
 the real :class:`torchrl_frmd.engine.Engine` (AdamW, schedule, EMA, grad clipping included) on synthetic
-in-memory batches shaped like the demo windows (MetaWorld: S = 39, D = 4, m = 3, H = 12). Warm-up steps are
-excluded from the timing.
+in-memory batches shaped like the demo windows (MetaWorld: S = 39, D = 4, m = the preset's frame stack, H = 12;
+``proprio+pixels``: S = 4 and the preset's image encoder). Warm-up steps are excluded from the timing.
 
 Columns: ``steps/s`` (median step time), ``peak RSS`` (``resource.getrusage`` max RSS of the process) and
 ``train delta`` (peak RSS minus the RSS before the first step: what training itself adds), or
@@ -14,6 +14,8 @@ Usage::
     python benchmarks/bench_train.py                       # cpu-small + paper, state + pixels, batch 128/256
     python benchmarks/bench_train.py --presets cpu-small --obs state --batch 128 --steps 10 --threads 2
     python benchmarks/bench_train.py --device cuda         # on a GPU machine
+    python benchmarks/bench_train.py --presets cpu-pixels paper --obs proprio+pixels --batch 128 --image-size 64 \
+        --threads 1                                        # the cpu-pixels encoder against the paper's ResNet-18
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import tempfile
 import time
 
 OBS_DIM, ACTION_DIM, DT = 39, 4, 0.0125
+PROPRIO_DIM = 4  # MetaWorld's hand position and gripper (``--obs proprio+pixels``)
 
 
 def _rss_mb() -> float:
@@ -36,14 +39,20 @@ def _rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
+def _obs_dim(obs: str) -> int | None:
+    return {"state": OBS_DIM, "pixels": None, "proprio+pixels": PROPRIO_DIM}[obs]
+
+
 def _model(cfg, obs: str, image_size: int):
+    """The preset's teacher network, with its image encoder (``image_*`` fields) when ``obs`` has pixels."""
     from torchrl_frmd.networks import MPDDenoiser
 
-    pixels = obs == "pixels"
-    return MPDDenoiser(None if pixels else OBS_DIM, ACTION_DIM, horizon=cfg.horizon, obs_frames=cfg.frame_stack,
+    pixels = "pixels" in obs
+    return MPDDenoiser(_obs_dim(obs), ACTION_DIM, horizon=cfg.horizon, obs_frames=cfg.frame_stack,
                        dt=DT, backbone=cfg.backbone, n_layers=cfg.n_layers, n_heads=cfg.n_heads,
                        d_model=cfg.d_model, dropout_attn=cfg.dropout_attn, num_basis=cfg.num_basis,
-                       image_shape=(3, image_size, image_size) if pixels else None)
+                       image_shape=(3, image_size, image_size) if pixels else None,
+                       **(cfg.image_network_kwargs() if pixels else {}))
 
 
 def _batch_fn(b: int, cfg, obs: str, image_size: int, device):
@@ -54,11 +63,11 @@ def _batch_fn(b: int, cfg, obs: str, image_size: int, device):
     data = {"action_chunk": torch.rand(b, cfg.horizon, ACTION_DIM, generator=g) * 2 - 1,
             "action_is_pad": torch.zeros(b, cfg.horizon, dtype=torch.bool),
             ("mp", "init_pos"): torch.zeros(b, ACTION_DIM), ("mp", "init_vel"): torch.zeros(b, ACTION_DIM)}
-    if obs == "pixels":
+    if "pixels" in obs:
         data["pixels"] = torch.randint(0, 256, (b, cfg.frame_stack, 3, image_size, image_size), generator=g,
                                        dtype=torch.uint8)
-    else:
-        data["observation"] = torch.randn(b, cfg.frame_stack, OBS_DIM, generator=g)
+    if _obs_dim(obs) is not None:
+        data["observation"] = torch.randn(b, cfg.frame_stack, _obs_dim(obs), generator=g)
     td = TensorDict(data, batch_size=[b]).to(device)
     return lambda: td
 
@@ -148,7 +157,7 @@ def latency(preset: str, num_steps_list, calls: int, device: str, sampler: str) 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--presets", nargs="+", default=["cpu-small", "paper"])
-    p.add_argument("--obs", nargs="+", default=["state", "pixels"], choices=["state", "pixels"])
+    p.add_argument("--obs", nargs="+", default=["state", "pixels"], choices=["state", "pixels", "proprio+pixels"])
     p.add_argument("--batch", nargs="+", type=int, default=[128, 256])
     p.add_argument("--steps", type=int, default=5, help="timed steps per configuration (cpu-small, state)")
     p.add_argument("--paper-steps", type=int, default=3, help="timed steps for paper / pixel configurations")

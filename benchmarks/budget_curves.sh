@@ -4,13 +4,16 @@
 # steps. The cosine schedule spans the 30k steps, so each curve is one long run, not a set of short ones.
 # Resumable: a finished run is skipped, an interrupted one resumes from its last.pt (checkpoints every 2500).
 #
-#   bash benchmarks/budget_curves.sh QUEUE [DATA_ROOT] [RUNS]     # QUEUE: a (teachers) or b (Diffusion Policy)
+#   bash benchmarks/budget_curves.sh QUEUE [DATA_ROOT] [RUNS]
+#
+# QUEUE: a (the teachers), b (Diffusion Policy), pick (teacher then DP on PickCube), bin (the same on bin-picking),
+# or one run's name (teacher_PickCube, dp_PickCube, teacher_bin-picking, dp_bin-picking).
 #
 # DATA_ROOT holds maniskill_PickCube-v1 and metaworld_bin-picking-v3 (100 expert demos each,
 # `frmd collect --task T --num-demos 100 --out DATA_ROOT/<slug>`). One run is 2-4 h of one core on a 2-core CPU;
 # the two queues run side by side, one single-thread process each.
 set -euo pipefail
-QUEUE=${1:?usage: budget_curves.sh a|b [DATA_ROOT] [RUNS]}
+QUEUE=${1:?usage: budget_curves.sh a|b|pick|bin|RUN_NAME [DATA_ROOT] [RUNS]}
 DATA=${2:-data}
 RUNS=${3:-runs/budget}
 mkdir -p "$RUNS"
@@ -30,5 +33,9 @@ B=metaworld_bin-picking-v3
 case $QUEUE in
   a) run teacher teacher_PickCube $P; run teacher teacher_bin-picking $B ;;
   b) run dp dp_PickCube $P; run dp dp_bin-picking $B ;;
-  *) echo "unknown queue $QUEUE (a or b)" >&2; exit 2 ;;
+  pick) run teacher teacher_PickCube $P; run dp dp_PickCube $P ;;
+  bin) run teacher teacher_bin-picking $B; run dp dp_bin-picking $B ;;
+  teacher_PickCube|dp_PickCube) run "${QUEUE%%_*}" "$QUEUE" $P ;;
+  teacher_bin-picking|dp_bin-picking) run "${QUEUE%%_*}" "$QUEUE" $B ;;
+  *) echo "unknown queue $QUEUE (a, b, pick, bin or a run name)" >&2; exit 2 ;;
 esac

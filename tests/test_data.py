@@ -13,7 +13,7 @@ import torch  # noqa: E402
 from torchrl.envs.utils import step_mdp  # noqa: E402
 
 from torchrl_frmd import keys as K  # noqa: E402
-from torchrl_frmd.data import collect as C  # noqa: E402
+from torchrl_frmd.data import collect as C, store as S  # noqa: E402
 from torchrl_frmd.data.dataset import DatasetError, DemoDataset, ShardSampler, load_demos, window_indices  # noqa: E402
 from torchrl_frmd.envs import make_env  # noqa: E402
 from torchrl_frmd.normalize import init_conditions  # noqa: E402
@@ -147,7 +147,7 @@ def test_seeds_recorded_and_disjoint(mw_dir):
     assert per_episode == seeds
     assert max(seeds) < EVAL_SEED_BASE and not set(seeds) & set(eval_seeds(50))
     assert meta["seeds"]["eval_seed_base"] == EVAL_SEED_BASE
-    assert "torchrl" in meta["versions"] and meta["format_version"] == C.FORMAT_VERSION
+    assert "torchrl" in meta["versions"] and meta["format_version"] == S.FORMAT_VERSION
 
 
 def test_shards_disjoint(mw_dir):
@@ -175,7 +175,7 @@ def test_atomic_write_interrupted(tmp_path, monkeypatch):
     def boom(*a, **k):
         raise KeyboardInterrupt  # e.g. Ctrl-C while the checksum is computed
 
-    monkeypatch.setattr(C, "content_checksum", boom)
+    monkeypatch.setattr(S, "content_checksum", boom)
     with pytest.raises(KeyboardInterrupt):
         C.collect_demos("metaworld/reach-v3", 1, out, progress=False)
     assert not out.exists()
@@ -222,7 +222,7 @@ def test_nan_dataset_names_file(mw_dir, tmp_path):
     arr[3] = np.nan
     arr.tofile(f)
     meta = json.loads((bad / "metadata.json").read_text())  # a NaN that came with a *valid* checksum
-    meta["checksum"]["data"] = C.content_checksum(bad / "data")
+    meta["checksum"]["data"] = S.content_checksum(bad / "data")
     (bad / "metadata.json").write_text(json.dumps(meta))
     with pytest.raises(DatasetError, match="observation.memmap: contains NaN"):
         DemoDataset(bad)

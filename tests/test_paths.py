@@ -18,7 +18,7 @@ from tensordict import NonTensorData, NonTensorStack, TensorDict
 from torch import nn
 
 from torchrl_frmd.checkpoint import load_checkpoint, save_checkpoint
-from torchrl_frmd.data import collect as C
+from torchrl_frmd.data import collect as C, store as S
 from torchrl_frmd.data.dataset import DatasetError, DemoDataset, cli_fit_report
 from torchrl_frmd.engine import Engine, TrainingInterrupted
 from torchrl_frmd.engine.history import read_eval_history
@@ -73,8 +73,8 @@ def planted(tmp_path, toy_dataset):
     top["note"] = {"type": "NonTensorStack"}
     (ds / "data" / "meta.json").write_text(json.dumps(top))
     assert (ds / "data" / "note" / "pickle.pkl").exists() and not marker.exists()
-    _edit_metadata(ds, checksum={"algorithm": "sha256", "data": C.content_checksum(ds / "data"),
-                                 "files": C.file_checksums(ds / "data")})
+    _edit_metadata(ds, checksum={"algorithm": "sha256", "data": S.content_checksum(ds / "data"),
+                                 "files": S.file_checksums(ds / "data")})
     return ds, marker
 
 

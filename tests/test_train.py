@@ -357,7 +357,7 @@ def test_presets_validate(cls, kw, field):
 
 def test_presets_cover_every_stage_and_have_help():
     for cls in (TeacherConfig, DistillConfig, DPConfig):
-        assert set(cls.PRESETS) == {"micro", "cpu-small", "paper"}
+        assert set(cls.PRESETS) == {"micro", "cpu-small", "cpu-pixels", "paper"}
         for name in cls.PRESETS:
             assert isinstance(cls.preset(name), cls)
         assert all(f.metadata.get("help") for f in dataclasses.fields(cls))

@@ -45,6 +45,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl_frmd import keys as K
 from torchrl_frmd.envs import make_env
 from torchrl_frmd.evaluation.load import load_policy
+from torchrl_frmd.evaluation.rollout import env_observations
 from torchrl_frmd.fastpath import present_inputs, trace_frozen
 from torchrl_frmd.registry import get_stage, register_stage, stage_names
 
@@ -277,18 +278,22 @@ def time_interleaved(policies: dict, example_td: TensorDictBase, *, warmup: int 
 
 
 def example_input(policy=None, *, task: str | None = None, obs_dim: int | None = None,
-                  action_dim: int | None = None, frame_stack: int = 3, batch: int = 1, seed: int = 0,
-                  obs: str = "state") -> TensorDictBase:
+                  action_dim: int | None = None, frame_stack: int | None = None, batch: int = 1, seed: int = 0,
+                  obs: str | None = None) -> TensorDictBase:
     """A batch-``batch`` env-like input (raw keys) for timing, built before the clock.
 
-    With ``task``, the observation is a real reset of :func:`torchrl_frmd.envs.make_env` (seed 100000);
-    otherwise it is drawn around the policy normaliser's mean. Two previous actions (inside the demo
-    action range) are set, so the initial-velocity path of the ProDMP policies is exercised.
+    With ``task``, the observation is a real reset of :func:`torchrl_frmd.envs.make_env` (seed 100000) with the
+    policy's observations (:func:`~torchrl_frmd.evaluation.rollout.env_observations`: mode, image size, camera);
+    otherwise it is drawn around the policy normaliser's mean, and a pixel policy gets uint8 noise images of its
+    training size. ``frame_stack`` defaults to the policy's history. Two previous actions (inside the demo action
+    range) are set, so the initial-velocity path of the ProDMP policies is exercised.
     """
     g = torch.Generator().manual_seed(seed)
     norm = getattr(policy, "normalizer", None)
+    frame_stack = int(frame_stack or getattr(policy, "obs_frames", None) or 3)
+    setup = env_observations(policy, obs) if policy is not None else {"obs": obs or "state"}
     if task is not None:
-        env = make_env(task, obs=obs, seed=100000, frame_stack=frame_stack)
+        env = make_env(task, seed=100000, frame_stack=frame_stack, **setup)
         td = env.reset().unsqueeze(0).expand(batch).clone()
         env.close()
         action_dim = action_dim or env.action_spec.shape[-1]
@@ -301,6 +306,13 @@ def example_input(policy=None, *, task: str | None = None, obs_dim: int | None =
         scale = norm.obs_scale if norm is not None else torch.ones(obs_dim)
         o = loc + scale * torch.randn(batch, frame_stack, obs_dim, generator=g)  # (B, m, S)
         td = TensorDict({K.OBSERVATION: o, K.IS_INIT: torch.zeros(batch, 1, dtype=torch.bool)}, batch_size=[batch])
+        if getattr(policy, "use_pixels", False):
+            size = setup.get("image_size")
+            if size is None:
+                raise ValueError("example_input for a pixel policy needs a task or the policy's image size "
+                                 "(env_kwargs, set when it is loaded from a checkpoint)")
+            td.set(K.PIXELS, torch.randint(0, 256, (batch, frame_stack, 3, size, size), generator=g,
+                                           dtype=torch.uint8))  # (B, m, 3, h, w)
     lo = norm.action_min if norm is not None else -torch.ones(action_dim)
     hi = norm.action_max if norm is not None else torch.ones(action_dim)
     prev = lo + (hi - lo) * torch.rand(batch, 2, action_dim, generator=g)  # (B, 2, D)
@@ -313,10 +325,8 @@ def example_input(policy=None, *, task: str | None = None, obs_dim: int | None =
 def policy_from_checkpoint(path: str, *, num_steps: int | None = None, task: str | None = None,
                            frame_stack: int | None = None, kind: str | None = None):
     """``(policy, example_input)`` for a checkpoint: the default builder of :func:`time_isolated`."""
-    policy, ckpt = load_policy(path, kind=kind, num_steps=num_steps)
-    meta = ckpt.get("metadata", {}) or {}
-    fs = int(frame_stack or meta.get("frame_stack", 3))
-    return policy, example_input(policy, task=task, frame_stack=fs)
+    policy, _ = load_policy(path, kind=kind, num_steps=num_steps)
+    return policy, example_input(policy, task=task, frame_stack=frame_stack)
 
 
 def policies_from_checkpoints(checkpoints: dict, *, task: str | None = None, frame_stack: int | None = None,
@@ -331,14 +341,15 @@ def policies_from_checkpoints(checkpoints: dict, *, task: str | None = None, fra
         if name not in stage_names():
             register_stage(name, target)
         get_stage(name)  # imports the plugin's module, which defines its policy class (and so its kind)
-    pols, fs = {}, frame_stack
+    pols = {}
     for name, spec in checkpoints.items():
         overrides = {k: v for k, v in spec.items() if k not in ("path", "kind")}  # num_steps, ...
-        pol, ckpt = load_policy(spec["path"], kind=spec.get("kind"), **overrides)
-        pols[name] = pol
-        fs = fs or int((ckpt.get("metadata") or {}).get("frame_stack", 3))
-    first = next(iter(pols.values()))
-    return pols, example_input(first, task=task, frame_stack=fs or 3)
+        pols[name] = load_policy(spec["path"], kind=spec.get("kind"), **overrides)[0]
+    frames = {getattr(p, "obs_frames", None) for p in pols.values()}
+    if frame_stack is None and len(frames) > 1:
+        raise ValueError(f"the policies read different observation histories {sorted(map(str, frames))}: one "
+                         "example input cannot serve them all")
+    return pols, example_input(next(iter(pols.values())), task=task, frame_stack=frame_stack)
 
 
 #: the builders a :func:`time_isolated` worker may call, by name (they cross the process boundary as JSON)

@@ -4,14 +4,16 @@ Every encoder maps an observation *history* of m frames to m feature vectors, on
 denoiser can give each frame its own memory token (``docs/prodmp.md`` §Denoiser tokens, step 3)::
 
     observation (B, m, S) float   --StateEncoder-->  (B, m, E_s)
-    pixels (B, m, 3, h, w) uint8  --ImageEncoder-->  (B, m, 128)       (one ResNet18GN per camera)
+    pixels (B, m, 3, h, w) uint8  --ImageEncoder-->  (B, m, 128)       (one ResNet18GN or ConvEncoder per camera)
     pixels (B, m, C, 3, h, w)     --ImageEncoder-->  (B, m, C * 128)   (C cameras)
                                   --ObservationEncoder: concat per frame [+ Linear]--> (B, m, E)
 
 The image backbone follows FRMD Sec. IV (and Diffusion Policy, Chi et al. 2023): a ResNet-18 trained from
 scratch with GroupNorm instead of BatchNorm (batch statistics are never EMA'd and break at batch 1) and
 spatial-softmax keypoint pooling instead of global average pooling (keeps *where* things are).
-torchvision is not a dependency, so the ResNet is defined here.
+torchvision is not a dependency, so the ResNet is defined here. :class:`ConvEncoder` is the CPU-sized
+alternative of the ``cpu-pixels`` preset: four 3x3 convolutions (two of stride 2) with GroupNorm and the same
+spatial-softmax pooling, at a fraction of the ResNet's cost (``docs/benchmarks.md`` §Pixels).
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ from typing import Sequence
 import torch
 from torch import nn
 
-__all__ = ["SpatialSoftmax", "ResNet18GN", "StateEncoder", "ImageEncoder", "ObservationEncoder"]
+__all__ = ["SpatialSoftmax", "ResNet18GN", "ConvEncoder", "StateEncoder", "ImageEncoder", "ObservationEncoder",
+           "IMAGE_BACKBONES"]
 
 
 class SpatialSoftmax(nn.Module):
@@ -147,6 +150,51 @@ class ResNet18GN(nn.Module):
         return self.proj(self.pool(feats))  # (B, out_dim)
 
 
+class ConvEncoder(nn.Module):
+    """A small convolutional image encoder with GroupNorm and spatial-softmax pooling (the ``cpu-pixels`` preset).
+
+    Four 3x3 convolutions of ``base_width`` channels (strides 2, 2, 1, 1; GroupNorm and ReLU after each), then
+    :class:`SpatialSoftmax` and a linear projection to ``out_dim``. A 64 px image leaves a 16x16 map, fine enough
+    for the keypoints to say where the gripper and the object are. Same interface as :class:`ResNet18GN`.
+
+    Args:
+        in_channels: image channels. out_dim: feature size.
+        num_groups: GroupNorm groups; ``None`` uses ``channels // 16``.
+        base_width: channels of every convolution.
+        num_keypoints: spatial-softmax keypoints.
+
+    Shapes:
+        (B, in_channels, h, w) float -> (B, out_dim).
+
+    Examples:
+        >>> import torch
+        >>> ConvEncoder(out_dim=16, base_width=8, num_keypoints=4)(torch.rand(2, 3, 64, 64)).shape
+        torch.Size([2, 16])
+    """
+
+    def __init__(self, in_channels: int = 3, out_dim: int = 64, num_groups: int | None = None, *,
+                 base_width: int = 32, num_keypoints: int = 32):
+        super().__init__()
+        layers, c_in = [], in_channels
+        for stride in (2, 2, 1, 1):
+            layers += [nn.Conv2d(c_in, base_width, 3, stride, 1, bias=False), _group_norm(base_width, num_groups),
+                       nn.ReLU(inplace=True)]
+            c_in = base_width
+        self.stages = nn.Sequential(*layers)
+        self.pool = SpatialSoftmax(base_width, num_keypoints)
+        self.proj = nn.Linear(self.pool.out_dim, out_dim)
+        self.out_dim = out_dim
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        if images.ndim != 4:
+            raise ValueError(f"ConvEncoder expects (B, C, h, w) images, got shape {tuple(images.shape)}")
+        return self.proj(self.pool(self.stages(images)))  # (B, out_dim)
+
+
+#: image backbone name -> class (``ImageEncoder(backbone=...)``; the presets' ``image_encoder`` field)
+IMAGE_BACKBONES = {"resnet18": ResNet18GN, "conv": ConvEncoder}
+
+
 class StateEncoder(nn.Module):
     """Per-frame state features: an MLP, or a pass-through as in MPD's shipped configs.
 
@@ -189,15 +237,17 @@ class StateEncoder(nn.Module):
 
 
 class ImageEncoder(nn.Module):
-    """Applies one :class:`ResNet18GN` per camera to every frame of an image history.
+    """Applies one image backbone per camera to every frame of an image history.
 
-    uint8 images are scaled to [0, 1] inside; float images are taken as already in [0, 1].
+    Images travel as uint8 (the dataset's memmap and the env's frames) and are normalised here, inside the
+    network: scaled to [0, 1]; float images are taken as already in [0, 1].
 
     Args:
         image_shape: ``(3, h, w)`` of one camera image.
         num_cameras: C cameras; their features are concatenated per frame.
         out_dim: features per camera (128 in the paper).
-        **resnet_kwargs: forwarded to :class:`ResNet18GN` (``num_groups``, ``base_width``, ``num_keypoints``).
+        backbone: ``"resnet18"`` (:class:`ResNet18GN`, the paper's) or ``"conv"`` (:class:`ConvEncoder`).
+        **resnet_kwargs: forwarded to the backbone (``num_groups``, ``base_width``, ``num_keypoints``).
 
     Shapes:
         (B, m, 3, h, w) (one camera) or (B, m, C, 3, h, w) -> (B, m, C * out_dim).
@@ -209,14 +259,18 @@ class ImageEncoder(nn.Module):
         torch.Size([2, 3, 16])
     """
 
-    def __init__(self, image_shape: Sequence[int], num_cameras: int = 1, out_dim: int = 128, **resnet_kwargs):
+    def __init__(self, image_shape: Sequence[int], num_cameras: int = 1, out_dim: int = 128, *,
+                 backbone: str = "resnet18", **resnet_kwargs):
         super().__init__()
         if len(image_shape) != 3:
             raise ValueError(f"image_shape must be (channels, height, width), got {tuple(image_shape)}")
+        if backbone not in IMAGE_BACKBONES:
+            raise ValueError(f"unknown image backbone {backbone!r}; choose from {sorted(IMAGE_BACKBONES)}")
         self.image_shape = tuple(int(s) for s in image_shape)
         self.num_cameras = int(num_cameras)
-        self.backbones = nn.ModuleList(
-            ResNet18GN(self.image_shape[0], out_dim, **resnet_kwargs) for _ in range(self.num_cameras))
+        net = IMAGE_BACKBONES[backbone]
+        self.backbones = nn.ModuleList(net(self.image_shape[0], out_dim, **resnet_kwargs)
+                                       for _ in range(self.num_cameras))
         self.out_dim = self.num_cameras * out_dim
 
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
@@ -243,7 +297,8 @@ class ObservationEncoder(nn.Module):
     Keyword Args:
         state_mlp: encode the state with an MLP (:class:`StateEncoder`) instead of passing it through.
         state_dim: the state MLP's output size (default: ``obs_dim``).
-        num_cameras, image_feature_dim, num_groups, base_width, num_keypoints: image-encoder options.
+        num_cameras, image_feature_dim, image_backbone, num_groups, base_width, num_keypoints: image-encoder
+            options (:class:`ImageEncoder`).
 
     Shapes:
         ``observation`` (B, m, S) and/or ``pixels`` (B, m, [C,] 3, h, w) -> (B, m, E).
@@ -259,15 +314,16 @@ class ObservationEncoder(nn.Module):
     def __init__(self, obs_dim: int | None = None, image_shape: Sequence[int] | None = None,
                  out_dim: int | None = None, *, state_mlp: bool = False, state_dim: int | None = None,
                  state_hidden: int = 256, num_cameras: int = 1, image_feature_dim: int = 128,
-                 num_groups: int | None = None, base_width: int = 64, num_keypoints: int = 32):
+                 image_backbone: str = "resnet18", num_groups: int | None = None, base_width: int = 64,
+                 num_keypoints: int = 32):
         super().__init__()
         if obs_dim is None and image_shape is None:
             raise ValueError("ObservationEncoder needs a state (obs_dim) or an image (image_shape) input")
         self.state = StateEncoder(obs_dim, state_dim, state_hidden, mlp=state_mlp) if obs_dim is not None else None
         self.image = None
         if image_shape is not None:
-            self.image = ImageEncoder(image_shape, num_cameras, image_feature_dim, num_groups=num_groups,
-                                      base_width=base_width, num_keypoints=num_keypoints)
+            self.image = ImageEncoder(image_shape, num_cameras, image_feature_dim, backbone=image_backbone,
+                                      num_groups=num_groups, base_width=base_width, num_keypoints=num_keypoints)
         fused = (self.state.out_dim if self.state is not None else 0) + (
             self.image.out_dim if self.image is not None else 0)
         self.proj = nn.Identity() if out_dim is None or out_dim == fused else nn.Linear(fused, out_dim)

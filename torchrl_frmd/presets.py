@@ -24,9 +24,13 @@ cpu-small  smaller than the paper, for a small CPU: the teacher is a 4-layer 128
            shows why it replaces MPD's causal decoder at this budget), batch 128, lr 3e-4, 3000 steps, eval every
            1000 steps on 20 validation episodes. Diffusion Policy keeps d_model 128 for its U-Net widths
            (64, 128, 256). Step times: ``docs/benchmarks.md``.
+cpu-pixels cpu-small for RGB + proprioception datasets (``--obs proprio+pixels``, 64 px): 2 frames, the small
+           :class:`~torchrl_frmd.encoders.ConvEncoder` (32 channels, 32 keypoints, 64 features per camera)
+           instead of the paper's ResNet-18, and a 4 px random-shift augmentation of training images.
+           Step times beside the paper-size encoder: ``docs/benchmarks.md`` §Pixels.
 paper      FRMD Sec. IV: 6 layers, 4 heads, 256 wide, attention dropout 0.3, batch 128, AdamW lr 1e-4,
-           wd 1e-6, 30k steps, cosine with 500 warm-up steps, EMA 0.999 (teacher), target mu 0.95 (student).
-           Meant for a GPU.
+           wd 1e-6, 30k steps, cosine with 500 warm-up steps, EMA 0.999 (teacher), target mu 0.95 (student);
+           images through a ResNet-18 with GroupNorm (128 features per camera). Meant for a GPU.
 =========  ===========================================================================================
 
 Examples:
@@ -82,6 +86,9 @@ _CPU = dict(steps=3000, batch_size=128, lr=3e-4, eval_every=1000, eval_episodes=
 # the teacher: full-attention encoder read out at the sigma token, no dropout (docs/teacher.md: MPD's causal
 # decoder with dropout 0.1 learned several times slower at this budget; it stays `--backbone transformer`)
 _CPU_TEACHER_NET = dict(n_layers=4, n_heads=4, d_model=128, backbone="encoder", dropout_attn=0.0)
+# pixels on a CPU (FRMD Sec. III-A observations at a CPU's size): 2 frames, the small conv encoder, 4 px shifts
+_CPU_PIXELS = dict(frame_stack=2, image_encoder="conv", image_width=32, image_keypoints=32, image_feature_dim=64,
+                   crop_pad=4)
 _PAPER = dict(steps=30_000, batch_size=128, lr=1e-4, weight_decay=1e-6, warmup_steps=500, grad_clip=1.0,
               eval_every=2000, eval_episodes=20, ckpt_every=2000)
 _PAPER_NET = dict(n_layers=6, n_heads=4, d_model=256, dropout_attn=0.3)
@@ -124,6 +131,10 @@ class TrainConfig:
     device: str = _f("auto", "torch device: auto (cuda:LOCAL_RANK if available, else cpu), cpu, cuda, cuda:1...",
                      resume_ok=True)
     num_threads: int = _f(0, "torch.set_num_threads for this run; 0 keeps torch's default", resume_ok=True)
+    # -- image augmentation --
+    crop_pad: int = _f(0, "random-shift augmentation of training images: pad each image by this many pixels "
+                          "(edge copies) and crop it back at a random offset, one offset per window; 0 disables. "
+                          "Training samples only, never evaluation (Diffusion Policy's random crop)")
 
     #: preset name -> field overrides of this class's defaults (module docstring); each subclass holds its own
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {}
@@ -153,9 +164,31 @@ class TrainConfig:
         _check(0 <= self.ema_decay < 1, "ema_decay", f"must be in [0, 1), got {self.ema_decay}")
         _check(self.ema_power >= 0, "ema_power", f"must be >= 0, got {self.ema_power}")
         for name in ("eval_every", "eval_episodes", "eval_max_steps", "ckpt_every", "keep_checkpoints",
-                     "num_threads"):
+                     "num_threads", "crop_pad"):
             _check(getattr(self, name) >= 0, name, f"must be >= 0, got {getattr(self, name)}")
         _check(self.log_every >= 1, "log_every", f"must be >= 1, got {self.log_every}")
+
+
+@dataclass
+class _ImageFields:
+    """Image-encoder fields of the networks that read pixels (teacher, Diffusion Policy); unused without pixels."""
+
+    image_encoder: str = _f("resnet18", "image backbone per camera: resnet18 (FRMD Sec. IV, ResNet-18 with GroupNorm) "
+                            "or conv (the small ConvEncoder of cpu-pixels)", choices=("resnet18", "conv"))
+    image_width: int = _f(64, "channels of the image backbone (the ResNet's first stage; every ConvEncoder layer)")
+    image_keypoints: int = _f(32, "spatial-softmax keypoints of the image backbone")
+    image_feature_dim: int = _f(128, "image features per camera and frame")
+
+    def _check_image(self):
+        for name in ("image_width", "image_keypoints", "image_feature_dim"):
+            _check(getattr(self, name) >= 1, name, f"must be >= 1, got {getattr(self, name)}")
+
+    def image_network_kwargs(self) -> dict[str, Any]:
+        """The image arguments of ``MPDDenoiser`` / ``DiffusionUnet`` from these fields (``image_feature_dim`` and
+        the ``ObservationEncoder`` options in ``encoder_kwargs``)."""
+        return {"image_feature_dim": int(self.image_feature_dim),
+                "encoder_kwargs": {"image_backbone": self.image_encoder, "base_width": int(self.image_width),
+                                   "num_keypoints": int(self.image_keypoints)}}
 
 
 @dataclass
@@ -185,7 +218,7 @@ class _ModelFields:
 
 
 @dataclass
-class TeacherConfig(_ModelFields, TrainConfig):
+class TeacherConfig(_ImageFields, _ModelFields, TrainConfig):
     """MPD teacher: the engine fields plus the denoiser and its evaluation sampler."""
 
     sigma_min: float = _f(0.05, "smallest training/sampling noise level (MPD)")
@@ -197,11 +230,13 @@ class TeacherConfig(_ModelFields, TrainConfig):
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "micro": {**_MICRO, **_MICRO_NET, "eval_num_steps": 2},
         "cpu-small": {**_CPU, **_CPU_TEACHER_NET},
+        "cpu-pixels": {**_CPU, **_CPU_TEACHER_NET, **_CPU_PIXELS},
         "paper": {**_PAPER, **_PAPER_NET, "ema_decay": 0.999}}
 
     def __post_init__(self):
         TrainConfig.__post_init__(self)
         self._check_model()
+        self._check_image()
         _check(0 < self.sigma_min < self.sigma_max, "sigma_min",
                f"must satisfy 0 < sigma_min < sigma_max, got {self.sigma_min}, {self.sigma_max}")
         _check(self.eval_num_steps >= 1, "eval_num_steps", f"must be >= 1, got {self.eval_num_steps}")
@@ -238,6 +273,8 @@ class DistillConfig(TrainConfig):
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "micro": {**_MICRO, "num_scales": 10},
         "cpu-small": {**_CPU, "steps": 2000, "lr": 1e-4, "eval_every": 500, "eval_at_start": True},
+        "cpu-pixels": {**_CPU, "steps": 2000, "lr": 1e-4, "eval_every": 500, "eval_at_start": True,
+                       "crop_pad": _CPU_PIXELS["crop_pad"]},
         "paper": {**_PAPER, "target_ema": 0.95, "eval_at_start": True}}
 
     def __post_init__(self):
@@ -252,7 +289,7 @@ class DistillConfig(TrainConfig):
 
 
 @dataclass
-class DPConfig(TrainConfig):
+class DPConfig(_ImageFields, TrainConfig):
     """Diffusion Policy baseline: the engine fields plus exactly the knobs its builder reads (no transformer
     fields: the baseline is a 1-D conv U-Net, Chi et al. 2023)."""
 
@@ -277,10 +314,12 @@ class DPConfig(TrainConfig):
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "micro": {**_MICRO, "d_model": 32, "num_train_timesteps": 10, "eval_num_steps": 2},
         "cpu-small": {**_CPU, "d_model": 128},
+        "cpu-pixels": {**_CPU, "d_model": 128, **_CPU_PIXELS},
         "paper": {**_PAPER, "d_model": 256}}
 
     def __post_init__(self):
         TrainConfig.__post_init__(self)
+        self._check_image()
         _check(self.horizon >= 1, "horizon", f"must be >= 1, got {self.horizon}")
         _check(self.frame_stack >= 1, "frame_stack", f"must be >= 1, got {self.frame_stack}")
         _check(self.d_model >= 1, "d_model", f"must be >= 1, got {self.d_model}")

@@ -39,6 +39,9 @@ Presets (:data:`SUITE_PRESETS`; stage presets from :mod:`torchrl_frmd.presets`):
 =========  ======================================================================================
 micro      seconds per task: 3 demos, micro networks (30 steps), 2 episodes of <= 40 steps, in-process
            latency with 5 calls. Tests and smoke runs only; its numbers mean nothing.
+cpu-pixels cpu-small's budget and sizes from RGB + proprioception: 100 demos recorded with ``--obs
+           proprio+pixels --image-size 64`` (the simulator's default camera), the ``cpu-pixels`` stage presets
+           (small conv encoder, 2 frames, 4 px random shifts), 40 test episodes.
 cpu-small  a small CPU: 100 demos, cpu-small stage presets with teacher 3000 steps, Diffusion Policy
            3000 (the same optimiser steps), distillation 1000 on top of the teacher; batch 128, 1 thread;
            40 test episodes, 1 training seed, isolated latency (30 + 300 calls, 1 thread). Its time per task:
@@ -96,6 +99,8 @@ class SuitePreset:
         latency_warmup, latency_iters, latency_rounds: latency protocol sizes (``docs/protocol.md`` §Timing
         procedure); latency_isolated: fresh process.
         stage_overrides: ``{"teacher"|"frmd"|"dp": {field: value}}`` on top of the stage presets.
+        obs, image_size, camera: what the demos record (``frmd collect --obs --image-size --camera``; the camera
+            ``None`` is the simulator's default); a frozen dataset (``--data-root``) must have the same ``obs``.
     """
 
     stage_preset: str
@@ -109,6 +114,9 @@ class SuitePreset:
     latency_rounds: int = 10
     latency_isolated: bool = True
     stage_overrides: dict = dataclasses.field(default_factory=dict)
+    obs: str = "state"
+    image_size: int = 84
+    camera: str | None = None
 
 
 _MICRO_STAGE = {"eval_max_steps": 40, "progress": False}
@@ -122,6 +130,11 @@ SUITE_PRESETS = {
     "cpu-small": SuitePreset("cpu-small", num_demos=100, episodes=40, seeds=(0,),
                              stage_overrides={"frmd": {"steps": 1000, "warmup_steps": 100, "eval_every": 500},
                                               "dp": {"eval_every": 1000}}),
+    # cpu-small's budget from RGB + proprioception (FRMD Sec. III-A): 64 px images of the default camera
+    "cpu-pixels": SuitePreset("cpu-pixels", num_demos=100, episodes=40, seeds=(0,), obs="proprio+pixels",
+                              image_size=64,
+                              stage_overrides={"frmd": {"steps": 1000, "warmup_steps": 100, "eval_every": 500},
+                                               "dp": {"eval_every": 1000}}),
     "paper": SuitePreset("paper", num_demos=100, episodes=20, seeds=(0, 1, 2), threads=0),
 }
 
@@ -269,8 +282,13 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
         data_dir = pathlib.Path(data_root) / task_slug(task)
         log(f"{task}: using the frozen dataset {data_dir}")
     elif not (data_dir / "metadata.json").exists():
-        log(f"{task}: collecting {preset.num_demos} demos")
-        collect_demos(task, preset.num_demos, data_dir, progress=progress, overwrite=data_dir.exists())
+        log(f"{task}: collecting {preset.num_demos} demos ({preset.obs})")
+        collect_demos(task, preset.num_demos, data_dir, progress=progress, overwrite=data_dir.exists(),
+                      obs=preset.obs, image_size=preset.image_size, camera=preset.camera)
+    recorded = json.loads((data_dir / "metadata.json").read_text()).get("obs_mode") or "state"
+    if recorded != preset.obs:
+        raise SuiteError(f"{data_dir} holds {recorded!r} observations but the preset trains on {preset.obs!r}: "
+                         "collect a dataset with that --obs, or give another --data-root")
     # -- training and evaluation per seed ---------------------------------------------------------------
     trained = suite_stages(stages)
     rows = evaluation_rows(trained)

@@ -28,8 +28,8 @@ import dataclasses
 import difflib
 from typing import Optional
 
-__all__ = ["TaskSpec", "SUITE", "get_task", "task_slug", "eval_seeds", "validation_seeds", "demo_seeds",
-           "DEMO_SEED_BASE",
+__all__ = ["TaskSpec", "SUITE", "DEFAULT_CAMERA", "get_task", "task_slug", "eval_seeds", "validation_seeds",
+           "demo_seeds", "DEMO_SEED_BASE",
            "EVAL_SEED_BASE", "VALIDATION_SEED_BASE",
            "metaworld_task_names", "maniskill_task_names", "MISSING_EXTRA", "mujoco_gl_defaults"]
 
@@ -43,6 +43,8 @@ VALIDATION_SEED_BASE = 200_000
 METAWORLD_DT = 0.0125  # frame_skip 5 x 2.5 ms (80 Hz)
 MANISKILL_DT = 0.05  # 20 Hz control
 METAWORLD_MAX_STEPS = 500
+#: the render camera of each simulator's pixel observations unless one is named (``make_env(camera=...)``)
+DEFAULT_CAMERA = {"metaworld": "corner2", "maniskill": "base_camera"}
 
 #: install hint per simulator
 MISSING_EXTRA = {

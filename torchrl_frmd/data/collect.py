@@ -20,21 +20,7 @@ successful episodes are kept; with several workers the kept set is still the fir
 seeds in seed order for deterministic experts (MetaWorld). ManiSkill's planner carries RNG state across
 episodes in one process, so its results can depend on the worker split; the seeds used are recorded.
 
-On-disk format (``format_version`` :data:`FORMAT_VERSION`), written atomically (``DIR.tmp-<writer>`` then
-``os.replace``; the writer tag names this host and process, see :mod:`torchrl_frmd.files`)::
-
-    DIR/metadata.json      task, tier, seeds, control mode, obs keys/shapes, dt, versions, checksum, norm stats
-    DIR/data/              TensorDict.memmap of the flat TED-style trajectory table, T = total steps:
-        observation (T, S) f32 raw, action (T, D) f32 env scale, ee_pos (T, 3), pixels (T, 3, h, w) u8,
-        episode (T,) i64, step (T,) i64, episode_seed (T,) i64, is_init (T, 1), env_state (T, E) (ManiSkill),
-        next/{observation, ee_pos, success, done, terminated, truncated}
-
-What may be replaced (``overwrite=True`` / ``--overwrite``, the rule of :mod:`torchrl_frmd.files`): only a
-dataset this project wrote (its ``metadata.json`` carries the dataset marker ``"written_by": "torchrl_frmd",
-"contents": "dataset"``, or has the full layout of an older one) or a partial one (a ``*.tmp-*`` directory),
-holding nothing but ``data/`` and ``metadata.json``, and below ``data/`` nothing its checksum does not list.
-Anything else is refused, naming what is there (a training run directory: its own message). ``.`` is never an
-``--out``, even empty (the dataset is renamed into place). Orphans of ``DIR`` (``DIR.tmp-*``/``DIR.old-*``) are removed.
+On-disk format and what may be replaced: :mod:`torchrl_frmd.data.store`.
 
 Ctrl-C or SIGTERM: the current episode is finished (a second signal, or any with several workers, abandons the
 episodes in progress), then the demos so far are written as a valid dataset with ``"interrupted": true`` when
@@ -44,14 +30,13 @@ episodes in progress), then the demos so far are written as a valid dataset with
 from __future__ import annotations
 
 import argparse
+import atexit
 import contextlib
 import datetime
-import hashlib
 import json
 import multiprocessing as mp
 from concurrent.futures import ProcessPoolExecutor
 import os
-import shutil
 import sys
 import time
 import warnings
@@ -59,25 +44,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tensordict import TensorDict
 
-from torchrl_frmd.checkpoint import is_run_dir
 from torchrl_frmd.envs import make_env
+from torchrl_frmd.data.store import (check_out_dir, episodes_to_tensordict, package_versions, remove_orphans,
+                                     write_dataset)
 from torchrl_frmd.envs.common import stack_steps, step_record
-from torchrl_frmd.files import (WRITTEN_BY, describe_entries, is_orphan, marker, project_contents, read_json_object,
-                                writer_of, writer_tag)
 from torchrl_frmd.interrupt import children_ignore_sigint, exit_code, signal_point, sigint_guard
-from torchrl_frmd.normalize import Normalizer
-from torchrl_frmd.tasks import DEMO_SEED_BASE, EVAL_SEED_BASE, TaskSpec, get_task
+from torchrl_frmd.keys import OBS_MODES
+from torchrl_frmd.tasks import DEFAULT_CAMERA, DEMO_SEED_BASE, EVAL_SEED_BASE, TaskSpec, get_task
 
-__all__ = ["collect_demos", "cli", "FORMAT_VERSION", "content_checksum", "file_checksums", "write_dataset",
-           "run_expert_episode", "CollectionShortfall", "CollectionInterrupted", "is_project_dataset",
-           "check_out_dir", "foreign_entries", "WRITTEN_BY", "package_versions", "table_metadata"]
-
-FORMAT_VERSION = 1
-#: the only entries of a dataset directory
-DATASET_ENTRIES = frozenset({"data", "metadata.json"})
-
+__all__ = ["collect_demos", "cli", "run_expert_episode", "CollectionShortfall", "CollectionInterrupted"]
 
 class CollectionInterrupted(KeyboardInterrupt):
     """Ctrl-C during :func:`collect_demos`; ``path`` is the dataset written from the demos so far, or ``None``.
@@ -100,23 +76,31 @@ class CollectionShortfall(RuntimeWarning):
 
 
 # -------------------------------------------------------------------------------------------------- experts
-_WORKER_CACHE: dict = {}
+_WORKER_CACHE: dict = {}  # this process's expert env, reused across episodes (one key at a time)
 
 
-def _worker_env(task: TaskSpec, obs: str, max_steps: int, image_size: int):
-    key = (task.task_id, task.control_mode, obs, max_steps, image_size)
+def _close_worker_envs() -> None:
+    while _WORKER_CACHE:
+        _WORKER_CACHE.popitem()[1].close(raise_if_closed=False)
+
+
+def _worker_env(task: TaskSpec, obs: str, max_steps: int, image_size: int, camera: str | None):
+    key = (task.task_id, task.control_mode, obs, max_steps, image_size, camera)
     if key not in _WORKER_CACHE:
-        _WORKER_CACHE.clear()
-        _WORKER_CACHE[key] = make_env(task, obs=obs, max_steps=max_steps, image_size=image_size,
+        _close_worker_envs()
+        _WORKER_CACHE[key] = make_env(task, obs=obs, max_steps=max_steps, image_size=image_size, camera=camera,
                                       terminate_on_success=False, frame_stack=1)
     return _WORKER_CACHE[key]
 
 
+atexit.register(_close_worker_envs)  # the simulator and its renderer close before interpreter exit
+
+
 def run_expert_episode(task: TaskSpec, seed: int, *, obs: str = "state", max_steps: int | None = None,
-                       extra_steps: int = 0, image_size: int = 84) -> dict | None:
+                       extra_steps: int = 0, image_size: int = 84, camera: str | None = None) -> dict | None:
     """One expert episode at episode seed ``seed``; returns per-step numpy arrays, or ``None`` on failure."""
     max_steps = int(max_steps or task.max_steps)
-    env = _worker_env(task, obs, max_steps, image_size)
+    env = _worker_env(task, obs, max_steps, image_size, camera)
     if task.simulator == "metaworld":
         return _metaworld_episode(env, task, seed, max_steps, extra_steps)
     if task.simulator == "maniskill":
@@ -156,232 +140,20 @@ def _metaworld_episode(env, task: TaskSpec, seed: int, max_steps: int, extra_ste
 
 
 def _episode_job(args):
-    task, seed, obs, max_steps, extra_steps, image_size = args
+    task, seed, obs, max_steps, extra_steps, image_size, camera = args
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     ep = run_expert_episode(task, seed, obs=obs, max_steps=max_steps, extra_steps=extra_steps,
-                            image_size=image_size)
+                            image_size=image_size, camera=camera)
     return seed, ep, time.perf_counter() - t0
-
-
-# --------------------------------------------------------------------------------------------------- format
-def episodes_to_tensordict(episodes: list[dict]) -> TensorDict:
-    """Concatenate per-episode arrays into the flat TED-style table (module docstring)."""
-    cols: dict = {}
-    for e, ep in enumerate(episodes):
-        n = len(ep["action"])
-        done = np.zeros((n, 1), dtype=bool)
-        done[-1] = True
-        is_init = np.zeros((n, 1), dtype=bool)
-        is_init[0] = True
-        per = {"action": ep["action"], "ee_pos": ep["ee_pos"], "episode": np.full(n, e, dtype=np.int64),
-               "step": np.arange(n, dtype=np.int64), "episode_seed": np.full(n, ep["seed"], dtype=np.int64),
-               "is_init": is_init, ("next", "ee_pos"): ep["next_ee_pos"],
-               ("next", "success"): ep["next_success"], ("next", "done"): done,
-               ("next", "terminated"): ep["next_terminated"] | (done & ep["next_success"]),
-               ("next", "truncated"): done & ~ep["next_success"]}
-        for key in ("observation", "pixels"):
-            if key in ep:
-                per[key] = ep[key]
-        if "next_observation" in ep:
-            per[("next", "observation")] = ep["next_observation"]
-        if "env_state" in ep:
-            per["env_state"] = ep["env_state"]
-        for k, v in per.items():
-            cols.setdefault(k, []).append(np.asarray(v))
-    flat = {k: torch.from_numpy(np.concatenate(v)) for k, v in cols.items()}
-    total = flat["action"].shape[0]
-    for k in ("action", "ee_pos", ("next", "ee_pos"), "observation", ("next", "observation"), "env_state"):
-        if k in flat:
-            flat[k] = flat[k].float()
-    return TensorDict(flat, batch_size=[total])
-
-
-def content_checksum(data_dir: str | Path) -> str:
-    """sha256 over every file below ``data_dir`` (relative path + bytes, sorted by path)."""
-    data_dir = Path(data_dir)
-    h = hashlib.sha256()
-    for path in sorted(p for p in data_dir.rglob("*") if p.is_file()):
-        h.update(str(path.relative_to(data_dir)).encode())
-        with open(path, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-    return h.hexdigest()
-
-
-def file_checksums(data_dir: str | Path) -> dict[str, str]:
-    """sha256 of each file below ``data_dir``, keyed by relative path (to name corrupt files)."""
-    data_dir = Path(data_dir)
-    out = {}
-    for path in sorted(p for p in data_dir.rglob("*") if p.is_file()):
-        out[str(path.relative_to(data_dir))] = hashlib.sha256(path.read_bytes()).hexdigest()
-    return out
-
-
-def package_versions() -> dict:
-    """Versions of Python and of the packages a dataset depends on (its ``metadata["versions"]``)."""
-    import importlib.metadata as md
-
-    out = {"python": sys.version.split()[0]}
-    for pkg in ("torch", "torchrl", "tensordict", "numpy", "metaworld", "mujoco", "mani-skill", "sapien",
-                "mplib", "torchrl-frmd"):
-        try:
-            out[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            pass
-    return out
-
-
-def table_metadata(data: TensorDict, metadata: dict) -> dict:
-    """``metadata`` plus what the table fixes: normaliser, step count, format version, dataset marker (no checksum)."""
-    obs = data["observation"] if "observation" in data.keys() else torch.zeros(data.shape[0], 1)
-    norm = Normalizer.from_data(obs, data["action"])
-    return {**metadata, "normalizer": {k: v.tolist() for k, v in norm.state_dict().items()},
-            "num_steps": int(data.shape[0]), "format_version": FORMAT_VERSION, **marker("dataset")}
-
-
-def write_dataset(out_dir: str | Path, data: TensorDict, metadata: dict, *, overwrite: bool = False) -> Path:
-    """Write ``data`` (memmap) + ``metadata.json`` into ``out_dir`` atomically.
-
-    Everything goes into a sibling ``<out_dir>.tmp-<writer>`` first; ``metadata.json`` (with the content checksum
-    and normalisation statistics) is written last, then the directory is renamed into place. On any error the
-    temp dir is removed and ``out_dir`` is untouched. ``overwrite`` replaces only what :func:`check_out_dir`
-    allows (a dataset this project wrote); the check is repeated right before the swap.
-    """
-    out_dir = Path(os.path.abspath(out_dir))
-    check_out_dir(out_dir, overwrite)
-    _remove_orphans(out_dir)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tag = writer_tag()
-    tmp = out_dir.parent / f"{out_dir.name}.tmp-{tag}"
-    old = out_dir.parent / f"{out_dir.name}.old-{tag}"
-    try:
-        tmp.mkdir()
-        data.memmap(tmp / "data")
-        meta = table_metadata(data, metadata)
-        meta["checksum"] = {"algorithm": "sha256", "data": content_checksum(tmp / "data"),
-                            "files": file_checksums(tmp / "data")}
-        with open(tmp / "metadata.json", "w") as f:
-            json.dump(meta, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        check_out_dir(out_dir, overwrite)  # again: a collection takes long, the directory may have changed
-        if out_dir.exists():  # an empty directory, or overwrite=True on our own dataset: move it aside, swap
-            os.replace(out_dir, old)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if old.exists() and not out_dir.exists():  # interrupted between the two renames: put it back
-            os.replace(old, out_dir)
-        raise
-    return out_dir
-
-
-def is_project_dataset(path: str | os.PathLike) -> bool:
-    """Whether ``path`` holds a dataset this project wrote (:func:`torchrl_frmd.files.project_contents`: its
-    ``metadata.json`` carries the dataset marker, or has every entry an older :func:`write_dataset` wrote)."""
-    return project_contents(path) == "dataset"
-
-
-def foreign_entries(path: str | os.PathLike) -> list[str]:
-    """The entries of a dataset directory its writer did not write: anything beside ``data/`` and
-    ``metadata.json``, and every file below ``data/`` that its ``metadata.json`` checksum does not list."""
-    path = Path(path)
-    extra = sorted(e.name + ("/" if e.is_dir() else "") for e in path.iterdir() if e.name not in DATASET_ENTRIES)
-    data = path / "data"
-    if data.is_dir() and not data.is_symlink():
-        checksum = (read_json_object(path / "metadata.json") or {}).get("checksum")
-        listed = (checksum.get("files") if isinstance(checksum, dict) else None) or {}
-        extra += sorted(f"data/{p.relative_to(data)}" for p in data.rglob("*")
-                        if (p.is_file() or p.is_symlink()) and str(p.relative_to(data)) not in listed)
-    elif data.exists():
-        extra.append("data (not a directory)")
-    return extra
-
-
-def check_out_dir(out_dir: str | os.PathLike, overwrite: bool) -> None:
-    """Raise ``FileExistsError`` unless ``out_dir`` may receive a dataset (module docstring: what may be replaced).
-
-    Free: a missing or empty directory (not the current one: the dataset is renamed into place, which would pull
-    the directory away from under the shell). With ``overwrite``: also a dataset this project wrote, or a partial
-    one (``*.tmp-*``), when it holds nothing its writer did not write (:func:`foreign_entries`). Never: a file, a
-    symbolic link, the current directory or one above it, a training run, or anything else -- the message names
-    what is there and suggests nothing that would delete it.
-    """
-    out_dir = Path(os.path.abspath(out_dir))
-    if out_dir.is_symlink():
-        raise FileExistsError(f"{out_dir} is a symbolic link; write the dataset to a real directory")
-    if not out_dir.exists():
-        return
-    if not out_dir.is_dir():
-        raise FileExistsError(f"{out_dir} exists and is not a directory")
-    cwd = Path(os.getcwd())
-    if cwd == out_dir or out_dir in cwd.parents:
-        raise FileExistsError(f"{out_dir} is the current directory (or holds it): the dataset is renamed into place, "
-                              f"which would replace the shell's directory; give a new directory name, e.g. --out "
-                              f"{Path(os.path.relpath(out_dir / 'data', cwd))}")
-    entries = {e.name for e in out_dir.iterdir()}
-    if not entries:
-        return
-    if is_run_dir(out_dir):
-        raise FileExistsError(f"{out_dir} is a training run directory ({describe_entries(out_dir)}), not a dataset; "
-                              f"it is never replaced: choose another --out directory")
-    ours = is_project_dataset(out_dir) or (".tmp-" in out_dir.name and entries <= DATASET_ENTRIES)
-    if not ours:
-        raise FileExistsError(f"{out_dir} is not empty and is not a dataset written by torchrl_frmd (it holds: "
-                              f"{describe_entries(out_dir)}); --overwrite only replaces such datasets, so it is left "
-                              f"untouched: choose another --out directory")
-    extra = foreign_entries(out_dir) if is_project_dataset(out_dir) else []
-    if extra:
-        raise FileExistsError(f"{out_dir} holds a torchrl_frmd dataset plus files it did not write "
-                              f"({', '.join(extra[:8])}{' ...' * (len(extra) > 8)}); move them out before replacing "
-                              f"it, or choose another --out directory")
-    if not overwrite:
-        meta = read_json_object(out_dir / "metadata.json") or {}
-        what = (f" ({meta.get('task', '?')}, {meta.get('num_episodes', '?')} demos"
-                f"{', interrupted' if meta.get('interrupted') else ''})") if meta else ""
-        raise FileExistsError(f"{out_dir} already holds a dataset{what}; pass overwrite=True (--overwrite) to replace "
-                              f"it, or choose another --out directory")
-
-
-def _remove_orphans(out_dir: Path) -> list[Path]:
-    """Remove ``<out_dir>.tmp-*`` / ``.old-*`` siblings whose writer is gone; report them (and untagged ones)."""
-    parent, name = out_dir.parent, out_dir.name
-    if not parent.is_dir():
-        return []
-    removed = []
-    for entry in sorted(parent.iterdir()):
-        kind = "tmp" if entry.name.startswith(f"{name}.tmp-") else "old" if entry.name.startswith(f"{name}.old-") \
-            else None
-        if kind is None or not entry.is_dir() or entry.is_symlink():
-            continue
-        if writer_of(entry.name) is None:
-            print(f"note: {entry} looks like a temporary of an older torchrl_frmd without a writer tag; it is not "
-                  f"removed automatically (delete it yourself if no collection into {out_dir} is running)",
-                  file=sys.stderr)
-            continue
-        if not is_orphan(entry.name):
-            continue  # a live writer, or another host's
-        if kind == "old" and not out_dir.exists():
-            print(f"note: {entry} holds the previous dataset of {out_dir}, whose replacement was interrupted; it is "
-                  f"left for you to rename back", file=sys.stderr)
-            continue
-        shutil.rmtree(entry, ignore_errors=True)
-        what = "an interrupted collection" if kind == "tmp" else "an interrupted replacement"
-        print(f"removed {entry}: a temporary of {what} whose process (pid {writer_of(entry.name)[1]}) is gone",
-              file=sys.stderr)
-        removed.append(entry)
-    return removed
 
 
 # ----------------------------------------------------------------------------------------------- collection
 def collect_demos(task: str | TaskSpec, num_demos: int, out_dir: str | Path, *, obs: str = "state",
                   workers: int = 1, max_attempts: int | None = None, seed_base: int = DEMO_SEED_BASE,
                   progress: bool = True, max_steps: int | None = None, extra_steps: int = 0,
-                  image_size: int = 84, control_mode: str | None = None, overwrite: bool = False,
+                  image_size: int = 84, camera: str | None = None, control_mode: str | None = None,
+                  overwrite: bool = False,
                   keep_on_interrupt: bool = False) -> Path:
     """Collect ``num_demos`` successful expert episodes of ``task`` into ``out_dir``.
 
@@ -389,8 +161,9 @@ def collect_demos(task: str | TaskSpec, num_demos: int, out_dir: str | Path, *, 
         task: task id or spec.
         num_demos: successful episodes to keep.
         out_dir: dataset directory (must not exist or be empty unless ``overwrite``).
-        obs: ``"state"``, ``"pixels"`` or ``"state+pixels"`` (state is always needed by MetaWorld's expert
-            and is recorded for ``"pixels"`` too when the simulator gives it cheaply).
+        obs: an observation mode of :data:`~torchrl_frmd.keys.OBS_MODES` (``"proprio+pixels"``: RGB images and
+            the robot's proprioception, no object or goal state). MetaWorld's scripted expert reads the full state
+            whatever is recorded; for ``"pixels"`` the state is recorded too (it is tiny).
         workers: parallel processes.
         max_attempts: episode budget; default ``3 * num_demos + 20``. Stops early with a report and keeps what
             it got (``metadata["complete"] = False``) when the expert cannot reach ``num_demos``.
@@ -399,6 +172,8 @@ def collect_demos(task: str | TaskSpec, num_demos: int, out_dir: str | Path, *, 
         max_steps: episode limit (default the task's).
         extra_steps: steps recorded after the first success.
         image_size: render size for pixels.
+        camera: render camera for pixels (default :data:`~torchrl_frmd.tasks.DEFAULT_CAMERA` of the simulator);
+            recorded in the metadata, so a policy trained on the data is evaluated from the same camera.
         control_mode: ManiSkill controller (default ``pd_joint_pos``).
         overwrite: replace ``out_dir`` when it holds a dataset this project wrote (:func:`check_out_dir`).
         keep_on_interrupt: on Ctrl-C, write the demos collected so far (``metadata["interrupted"] = True``)
@@ -427,7 +202,7 @@ def collect_demos(task: str | TaskSpec, num_demos: int, out_dir: str | Path, *, 
         raise ValueError(f"workers must be >= 1, got {workers}")
     out_dir = Path(os.path.abspath(out_dir))
     check_out_dir(out_dir, overwrite)
-    _remove_orphans(out_dir)
+    remove_orphans(out_dir)
     record_obs = obs
     if spec.simulator == "metaworld" and obs == "pixels":
         record_obs = "state+pixels"  # the scripted expert reads the state; keep it (it is tiny)
@@ -437,12 +212,13 @@ def collect_demos(task: str | TaskSpec, num_demos: int, out_dir: str | Path, *, 
     if seed_base < 0 or seeds[-1] >= EVAL_SEED_BASE:
         raise ValueError(f"demo seeds [{seed_base}, {seed_base + max_attempts}) would reach the evaluation seeds "
                          f"(>= {EVAL_SEED_BASE})")
-    jobs = [(spec, s, record_obs, max_steps, extra_steps, image_size) for s in seeds]
+    jobs = [(spec, s, record_obs, max_steps, extra_steps, image_size, camera) for s in seeds]
 
     with sigint_guard() as guard:
         episodes, failed, attempts, interrupted, t0, ep_time = _run_episodes(jobs, spec, num_demos, workers,
                                                                              progress, guard)
         info = dict(obs=obs, record_obs=record_obs, max_steps=max_steps, image_size=image_size,
+                    camera=camera or DEFAULT_CAMERA[spec.simulator],
                     extra_steps=extra_steps, seed_base=seed_base, workers=workers, wall=time.perf_counter() - t0,
                     ep_time=ep_time)
         if interrupted:
@@ -547,6 +323,7 @@ def _dataset(spec: TaskSpec, episodes: list, failed: list, attempts: int, num_de
         "shapes": shapes, "obs_dim": int(data["observation"].shape[-1]) if "observation" in data.keys() else None,
         "action_dim": int(data["action"].shape[-1]),
         "image_size": info["image_size"] if "pixels" in record_obs else None,
+        "camera": info["camera"] if "pixels" in record_obs else None,
         "num_episodes": len(episodes), "num_requested": num_demos, "complete": len(episodes) >= num_demos,
         "interrupted": False, "episode_lengths": lengths, "expert": spec.expert, "extra_steps": info["extra_steps"],
         "seeds": {"demo": [int(e["seed"]) for e in episodes], "failed": failed, "seed_base": info["seed_base"],
@@ -568,13 +345,17 @@ def cli(argv: list[str] | None = None) -> int:
     p.add_argument("--task", required=True, help="task id, e.g. metaworld/drawer-open-v3 or maniskill/PlugCharger-v1")
     p.add_argument("--num-demos", type=int, default=100)
     p.add_argument("--out", required=True, help="output dataset directory")
-    p.add_argument("--obs", default="state", choices=["state", "pixels", "state+pixels"])
+    p.add_argument("--obs", default="state", choices=OBS_MODES,
+                   help="what the policy will see: state (privileged simulator state), proprio (the robot's own "
+                        "sensing), either with +pixels (RGB images), or pixels")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--max-attempts", type=int, default=None, help="episode budget (default 3*num_demos+20)")
     p.add_argument("--seed-base", type=int, default=DEMO_SEED_BASE)
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--extra-steps", type=int, default=0, help="steps recorded after the first success")
     p.add_argument("--image-size", type=int, default=84)
+    p.add_argument("--camera", default=None, help="render camera (default: corner2 on MetaWorld, base_camera on "
+                                                  "ManiSkill); recorded in the dataset's metadata")
     p.add_argument("--control-mode", default=None, help="ManiSkill controller (default pd_joint_pos)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace --out when it holds a dataset written by frmd collect (nothing else is replaced)")
@@ -583,7 +364,8 @@ def cli(argv: list[str] | None = None) -> int:
     try:
         out = collect_demos(a.task, a.num_demos, a.out, obs=a.obs, workers=a.workers, max_attempts=a.max_attempts,
                             seed_base=a.seed_base, progress=not a.no_progress, max_steps=a.max_steps,
-                            extra_steps=a.extra_steps, image_size=a.image_size, control_mode=a.control_mode,
+                            extra_steps=a.extra_steps, image_size=a.image_size, camera=a.camera,
+                            control_mode=a.control_mode,
                             overwrite=a.overwrite, keep_on_interrupt=True)
     except (ValueError, ImportError, FileExistsError, RuntimeError) as err:
         print(f"frmd collect: error: {err}", file=sys.stderr)

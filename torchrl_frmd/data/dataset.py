@@ -35,9 +35,10 @@ from torchrl.data.replay_buffers.samplers import Sampler
 
 from torchrl_frmd import keys as K
 from torchrl_frmd.checkpoint import CHECKPOINT_DIR, is_run_dir
-from torchrl_frmd.data.collect import FORMAT_VERSION, content_checksum, file_checksums, table_metadata, write_dataset
+from torchrl_frmd.data.store import FORMAT_VERSION, content_checksum, file_checksums, table_metadata, write_dataset
 from torchrl_frmd.data.info import DatasetInfo
 from torchrl_frmd.data.steps import steps_metadata, steps_to_table
+from torchrl_frmd.keys import is_proprio
 from torchrl_frmd.files import describe_entries, describe_path, project_contents
 from torchrl_frmd.normalize import Normalizer, init_conditions
 from torchrl_frmd.prodmp import ProDMPDecoder
@@ -49,7 +50,7 @@ __all__ = ["DemoDataset", "ShardSampler", "load_demos", "window_indices", "Datas
 
 #: keywords of :meth:`DemoDataset.from_tensordict` that go to the dataset, not into the metadata
 _WINDOW_ARGS = frozenset({"batch_size", "horizon", "frame_stack", "sampler", "rank", "world_size", "seed", "verify",
-                          "normalizer", "use_pixels", "transform", "prefetch", "pin_memory"})
+                          "normalizer", "use_pixels", "transform", "image_transform", "prefetch", "pin_memory"})
 
 
 class DatasetError(ValueError):
@@ -277,11 +278,14 @@ class DemoDataset(BaseDatasetExperienceReplay):
         info: the :class:`~torchrl_frmd.data.info.DatasetInfo` of the windows (task, dims, dt, obs mode, image
             shape, frame stack, horizon), read once here.
         use_pixels: include ``"pixels"`` windows (default: when the dataset has them).
+        image_transform: applied to every sampled batch once its ``"pixels"`` are gathered (the images are read
+            at sample time, after the replay buffer's ``transform``), e.g.
+            :class:`~torchrl_frmd.data.augment.RandomShift`: training-time augmentation, never seen by an env.
         transform, prefetch, pin_memory: forwarded to the replay buffer.
 
     Examples:
         >>> import tempfile, torch
-        >>> from torchrl_frmd.data.collect import episodes_to_tensordict, write_dataset
+        >>> from torchrl_frmd.data.store import episodes_to_tensordict, write_dataset
         >>> eps = [{"action": torch.randn(n, 2).numpy(), "observation": torch.randn(n, 5).numpy(),
         ...         "next_observation": torch.randn(n, 5).numpy(), "ee_pos": torch.zeros(n, 3).numpy(),
         ...         "next_ee_pos": torch.zeros(n, 3).numpy(),
@@ -302,7 +306,7 @@ class DemoDataset(BaseDatasetExperienceReplay):
     def __init__(self, path: str | Path, *, batch_size: int = 256, horizon: int = 12, frame_stack: int = 3,
                  sampler: Sampler | None = None, rank: int = 0, world_size: int = 1, seed: int | None = None,
                  verify: bool = True, normalizer: Normalizer | None = None, use_pixels: bool | None = None,
-                 transform=None, prefetch: int | None = None, pin_memory: bool = False):
+                 transform=None, image_transform=None, prefetch: int | None = None, pin_memory: bool = False):
         if not isinstance(path, (str, os.PathLike)):
             raise TypeError(f"DemoDataset(path) reads a dataset directory (frmd collect --out DIR), got a "
                             f"{type(path).__name__}; for a TensorDict of steps use DemoDataset.from_tensordict(steps, "
@@ -311,7 +315,7 @@ class DemoDataset(BaseDatasetExperienceReplay):
         raw, meta = load_demos(self.root, verify=verify)
         self._setup(raw, meta, batch_size=batch_size, horizon=horizon, frame_stack=frame_stack, sampler=sampler,
                     rank=rank, world_size=world_size, seed=seed, normalizer=normalizer, use_pixels=use_pixels,
-                    transform=transform, prefetch=prefetch, pin_memory=pin_memory)
+                    transform=transform, image_transform=image_transform, prefetch=prefetch, pin_memory=pin_memory)
 
     @classmethod
     def from_tensordict(cls, steps: TensorDictBase, *, task: str, out: str | Path | None = None,
@@ -320,7 +324,7 @@ class DemoDataset(BaseDatasetExperienceReplay):
 
         The steps become the table ``frmd collect`` writes, with its metadata and normaliser, so the windows are
         those of a collected dataset of the same steps. With ``out`` the table is written there in the on-disk
-        format (atomically, :func:`~torchrl_frmd.data.collect.write_dataset`; ``overwrite`` as in ``frmd
+        format (atomically, :func:`~torchrl_frmd.data.store.write_dataset`; ``overwrite`` as in ``frmd
         collect``) and loaded back, checksum included; without it the dataset stays in memory (``root`` is
         ``None`` and its metadata has no checksum, there being no files to check).
 
@@ -358,7 +362,7 @@ class DemoDataset(BaseDatasetExperienceReplay):
     def _setup(self, raw: TensorDict, meta: dict, *, batch_size: int = 256, horizon: int = 12,
                frame_stack: int = 3, sampler: Sampler | None = None, rank: int = 0, world_size: int = 1,
                seed: int | None = None, normalizer: Normalizer | None = None, use_pixels: bool | None = None,
-               transform=None, prefetch: int | None = None, pin_memory: bool = False) -> None:
+               transform=None, image_transform=None, prefetch: int | None = None, pin_memory: bool = False) -> None:
         """Precompute the windows of the table ``raw`` and build the replay buffer on them."""
         if horizon < 1 or frame_stack < 1:
             raise ValueError(f"horizon and frame_stack must be >= 1, got {horizon}, {frame_stack}")
@@ -374,6 +378,7 @@ class DemoDataset(BaseDatasetExperienceReplay):
             raise DatasetError(f"{self.root or 'the steps'} has no pixels (obs_mode {meta.get('obs_mode')!r})")
         self.use_pixels = has_pixels if use_pixels is None else bool(use_pixels)
         self._pixels = raw["pixels"] if self.use_pixels else None
+        self.image_transform = image_transform
 
         obs_idx, act_idx, is_pad, prev_idx, num_prev, step = window_indices(raw["episode"], frame_stack, horizon)
         actions_n = normalizer.normalize_action(raw["action"].float())  # (T, D)
@@ -389,7 +394,8 @@ class DemoDataset(BaseDatasetExperienceReplay):
         data = TensorDict(windows, batch_size=[raw.shape[0]])
         mode = meta.get("obs_mode") or "state"
         if not self.use_pixels and "pixels" in mode and has_state:
-            mode = "state"  # pixels recorded but not windowed: the windows carry state only
+            # pixels recorded but not windowed: the windows carry the state (or proprioception) only
+            mode = "state" if mode == "pixels" else mode.replace("+pixels", "")
         self.info = DatasetInfo.from_metadata({**meta, "obs_mode": mode}, normalizer=normalizer, horizon=horizon,
                                               frame_stack=frame_stack)
         if sampler is None:
@@ -397,6 +403,18 @@ class DemoDataset(BaseDatasetExperienceReplay):
         self.rank, self.world_size = rank, world_size
         super().__init__(storage=TensorStorage(data), sampler=sampler, writer=ImmutableDatasetWriter(),
                          batch_size=batch_size, transform=transform, prefetch=prefetch, pin_memory=pin_memory)
+
+    @property
+    def image_transform(self):
+        """The transform of every sampled batch's gathered ``"pixels"`` (``image_transform`` argument); settable."""
+        return self._image_transform
+
+    @image_transform.setter
+    def image_transform(self, transform) -> None:
+        if transform is not None and not self.use_pixels:
+            raise DatasetError(f"image_transform={transform!r} needs pixels, but the windows of "
+                               f"{self.root or 'the steps'} carry none (obs_mode {self._meta.get('obs_mode')!r})")
+        self._image_transform = transform
 
     # -- BaseDatasetExperienceReplay --------------------------------------------------------------------
     @property
@@ -416,6 +434,9 @@ class DemoDataset(BaseDatasetExperienceReplay):
         td = out[0] if return_info else out
         if self.use_pixels and "pixels_index" in td.keys():
             td.set(K.PIXELS, self._pixels[td.get("pixels_index")])  # (B, m, 3, h, w) uint8
+            if self.image_transform is not None:
+                td = self.image_transform(td)
+                out = (td, out[1]) if return_info else td
         return out
 
     def extend(self, data, *args, **kwargs):
@@ -445,7 +466,8 @@ class DemoDataset(BaseDatasetExperienceReplay):
             raise DatasetError(f"{meta_file}: 'task' = {task!r} is not a task this torchrl_frmd can roll out ({e})"
                                f"{tail}") from None
         raw = self._raw
-        have = {"obs_dim": raw["observation"].shape[-1] if "observation" in raw.keys() else None,
+        privileged = "observation" in raw.keys() and not is_proprio(self._meta.get("obs_mode"))
+        have = {"obs_dim": raw["observation"].shape[-1] if privileged else None,  # the task's size is the state's
                 "action_dim": raw["action"].shape[-1]}
         bad = [f"{n}: the task has {getattr(spec, n)}, the data {have[n]}" for n in have
                if getattr(spec, n) is not None and have[n] is not None and int(getattr(spec, n)) != int(have[n])]

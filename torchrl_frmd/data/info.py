@@ -23,24 +23,9 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
-__all__ = ["DatasetInfo", "OBS_MODES", "parse_obs_mode"]
+from torchrl_frmd.keys import image_shape_of, observation_setup, parse_obs_mode
 
-#: observation modes of a dataset / env: what the policy reads
-OBS_MODES = ("state", "pixels", "state+pixels")
-
-
-def parse_obs_mode(mode: str | None) -> tuple[bool, bool]:
-    """``(use_state, use_pixels)`` of an observation mode (``None`` means ``"state"``).
-
-    Examples:
-        >>> parse_obs_mode("state+pixels")
-        (True, True)
-    """
-    mode = mode or "state"
-    if mode not in OBS_MODES:
-        raise ValueError(f"unknown observation mode {mode!r}; expected one of {OBS_MODES}")
-    return "state" in mode, "pixels" in mode
-
+__all__ = ["DatasetInfo"]
 
 @dataclasses.dataclass(frozen=True)
 class DatasetInfo:
@@ -50,8 +35,9 @@ class DatasetInfo:
         task: task id (``"metaworld/drawer-open-v3"``); ``None`` for datasets of no registered task.
         obs_dim: S, the state-observation size. action_dim: D.
         dt: control period (s).
-        obs_mode: ``"state"``, ``"pixels"`` or ``"state+pixels"``.
+        obs_mode: one of :data:`~torchrl_frmd.keys.OBS_MODES` (``"state"``, ``"proprio+pixels"``, ...).
         image_shape: ``(3, h, w)`` of the pixel observations (``None`` without pixels).
+        camera: the camera the pixels come from (``None`` without pixels or when not recorded).
         frame_stack: m, observation frames per window. horizon: H, the chunk length of the windows.
     """
 
@@ -61,6 +47,7 @@ class DatasetInfo:
     dt: float | None = None
     obs_mode: str = "state"
     image_shape: tuple[int, int, int] | None = None
+    camera: str | None = None
     frame_stack: int | None = None
     horizon: int | None = None
 
@@ -90,20 +77,29 @@ class DatasetInfo:
             raise ValueError(f"dataset metadata says obs_dim={obs_dim}, action_dim={action_dim} but its normalizer "
                              f"has {normalizer.obs_dim}, {normalizer.action_dim}")
         mode = md.get("obs_mode") or "state"
-        image = None
-        if parse_obs_mode(mode)[1]:
-            shapes = md.get("shapes") or {}
-            if "pixels" in shapes:
-                image = tuple(int(s) for s in shapes["pixels"])[-3:]
-            elif md.get("image_size") is not None:
-                image = (3, int(md["image_size"]), int(md["image_size"]))
+        image = image_shape_of(md)
         horizon = horizon if horizon is not None else md.get("horizon")
         frame_stack = frame_stack if frame_stack is not None else md.get("frame_stack")
         return cls(task=md.get("task"), obs_dim=None if obs_dim is None else int(obs_dim),
                    action_dim=None if action_dim is None else int(action_dim),
                    dt=None if md.get("dt") is None else float(md["dt"]), obs_mode=mode, image_shape=image,
+                   camera=md.get("camera") if image is not None else None,
                    frame_stack=None if frame_stack is None else int(frame_stack),
                    horizon=None if horizon is None else int(horizon))
+
+    @property
+    def env_kwargs(self) -> dict[str, Any]:
+        """The :func:`torchrl_frmd.envs.make_env` arguments that reproduce these observations online: ``obs``, and
+        with pixels ``image_size`` and ``camera`` (when recorded). A policy trained here is evaluated in that env.
+
+        Examples:
+            >>> DatasetInfo(obs_mode="proprio+pixels", image_shape=(3, 64, 64), camera="corner2").env_kwargs
+            {'obs': 'proprio+pixels', 'image_size': 64, 'camera': 'corner2'}
+        """
+        meta: dict[str, Any] = {"obs_mode": self.obs_mode, "camera": self.camera}
+        if self.image_shape is not None:
+            meta["shapes"] = {"pixels": list(self.image_shape)}
+        return observation_setup(meta)
 
     @classmethod
     def of(cls, dataset: Any) -> "DatasetInfo":
@@ -118,8 +114,8 @@ class DatasetInfo:
         """Raise ``ValueError`` when a stage config cannot train on this dataset (before anything is built).
 
         Checks that the dims and ``dt`` are known (the state size only when the mode reads state), that pixel
-        data has an image shape, and that the config's ``frame_stack`` / ``horizon`` (when it has them) equal
-        the dataset windows'.
+        data has an image shape, that image augmentation (``crop_pad``) is asked for only with pixels, and that the
+        config's ``frame_stack`` / ``horizon`` (when it has them) equal the dataset windows'.
         """
         missing = [n for n, v in (("obs_dim", self.obs_dim if self.use_state else 0),
                                   ("action_dim", self.action_dim), ("dt", self.dt)) if v is None]
@@ -127,6 +123,12 @@ class DatasetInfo:
             raise ValueError(f"the dataset does not give {', '.join(missing)} (metadata.json or its normaliser)")
         if self.use_pixels and self.image_shape is None:
             raise ValueError("the dataset has pixels but its metadata gives neither shapes['pixels'] nor image_size")
+        pad = getattr(cfg, "crop_pad", 0)
+        if pad and not self.use_pixels:
+            raise ValueError(f"crop_pad={pad} shifts images, but the dataset has none (obs_mode {self.obs_mode!r}); "
+                             "collect with --obs proprio+pixels, or pass --crop-pad 0")
+        if pad and self.image_shape is not None and 2 * pad >= min(self.image_shape[-2:]):
+            raise ValueError(f"crop_pad={pad} is too large for {self.image_shape[-2]}x{self.image_shape[-1]} images")
         for name in ("frame_stack", "horizon"):
             have, want = getattr(self, name), getattr(cfg, name, None)
             if have is not None and want is not None and int(have) != int(want):

@@ -22,13 +22,13 @@ import json
 import torch
 from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 
-from torchrl_frmd.data.collect import package_versions
-from torchrl_frmd.data.info import parse_obs_mode
+from torchrl_frmd.data.store import package_versions
+from torchrl_frmd.keys import parse_obs_mode
 from torchrl_frmd.tasks import EVAL_SEED_BASE, get_task
 
 __all__ = ["steps_to_table", "steps_metadata", "DERIVED_FACTS"]
 
-#: column order of the table (that of ``collect.episodes_to_tensordict``, so the memmap files are the same)
+#: column order of the table (that of ``store.episodes_to_tensordict``, so the memmap files are the same)
 _COLUMNS = ("action", "ee_pos", "episode", "step", "episode_seed", "is_init", ("next", "ee_pos"),
             ("next", "success"), ("next", "done"), ("next", "terminated"), ("next", "truncated"), "observation",
             "pixels", ("next", "observation"), "env_state")

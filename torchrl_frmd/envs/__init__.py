@@ -29,18 +29,17 @@ from torchrl.envs import (CatFrames, Compose, EnvBase, InitTracker, ParallelEnv,
                           TransformedEnv, UnsqueezeTransform)
 
 from torchrl_frmd.envs.transforms import FrameStride, PreviousActions
+from torchrl_frmd.keys import OBS_MODES, is_proprio, parse_obs_mode
 from torchrl_frmd.tasks import TaskSpec, get_task
 
 __all__ = ["make_env", "make_base_env", "make_batched_env", "batched_env", "PreviousActions", "FrameStride",
            "OBS_MODES"]
 
-OBS_MODES = ("state", "pixels", "state+pixels")
-
 
 def _parse_obs(obs: str) -> tuple[bool, bool]:
     if obs not in OBS_MODES:
         raise ValueError(f"obs must be one of {OBS_MODES}, got {obs!r}")
-    return "state" in obs, "pixels" in obs
+    return parse_obs_mode(obs)
 
 
 def make_base_env(task: str | TaskSpec, *, obs: str = "state", seed: int = 0, seed_stride: int = 1,
@@ -54,7 +53,8 @@ def make_base_env(task: str | TaskSpec, *, obs: str = "state", seed: int = 0, se
     _check_upsample(spec, control_upsample)
     state, pixels = _parse_obs(obs)
     kw = dict(seed=seed, seed_stride=seed_stride, max_steps=max_steps, state=state, pixels=pixels,
-              image_size=image_size, terminate_on_success=terminate_on_success, device=device)
+              proprio=is_proprio(obs), image_size=image_size, terminate_on_success=terminate_on_success,
+              device=device)
     if camera is not None:
         kw["camera"] = camera
     if spec.simulator == "metaworld":
@@ -113,12 +113,13 @@ def make_env(task: str | TaskSpec, *, obs: str = "state", seed: int = 0, frame_s
 
     Args:
         task: task id (``"metaworld/drawer-open-v3"``, ``"maniskill/PlugCharger-v1"``) or a ``TaskSpec``.
-        obs: ``"state"``, ``"pixels"`` or ``"state+pixels"``.
+        obs: an observation mode of :data:`~torchrl_frmd.keys.OBS_MODES`: ``"state"`` (the privileged simulator
+            state), ``"proprio"`` (the robot's own sensing only), either with ``"+pixels"``, or ``"pixels"``.
         seed: episode seed of the first reset (the k-th reset uses ``seed + k * seed_stride``).
         frame_stack: observation history m.
         max_steps: episode limit; default the task's (``tasks.get_task(task).max_steps``).
         device: device of the output tensors (simulation runs on CPU).
-        image_size: square render size for ``"pixels"``.
+        image_size: square render size with pixels.
         control_mode: ManiSkill controller (default ``"pd_joint_pos"``); ignored by MetaWorld.
         terminate_on_success: end the episode at the first successful step.
         seed_stride: increment between successive episode seeds.

@@ -35,17 +35,22 @@ class SeededTaskEnv(EnvBase):
         seed, seed_stride: the k-th reset uses episode seed ``seed + k * seed_stride``.
         max_steps: episode limit (default ``spec.max_steps``); the step that reaches it is ``truncated``.
         state, pixels: which observations to emit.
+        proprio: ``"observation"`` holds the robot's proprioception only (the subclass says what that is), not the
+            privileged simulator state.
         image_size: square render size.
         terminate_on_success: set ``terminated`` at the first successful step.
     """
 
+    #: the render camera's name (subclasses set it)
+    camera: str | None = None
+
     def __init__(self, spec: TaskSpec, *, seed: int = 0, seed_stride: int = 1, max_steps: int | None = None,
-                 state: bool = True, pixels: bool = False, image_size: int = 84, terminate_on_success: bool = True,
-                 device="cpu"):
+                 state: bool = True, pixels: bool = False, proprio: bool = False, image_size: int = 84,
+                 terminate_on_success: bool = True, device="cpu"):
         super().__init__(device=device, batch_size=torch.Size([]))
         self.task = spec
         self.max_steps = int(max_steps or spec.max_steps)
-        self.state, self.pixels = state, pixels
+        self.state, self.pixels, self.proprio = state, pixels, bool(proprio) and state
         self.image_size = image_size
         self.terminate_on_success = terminate_on_success
         self.seed_stride = int(seed_stride)

@@ -7,8 +7,9 @@ reads ``info["success"]`` (a tensor, a python bool at reset) itself, ignores Man
 terminate-on-success in favour of ``terminate_on_success`` and truncates at ``max_steps`` (the protocol's
 limits, longer than ManiSkill's defaults, ``docs/protocol.md`` §ManiSkill).
 
-Keys: ``"observation"`` (S,) float32 (flat ``obs_mode="state"``), ``"pixels"`` (3, h, w) uint8 (the
-``base_camera`` sensor), ``"success"`` (1,) bool, ``"ee_pos"`` (3,) = ``agent.tcp.pose.p`` after the step,
+Keys: ``"observation"`` (S,) float32 (flat ``obs_mode="state"``; with ``proprio`` the robot's joint positions and
+velocities, (2 * joints,)), ``"pixels"`` (3, h, w) uint8 (the ``base_camera`` sensor), ``"success"`` (1,) bool,
+``"ee_pos"`` (3,) = ``agent.tcp.pose.p`` after the step,
 ``"episode_seed"`` (1,) int64, ``"reward"`` (1,).
 
 GPU backend: ``sim_backend="gpu"`` with ``num_envs > 1`` needs a batched ``EnvBase`` (batch size
@@ -24,7 +25,7 @@ import torch
 
 from torchrl_frmd.envs.common import SeededTaskEnv, stack_steps, step_record
 from torchrl_frmd.envs.metaworld import SETUP_HINT
-from torchrl_frmd.tasks import MISSING_EXTRA, TaskSpec
+from torchrl_frmd.tasks import DEFAULT_CAMERA, MISSING_EXTRA, TaskSpec
 
 __all__ = ["ManiSkillEnv", "run_motion_planner"]
 
@@ -45,13 +46,14 @@ def control_sim_freq(dt: float, control_upsample: int) -> tuple[int, int]:
 
 
 def _make_gym(spec: TaskSpec, *, pixels: bool, image_size: int, max_steps: int, camera: str | None,
-              control_upsample: int = 1):
+              control_upsample: int = 1, privileged: bool = True):
     try:
         import gymnasium as gym
         import mani_skill.envs  # noqa: F401  (registers the envs)
     except ImportError as err:
         raise ImportError(MISSING_EXTRA["maniskill"]) from err
-    kw = dict(obs_mode="state+rgb" if pixels else "state", control_mode=spec.control_mode or "pd_joint_pos",
+    obs_mode = ("state+rgb" if privileged else "rgb") if pixels else "state"
+    kw = dict(obs_mode=obs_mode, control_mode=spec.control_mode or "pd_joint_pos",
               sim_backend="cpu", num_envs=1, max_episode_steps=max_steps, render_mode=None)
     if pixels:
         kw["sensor_configs"] = dict(width=image_size, height=image_size)
@@ -74,6 +76,8 @@ class ManiSkillEnv(SeededTaskEnv):
         seed, seed_stride: the k-th reset uses episode seed ``seed + k * seed_stride``.
         max_steps: episode limit (default ``spec.max_steps``).
         state, pixels: which observations to emit.
+        proprio: ``"observation"`` is the robot's joint positions and velocities (``agent.robot.get_qpos()``,
+            ``get_qvel()``), not the privileged flat state (object poses, goal).
         image_size: sensor camera resolution.
         camera: sensor camera name (default ``"base_camera"``).
         terminate_on_success: ``terminated`` at the first successful step.
@@ -82,15 +86,17 @@ class ManiSkillEnv(SeededTaskEnv):
     """
 
     def __init__(self, spec: TaskSpec, *, seed: int = 0, seed_stride: int = 1, max_steps: int | None = None,
-                 state: bool = True, pixels: bool = False, image_size: int = 84, camera: str | None = None,
-                 terminate_on_success: bool = True, device="cpu", control_upsample: int = 1):
+                 state: bool = True, pixels: bool = False, proprio: bool = False, image_size: int = 84,
+                 camera: str | None = None, terminate_on_success: bool = True, device="cpu",
+                 control_upsample: int = 1):
         max_steps = max_steps or spec.max_steps * int(control_upsample)
         super().__init__(spec, seed=seed, seed_stride=seed_stride, max_steps=max_steps, state=state, pixels=pixels,
-                         image_size=image_size, terminate_on_success=terminate_on_success, device=device)
-        self.camera = camera or "base_camera"
+                         proprio=proprio, image_size=image_size, terminate_on_success=terminate_on_success,
+                         device=device)
+        self.camera = camera or DEFAULT_CAMERA["maniskill"]
         self.control_upsample = int(control_upsample)
         self._gym = _make_gym(spec, pixels=pixels, image_size=image_size, max_steps=self.max_steps, camera=camera,
-                              control_upsample=self.control_upsample)
+                              control_upsample=self.control_upsample, privileged=not self.proprio)
         want = control_sim_freq(spec.dt, self.control_upsample)[0]
         if int(self._gym.unwrapped.control_freq) != want:
             raise RuntimeError(f"ManiSkill runs {spec.name} at {self._gym.unwrapped.control_freq} Hz, not the "
@@ -114,12 +120,18 @@ class ManiSkillEnv(SeededTaskEnv):
         return self._gym
 
     def _flat_state(self, obs) -> torch.Tensor:
+        if self.proprio:
+            robot = self._gym.unwrapped.agent.robot
+            return torch.cat([robot.get_qpos().reshape(-1), robot.get_qvel().reshape(-1)]).float()  # (2 * joints,)
         if self.pixels:  # obs_mode "state+rgb": the same flat privileged state as obs_mode "state"
             obs = obs["state"]
         return obs.reshape(-1).float()  # (S,)
 
     def _pixels(self, obs) -> torch.Tensor:
-        rgb = obs["sensor_data"][self.camera]["rgb"]  # (1, h, w, 3) uint8
+        sensors = obs["sensor_data"]
+        if self.camera not in sensors:
+            raise ValueError(f"{self.task.name} has no sensor camera {self.camera!r}; its cameras: {sorted(sensors)}")
+        rgb = sensors[self.camera]["rgb"]  # (1, h, w, 3) uint8
         return rgb[0].permute(2, 0, 1).contiguous()  # (3, h, w)
 
     def _obs_td(self, obs, success: bool) -> dict:

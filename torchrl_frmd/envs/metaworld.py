@@ -19,11 +19,14 @@ import numpy as np
 import torch
 
 from torchrl_frmd.envs.common import SeededTaskEnv
-from torchrl_frmd.tasks import MISSING_EXTRA, TaskSpec, mujoco_gl_defaults
+from torchrl_frmd.tasks import DEFAULT_CAMERA, MISSING_EXTRA, TaskSpec, mujoco_gl_defaults
 
 mujoco_gl_defaults()  # before metaworld/mujoco are imported (see tasks.mujoco_gl_defaults)
 
-__all__ = ["MetaWorldEnv", "SETUP_HINT"]
+__all__ = ["MetaWorldEnv", "SETUP_HINT", "PROPRIO_DIM"]
+
+#: MetaWorld's proprioception: the first entries of its observation, hand position (3) and gripper opening (1)
+PROPRIO_DIM = 4
 
 SETUP_HINT = ("no rendering device: run `make setup` (scripts/setup_system.sh), which installs OSMesa for "
               "MetaWorld images (MUJOCO_GL=osmesa PYOPENGL_PLATFORM=osmesa) and Mesa lavapipe (Vulkan) for "
@@ -41,10 +44,17 @@ def _goal_observable_cls(name: str):
     return ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[key]
 
 
+def _camera_names(model) -> set[str]:
+    import mujoco
+
+    return {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)}
+
+
 class MetaWorldEnv(SeededTaskEnv):
     """One MetaWorld v3 task; batch size ``[]``.
 
-    Keys: ``"observation"`` (39,) float32 (when ``state``), ``"pixels"`` (3, h, w) uint8 (when ``pixels``),
+    Keys: ``"observation"`` (39,) float32 (when ``state``; with ``proprio`` the hand position and gripper opening,
+    ``obs[:4]``, (4,)), ``"pixels"`` (3, h, w) uint8 (when ``pixels``),
     ``"success"`` (1,) bool (``info["success"]``), ``"ee_pos"`` (3,) float32 (hand position ``obs[:3]``),
     ``"episode_seed"`` (1,) int64, ``"reward"`` (1,), and ``done``/``terminated``/``truncated``.
 
@@ -54,17 +64,22 @@ class MetaWorldEnv(SeededTaskEnv):
         seed_stride: increment between successive episode seeds.
         max_steps: episode limit (MetaWorld's ``max_path_length`` is set to it); default ``spec.max_steps``.
         state, pixels: which observations to emit.
+        proprio: ``"observation"`` is the proprioception ``obs[:4]`` (hand xyz, gripper), not all 39 entries.
         image_size: square render size.
-        camera: MetaWorld camera name.
+        camera: MetaWorld camera name (default ``"corner2"``, :data:`~torchrl_frmd.tasks.DEFAULT_CAMERA`).
+
+    Images are rendered without multisampling, shadows and reflections: on a CPU (OSMesa) that is about 20 times
+    faster, and collection and evaluation render alike (``docs/benchmarks.md`` §Pixels).
         terminate_on_success: set ``terminated`` at the first successful step.
     """
 
     def __init__(self, spec: TaskSpec, *, seed: int = 0, seed_stride: int = 1, max_steps: int | None = None,
-                 state: bool = True, pixels: bool = False, image_size: int = 84, camera: str = "corner2",
-                 terminate_on_success: bool = True, device="cpu"):
+                 state: bool = True, pixels: bool = False, proprio: bool = False, image_size: int = 84,
+                 camera: str | None = None, terminate_on_success: bool = True, device="cpu"):
         super().__init__(spec, seed=seed, seed_stride=seed_stride, max_steps=max_steps, state=state, pixels=pixels,
-                         image_size=image_size, terminate_on_success=terminate_on_success, device=device)
-        self.camera = camera
+                         proprio=proprio, image_size=image_size, terminate_on_success=terminate_on_success,
+                         device=device)
+        self.camera = camera or DEFAULT_CAMERA["metaworld"]
         self._env = _goal_observable_cls(spec.name)()
         self._env._freeze_rand_vec = False
         self._env.seeded_rand_vec = True
@@ -72,20 +87,31 @@ class MetaWorldEnv(SeededTaskEnv):
         if pixels:
             self._setup_renderer()
         act = self._env.action_space
-        self._set_specs(self._env.observation_space.shape, (3, image_size, image_size), act.low, act.high)
+        obs_shape = (PROPRIO_DIM,) if self.proprio else self._env.observation_space.shape
+        self._set_specs(obs_shape, (3, image_size, image_size), act.low, act.high)
 
     # -- rendering -------------------------------------------------------------------------------------------
     def _setup_renderer(self):
         try:
+            import mujoco
             from gymnasium.envs.mujoco.mujoco_rendering import MujocoRenderer
 
             self._env.render_mode = "rgb_array"
             old = getattr(self._env, "mujoco_renderer", None)
             if old is not None:
                 old.close()
+            if self.camera not in _camera_names(self._env.model):
+                raise ValueError(f"MetaWorld has no camera {self.camera!r}; its cameras: "
+                                 f"{sorted(_camera_names(self._env.model))}")
+            self._env.model.vis.quality.offsamples = 0  # no multisampling (read when the GL context is made)
             self._env.mujoco_renderer = MujocoRenderer(self._env.model, self._env.data, width=self.image_size,
                                                        height=self.image_size, camera_name=self.camera)
+            viewer = self._env.mujoco_renderer._get_viewer("rgb_array")
+            viewer.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            viewer.scn.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
             self._render()
+        except ValueError:
+            raise
         except ImportError:
             raise
         except Exception as err:  # GL context creation failures come as many exception types
@@ -102,7 +128,8 @@ class MetaWorldEnv(SeededTaskEnv):
                "ee_pos": torch.as_tensor(obs[:3], dtype=torch.float32, device=self.device),
                "episode_seed": torch.tensor([self._episode_seed], dtype=torch.int64, device=self.device)}
         if self.state:
-            out["observation"] = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+            state = obs[:PROPRIO_DIM] if self.proprio else obs
+            out["observation"] = torch.as_tensor(state, dtype=torch.float32, device=self.device)
         if self.pixels:
             out["pixels"] = self._render().to(self.device)
         return out
@@ -125,4 +152,8 @@ class MetaWorldEnv(SeededTaskEnv):
         renderer = getattr(self._env, "mujoco_renderer", None) if hasattr(self, "_env") else None
         if self.pixels and renderer is not None:
             renderer.close()
+            # drop the GL contexts now: freed by the garbage collector at interpreter exit, mujoco's OSMesa
+            # context raises from __del__ once its module is torn down
+            renderer._viewers.clear()
+            self._env.mujoco_renderer = None
         super().close(raise_if_closed=raise_if_closed)

@@ -44,6 +44,10 @@ def cli(argv: list[str] | None = None) -> int:
     p.add_argument("--upsample", type=int, default=1,
                    help="run the controller K times faster and the ProDMP chunk at dt/K (ManiSkill absolute "
                         "controllers; docs/design.md, Control-rate upsampling)")
+    p.add_argument("--camera", default=None,
+                   help="render camera (default: the one the policy was trained on; another one is refused)")
+    p.add_argument("--image-size", type=int, default=None,
+                   help="image size (default: the policy's training size; another one is refused)")
     p.add_argument("--num-envs", type=int, default=1, help="episodes in parallel (ParallelEnv workers)")
     p.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's)")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
@@ -68,7 +72,7 @@ def cli(argv: list[str] | None = None) -> int:
         exploration = ExplorationType.RANDOM if a.exploration == "random" else ExplorationType.DETERMINISTIC
         res = evaluate(policy, task, a.episodes, seeds=seeds, max_steps=a.max_steps, num_envs=a.num_envs,
                        n_exec=a.n_exec * a.upsample, exploration_type=exploration, progress=not a.no_progress,
-                       control_upsample=a.upsample)
+                       control_upsample=a.upsample, camera=a.camera, image_size=a.image_size)
     except (CheckpointError, ValueError, FileExistsError) as e:
         print(f"frmd evaluate: error: {e}", file=sys.stderr)
         return 1

@@ -49,7 +49,7 @@ from torchrl_frmd.evaluation.results import EvalResult
 from torchrl_frmd.interrupt import children_ignore_sigint, signal_point
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
-__all__ = ["evaluate", "rollout_evaluator"]
+__all__ = ["evaluate", "rollout_evaluator", "env_observations"]
 
 # ---------------------------------------------------------------------------------------------------
 # rollout pieces
@@ -80,11 +80,51 @@ def _check_dims(policy, env: EnvBase) -> None:
     if norm.action_dim != act_dim:
         raise ValueError(f"policy outputs {norm.action_dim}-D actions but the env takes {act_dim}-D actions: "
                          "the checkpoint was trained on another task or control mode")
+    if getattr(policy, "use_pixels", False):
+        spec = env.observation_spec.get(K.PIXELS, None)
+        if spec is None:
+            raise ValueError("the policy reads pixels but the env emits none: build it with an observation mode "
+                             "that has pixels (make_env(..., obs='proprio+pixels'))")
+        size = (getattr(policy, "env_kwargs", None) or {}).get("image_size")
+        if size is not None and tuple(spec.shape[-2:]) != (size, size):
+            raise ValueError(f"the policy was trained on {size}x{size} images but the env renders "
+                             f"{spec.shape[-2]}x{spec.shape[-1]} ones")
     if getattr(policy, "use_state", True):
         spec = env.observation_spec.get(K.OBSERVATION, None)
         if spec is not None and spec.shape[-1] != norm.obs_dim:
             raise ValueError(f"policy was trained on {norm.obs_dim}-D observations but the env emits "
                              f"{spec.shape[-1]}-D ones: the checkpoint was trained on another task")
+
+
+def env_observations(policy, obs: str | None = None, image_size: int | None = None,
+                     camera: str | None = None) -> dict:
+    """The observation arguments of ``make_env`` for ``policy``: its ``env_kwargs`` with the given values on top.
+
+    Raises ``ValueError`` when a given value differs from the one the policy was trained on (its
+    ``env_kwargs``: a checkpoint's training data), naming both.
+
+    Examples:
+        >>> class P:
+        ...     env_kwargs = {"obs": "proprio+pixels", "image_size": 64, "camera": "corner2"}
+        >>> env_observations(P())
+        {'obs': 'proprio+pixels', 'image_size': 64, 'camera': 'corner2'}
+        >>> try:
+        ...     env_observations(P(), camera="topview")
+        ... except ValueError as e:
+        ...     str(e).startswith("the policy was trained on camera 'corner2', not 'topview'")
+        True
+    """
+    trained = dict(getattr(policy, "env_kwargs", None) or {})
+    asked = {"obs": obs, "image_size": image_size, "camera": camera}
+    for name, value in asked.items():
+        if value is not None and name in trained and trained[name] != value:
+            raise ValueError(f"the policy was trained on {name.replace('_', ' ')} {trained[name]!r}, not {value!r}: a "
+                             "pixel policy sees only the camera and image size of its training data (collect demos "
+                             "with that camera and size to train one for it)")
+    if "obs" not in trained:  # a policy built in code: what it reads
+        pixels, state = getattr(policy, "use_pixels", False), getattr(policy, "use_state", True)
+        trained["obs"] = ("state+pixels" if state else "pixels") if pixels else "state"
+    return {**trained, **{k: v for k, v in asked.items() if v is not None}}
 
 
 def _seed_plan(seeds: list[int], num_envs: int) -> list[tuple[list[int], int, list[int]]]:
@@ -191,7 +231,8 @@ def _episode_metrics(path: torch.Tensor | None, dt: float) -> dict:
 # evaluate
 # ---------------------------------------------------------------------------------------------------
 def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds: Sequence[int] | None = None, *,
-             obs: str = "state", max_steps: int | None = None, num_envs: int = 1, n_exec: int = 12,
+             obs: str | None = None, image_size: int | None = None, camera: str | None = None,
+             max_steps: int | None = None, num_envs: int = 1, n_exec: int = 12,
              progress: bool = True, record: bool = True,
              exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
              env_factory: Callable[..., EnvBase] | None = None, dt: float | None = None,
@@ -206,7 +247,10 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
         seeds: explicit episode seeds; defaults to ``tasks.eval_seeds(episodes)`` (100000, 100001, ...).
 
     Keyword Args:
-        obs: observation mode passed to ``make_env``.
+        obs, image_size, camera: the observations of the env (``make_env`` arguments). Default: the policy's
+            ``env_kwargs`` (a loaded checkpoint's training data; else ``"state"``, or pixels for a pixel policy).
+            A value that differs from the policy's is refused: a pixel policy sees only the camera and image size
+            it was trained on.
         max_steps: episode limit; defaults to the task's evaluation limit.
         num_envs: env workers stepping side by side (the policy then sees batches of up to ``num_envs``).
             More than one uses a ``ParallelEnv`` unless ``parallel=False`` (then an in-process ``SerialEnv``).
@@ -225,8 +269,9 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
         :class:`EvalResult` (episodes in the order of ``seeds`` per worker; see ``EvalResult.seeds``).
 
     Raises:
-        ValueError: zero episodes, ``n_exec`` longer than the policy's chunk, or a policy whose
-            observation/action sizes differ from the task's.
+        ValueError: zero episodes, ``n_exec`` longer than the policy's chunk, a policy whose
+            observation/action sizes differ from the task's, or an observation mode, camera or image size other
+            than the policy was trained on.
     """
     from torchrl.modules import MultiStepActorWrapper
 
@@ -258,8 +303,11 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
     dt = float(dt if dt is not None else (spec.dt / k if spec is not None else 1.0))
     if env_factory is None:
         frames = getattr(policy, "obs_frames", None)  # the env stacks the history the policy was trained on
-        env_factory = partial(make_env, task, obs=obs, max_steps=max_steps, terminate_on_success=True,
-                              control_upsample=k, **({"frame_stack": int(frames)} if frames else {}))
+        env_factory = partial(make_env, task, max_steps=max_steps, terminate_on_success=True,
+                              control_upsample=k, **env_observations(policy, obs, image_size, camera),
+                              **({"frame_stack": int(frames)} if frames else {}))
+    else:
+        env_observations(policy, obs, image_size, camera)  # a refused camera or size fails before any rollout
     parallel = num_envs > 1 if parallel is None else parallel
 
     timed = _TimedPolicy(policy)
@@ -316,25 +364,28 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
 
 
 def rollout_evaluator(policy_factory: Callable[[nn.Module], nn.Module], task: str, *, episodes: int,
-                      obs_mode: str = "state", frame_stack: int = 3, image_size: int | None = None,
-                      max_steps: int | None = None, seeds: Sequence[int] | None = None,
+                      obs: str = "state", frame_stack: int = 3, image_size: int | None = None,
+                      camera: str | None = None, max_steps: int | None = None, seeds: Sequence[int] | None = None,
                       **eval_kwargs) -> Callable[[nn.Module, int], dict]:
     """An ``evaluate(model, step)`` callback of the engine: build the policy around ``model`` and roll it out.
 
     The rollouts go through :func:`evaluate` (looked up at each call). Episodes use the task's validation seeds
     (:func:`torchrl_frmd.tasks.validation_seeds`, disjoint from the demo and the final evaluation seeds, since
     these rollouts pick ``best.pt``) unless ``seeds`` is given, so every evaluation of a run sees the same
-    episodes. The env is built with the dataset's ``frame_stack`` and ``image_size`` so that it produces the
-    windows the model was trained on.
+    episodes. The env is built with the dataset's observation mode ``obs``, ``frame_stack``, ``image_size`` and
+    ``camera`` (:attr:`~torchrl_frmd.data.info.DatasetInfo.env_kwargs`) so that it produces the windows the model
+    was trained on.
     """
 
     def evaluate_model(model: nn.Module, step: int) -> dict:
         policy = policy_factory(model)
-        env_kw = {"obs": obs_mode, "frame_stack": frame_stack, "max_steps": max_steps, "terminate_on_success": True}
+        env_kw = {"obs": obs, "frame_stack": frame_stack, "max_steps": max_steps, "terminate_on_success": True}
         if image_size:
             env_kw["image_size"] = int(image_size)
+        if camera is not None:
+            env_kw["camera"] = camera
         rollout = globals()["evaluate"]  # looked up per call: a test may replace it
-        kw = {"obs": obs_mode, "max_steps": max_steps, "progress": False, "record": False,
+        kw = {"obs": obs, "max_steps": max_steps, "progress": False, "record": False,
               "env_factory": functools.partial(make_env, task, **env_kw), **eval_kwargs}
         accepted = inspect.signature(rollout).parameters
         kw = {k: v for k, v in kw.items() if k in accepted}

@@ -28,7 +28,8 @@ def build(dataset, cfg: DPConfig) -> TrainingSetup:
                          f"be divisible by {2 ** (levels - 1)}")
     model = DiffusionUnet(info.obs_dim if info.use_state else None, info.action_dim, horizon=cfg.horizon,
                           obs_frames=cfg.frame_stack, image_shape=info.image_shape if info.use_pixels else None,
-                          down_dims=down_dims, kernel_size=cfg.kernel_size, n_groups=cfg.n_groups)
+                          down_dims=down_dims, kernel_size=cfg.kernel_size, n_groups=cfg.n_groups,
+                          **(cfg.image_network_kwargs() if info.use_pixels else {}))
     T = cfg.num_train_timesteps
     loss = DiffusionPolicyLoss(model, num_train_timesteps=T, mask_padding=cfg.mask_padding)
     norm, dt, steps, sampler = dataset.normalizer, info.dt, min(cfg.eval_num_steps, T), cfg.eval_sampler

@@ -18,6 +18,7 @@ import os
 
 import torch
 
+from torchrl_frmd.data.augment import RandomShift
 from torchrl_frmd.data.dataset import DemoDataset
 from torchrl_frmd.data.info import DatasetInfo
 from torchrl_frmd.engine import Engine, TrainResult
@@ -93,6 +94,9 @@ def build_engine(stage: Stage | str, data: str | os.PathLike, out: str | os.Path
     horizon, frame_stack = stage.data_windows(cfg, **inputs)
     dataset = DemoDataset(data, batch_size=cfg.batch_size, horizon=horizon, frame_stack=frame_stack, rank=ctx.rank,
                           world_size=ctx.world_size, seed=cfg.seed)
+    if cfg.crop_pad:  # training-time image augmentation (the evaluation env never sees it)
+        dataset.info.check(cfg)  # names crop_pad when the dataset has no images
+        dataset.image_transform = RandomShift(cfg.crop_pad)
     windows = (len(dataset) - ctx.rank + ctx.world_size - 1) // ctx.world_size  # this rank's shard
     if cfg.batch_size > windows and not allow_large_batch:
         shard = " in this process's shard" if ctx.enabled else ""
@@ -107,9 +111,8 @@ def build_engine(stage: Stage | str, data: str | os.PathLike, out: str | os.Path
         # a dataset without a (fitting, registered) task would train without ever choosing a best.pt
         dataset.task_spec(hint="pass --eval-episodes 0 to train without evaluation")
         evaluate = rollout_evaluator(setup.policy_factory, info.task, episodes=cfg.eval_episodes,
-                                     obs_mode=info.obs_mode, frame_stack=frame_stack,
-                                     image_size=info.image_shape[-1] if info.image_shape else None,
-                                     max_steps=cfg.eval_max_steps or None)
+                                     frame_stack=frame_stack, max_steps=cfg.eval_max_steps or None,
+                                     **info.env_kwargs)
     return Engine(setup.loss_module, dataset, cfg, model=setup.model, run_dir=out, kind=stage.kind,
                   target_updater=setup.target_updater, evaluate=evaluate, normalizer=dataset.normalizer,
                   metadata=checkpoint_metadata(dataset), checkpoint_extra=setup.checkpoint_extra)
