@@ -137,7 +137,7 @@ def latency(preset: str, num_steps_list, calls: int, device: str, sampler: str) 
                      ("mp", "prev_action"): torch.zeros(1, 2, ACTION_DIM),
                      ("mp", "num_prev"): torch.full((1, 1), 2)}, [1]).to(dev)
     rows = []
-    for n in num_steps_list:
+    for n in num_steps_list if calls > 0 else []:
         teacher = MPDTeacher(net, norm, DT, num_steps=n, sampler=sampler).to(dev)
         ts = []
         with torch.inference_mode(), set_exploration_type(ExplorationType.RANDOM):

@@ -25,7 +25,7 @@ cpu-small  smaller than the paper, for a small CPU: the teacher is a 4-layer 128
            1000 steps on 20 validation episodes. Diffusion Policy keeps d_model 128 for its U-Net widths
            (64, 128, 256). Step times: ``docs/benchmarks.md``.
 cpu-pixels cpu-small for RGB + proprioception datasets (``--obs proprio+pixels``, 64 px): 2 frames, the small
-           :class:`~torchrl_frmd.encoders.ConvEncoder` (32 channels, 32 keypoints, 64 features per camera)
+           :class:`~torchrl_frmd.encoders.ConvEncoder` (16 channels, 32 keypoints, 64 features per camera)
            instead of the paper's ResNet-18, and a 4 px random-shift augmentation of training images.
            Step times beside the paper-size encoder: ``docs/benchmarks.md`` §Pixels.
 paper      FRMD Sec. IV: 6 layers, 4 heads, 256 wide, attention dropout 0.3, batch 128, AdamW lr 1e-4,
@@ -87,7 +87,7 @@ _CPU = dict(steps=3000, batch_size=128, lr=3e-4, eval_every=1000, eval_episodes=
 # decoder with dropout 0.1 learned several times slower at this budget; it stays `--backbone transformer`)
 _CPU_TEACHER_NET = dict(n_layers=4, n_heads=4, d_model=128, backbone="encoder", dropout_attn=0.0)
 # pixels on a CPU (FRMD Sec. III-A observations at a CPU's size): 2 frames, the small conv encoder, 4 px shifts
-_CPU_PIXELS = dict(frame_stack=2, image_encoder="conv", image_width=32, image_keypoints=32, image_feature_dim=64,
+_CPU_PIXELS = dict(frame_stack=2, image_encoder="conv", image_width=16, image_keypoints=32, image_feature_dim=64,
                    crop_pad=4)
 _PAPER = dict(steps=30_000, batch_size=128, lr=1e-4, weight_decay=1e-6, warmup_steps=500, grad_clip=1.0,
               eval_every=2000, eval_episodes=20, ckpt_every=2000)
