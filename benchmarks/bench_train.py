@@ -40,6 +40,7 @@ def _rss_mb() -> float:
 
 
 def _obs_dim(obs: str) -> int | None:
+    """S of the synthetic windows of an observation mode."""
     return {"state": OBS_DIM, "pixels": None, "proprio+pixels": PROPRIO_DIM}[obs]
 
 

@@ -106,6 +106,25 @@ def test_results_dir_from_another_version_or_preset_is_rejected(suite_dir, tmp_p
         run_suite(["metaworld/drawer-opn-v3"], tmp_path / "new", "micro", progress=False)
 
 
+def test_a_results_dir_without_the_newer_preset_fields_still_resumes(suite_dir, tmp_path):
+    """A results directory written before a preset field existed resumes: the field counts as its default."""
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(suite_dir, old)
+    meta = json.loads((old / "suite.json").read_text())
+    for field in ("obs", "image_size", "camera"):  # the fields the pixel presets added
+        meta["preset_fields"].pop(field)
+    (old / "suite.json").write_text(json.dumps(meta))
+    logs = []
+    run_suite([TASK], old, "micro", progress=False, log=logs.append)
+    assert logs == []  # accepted, and the finished task is not recomputed
+    meta["preset_fields"]["episodes"] += 1  # a real difference is still refused
+    (old / "suite.json").write_text(json.dumps(meta))
+    with pytest.raises(SuiteError, match="with other settings"):
+        run_suite([TASK], old, "micro", progress=False)
+
+
 def test_report_can_be_rebuilt_from_results(suite_dir):
     files = write_report(suite_dir)
     assert set(files) >= {"success_table.md", "latency_table.md", "smoothness_table.md", "report.md"}

@@ -349,6 +349,10 @@ def policies_from_checkpoints(checkpoints: dict, *, task: str | None = None, fra
     if frame_stack is None and len(frames) > 1:
         raise ValueError(f"the policies read different observation histories {sorted(map(str, frames))}: one "
                          "example input cannot serve them all")
+    seen = {json.dumps(env_observations(p), sort_keys=True) for p in pols.values()}
+    if len(seen) > 1:
+        raise ValueError(f"the policies read different observations {sorted(seen)}: one example input cannot serve "
+                         "them all")
     return pols, example_input(next(iter(pols.values())), task=task, frame_stack=frame_stack)
 
 

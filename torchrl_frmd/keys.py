@@ -6,6 +6,8 @@ See ``docs/design.md`` for shapes and which space (raw or normalised) each key l
 (:data:`OBS_MODES`) say which of ``"observation"`` and ``"pixels"`` an env, a dataset or a policy carries.
 """
 
+from torchrl_frmd.tasks import DEFAULT_CAMERA
+
 OBSERVATION = "observation"
 PIXELS = "pixels"
 ACTION = "action"
@@ -70,7 +72,8 @@ def image_shape_of(meta) -> tuple[int, int, int] | None:
 
 def observation_setup(meta) -> dict:
     """The :func:`torchrl_frmd.envs.make_env` arguments that give a policy the observations its training data had:
-    ``obs`` (the mode) and, with pixels, ``image_size`` and ``camera`` (when the metadata records them).
+    ``obs`` (the mode) and, with pixels, ``image_size`` and ``camera`` (the recorded one; else the simulator's
+    default, which every collection used before the camera was recorded).
 
     Examples:
         >>> observation_setup({"obs_mode": "proprio+pixels", "image_size": 64, "camera": "corner2"})
@@ -83,6 +86,7 @@ def observation_setup(meta) -> dict:
     shape = image_shape_of(meta)
     if shape is not None:
         out["image_size"] = int(shape[-1])
-        if meta.get("camera") is not None:
-            out["camera"] = str(meta["camera"])
+        camera = meta.get("camera") or DEFAULT_CAMERA.get(meta.get("simulator"))  # older datasets: the default
+        if camera is not None:
+            out["camera"] = str(camera)
     return out

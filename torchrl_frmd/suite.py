@@ -69,6 +69,7 @@ from torchrl_frmd.checkpoint import FORMAT_VERSION, load_checkpoint, resolve_che
 from torchrl_frmd.data.collect import collect_demos
 from torchrl_frmd.engine.history import learning_curve
 from torchrl_frmd.evaluation import EVAL_FORMAT_VERSION, EvalResult, evaluate, load_policy
+from torchrl_frmd.keys import observation_setup
 from torchrl_frmd.registry import STAGE_TARGETS, get_stage, stage_names
 from torchrl_frmd.report import (METHODS, aggregate_success, latency_table, smoothness_table, success_table,
                                  write_json, write_report)
@@ -166,7 +167,11 @@ def _check_out_dir(out: pathlib.Path, preset_name: str, preset: SuitePreset) -> 
             if have.get(key) != want[key]:
                 raise SuiteError(f"{out} was written by another version of torchrl_frmd ({key} "
                                  f"{have.get(key)!r}, this version writes {want[key]!r}); use a new --out directory")
-        same_fields = have.get("preset_fields") == json.loads(json.dumps(want["preset_fields"]))
+        # a preset field added after the directory was written counts as its default (as a resumed run's config)
+        defaults = {f.name: f.default for f in dataclasses.fields(SuitePreset)
+                    if f.default is not dataclasses.MISSING}
+        had = {**json.loads(json.dumps(defaults)), **(have.get("preset_fields") or {})}
+        same_fields = had == json.loads(json.dumps(want["preset_fields"]))
         if have.get("preset") != preset_name or not same_fields:
             raise SuiteError(f"{out} holds results of preset {have.get('preset')!r} with other settings; resuming "
                              f"it with preset {preset_name!r} would mix them: use a new --out directory")
@@ -285,10 +290,7 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
         log(f"{task}: collecting {preset.num_demos} demos ({preset.obs})")
         collect_demos(task, preset.num_demos, data_dir, progress=progress, overwrite=data_dir.exists(),
                       obs=preset.obs, image_size=preset.image_size, camera=preset.camera)
-    recorded = json.loads((data_dir / "metadata.json").read_text()).get("obs_mode") or "state"
-    if recorded != preset.obs:
-        raise SuiteError(f"{data_dir} holds {recorded!r} observations but the preset trains on {preset.obs!r}: "
-                         "collect a dataset with that --obs, or give another --data-root")
+    _check_observations(data_dir, preset)
     # -- training and evaluation per seed ---------------------------------------------------------------
     trained = suite_stages(stages)
     rows = evaluation_rows(trained)
@@ -345,6 +347,20 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
               "seconds": time.time() - t_task}
     write_json(done, result)
     return result
+
+
+def _check_observations(data_dir: pathlib.Path, preset: SuitePreset) -> None:
+    """Refuse a (frozen) dataset whose observations are not the preset's: another mode, image size or camera."""
+    have = observation_setup(json.loads((data_dir / "metadata.json").read_text()))
+    if have["obs"] != preset.obs:
+        raise SuiteError(f"{data_dir} holds {have['obs']!r} observations but the preset trains on {preset.obs!r}: "
+                         "collect a dataset with that --obs, or give another --data-root")
+    want = {"image_size": preset.image_size, "camera": preset.camera}
+    bad = [f"{k} {have.get(k)!r} (the preset's {v!r})" for k, v in want.items()
+           if "pixels" in preset.obs and v is not None and have.get(k) != v]
+    if bad:
+        raise SuiteError(f"{data_dir} has images of {', '.join(bad)}: collect a dataset with the preset's, or give "
+                         "another --data-root")
 
 
 def measure_latency(specs: dict, preset: SuitePreset, *, log=_log, task: str | None = None) -> dict:

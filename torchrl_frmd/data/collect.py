@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 from torchrl_frmd.envs import make_env
-from torchrl_frmd.data.store import (check_out_dir, episodes_to_tensordict, package_versions, remove_orphans,
+from torchrl_frmd.data.store import (check_out_dir, episodes_to_tensordict, package_versions, remove_dataset_orphans,
                                      write_dataset)
 from torchrl_frmd.envs.common import stack_steps, step_record
 from torchrl_frmd.interrupt import children_ignore_sigint, exit_code, signal_point, sigint_guard
@@ -80,6 +80,7 @@ _WORKER_CACHE: dict = {}  # this process's expert env, reused across episodes (o
 
 
 def _close_worker_envs() -> None:
+    """Close this process's cached expert env (its simulator and renderer)."""
     while _WORKER_CACHE:
         _WORKER_CACHE.popitem()[1].close(raise_if_closed=False)
 
@@ -202,7 +203,7 @@ def collect_demos(task: str | TaskSpec, num_demos: int, out_dir: str | Path, *, 
         raise ValueError(f"workers must be >= 1, got {workers}")
     out_dir = Path(os.path.abspath(out_dir))
     check_out_dir(out_dir, overwrite)
-    remove_orphans(out_dir)
+    remove_dataset_orphans(out_dir)
     record_obs = obs
     if spec.simulator == "metaworld" and obs == "pixels":
         record_obs = "state+pixels"  # the scripted expert reads the state; keep it (it is tiny)
@@ -354,8 +355,9 @@ def cli(argv: list[str] | None = None) -> int:
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--extra-steps", type=int, default=0, help="steps recorded after the first success")
     p.add_argument("--image-size", type=int, default=84)
-    p.add_argument("--camera", default=None, help="render camera (default: corner2 on MetaWorld, base_camera on "
-                                                  "ManiSkill); recorded in the dataset's metadata")
+    p.add_argument("--camera", default=None, help="render camera (default: "
+                   + ", ".join(f"{c} on {sim}" for sim, c in DEFAULT_CAMERA.items())
+                   + "); recorded in the dataset's metadata")
     p.add_argument("--control-mode", default=None, help="ManiSkill controller (default pd_joint_pos)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace --out when it holds a dataset written by frmd collect (nothing else is replaced)")

@@ -39,7 +39,7 @@ from torchrl_frmd.normalize import Normalizer
 
 __all__ = ["FORMAT_VERSION", "DATASET_ENTRIES", "episodes_to_tensordict", "content_checksum", "file_checksums",
            "package_versions", "table_metadata", "write_dataset", "is_project_dataset", "foreign_entries",
-           "check_out_dir", "remove_orphans"]
+           "check_out_dir", "remove_dataset_orphans"]
 
 FORMAT_VERSION = 1
 #: the only entries of a dataset directory
@@ -131,7 +131,7 @@ def write_dataset(out_dir: str | Path, data: TensorDict, metadata: dict, *, over
     """
     out_dir = Path(os.path.abspath(out_dir))
     check_out_dir(out_dir, overwrite)
-    remove_orphans(out_dir)
+    remove_dataset_orphans(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tag = writer_tag()
     tmp = out_dir.parent / f"{out_dir.name}.tmp-{tag}"
@@ -228,7 +228,7 @@ def check_out_dir(out_dir: str | os.PathLike, overwrite: bool) -> None:
                               f"it, or choose another --out directory")
 
 
-def remove_orphans(out_dir: Path) -> list[Path]:
+def remove_dataset_orphans(out_dir: Path) -> list[Path]:
     """Remove ``<out_dir>.tmp-*`` / ``.old-*`` siblings whose writer is gone; report them (and untagged ones)."""
     parent, name = out_dir.parent, out_dir.name
     if not parent.is_dir():

@@ -32,8 +32,7 @@ from torchrl_frmd.envs.transforms import FrameStride, PreviousActions
 from torchrl_frmd.keys import OBS_MODES, is_proprio, parse_obs_mode
 from torchrl_frmd.tasks import TaskSpec, get_task
 
-__all__ = ["make_env", "make_base_env", "make_batched_env", "batched_env", "PreviousActions", "FrameStride",
-           "OBS_MODES"]
+__all__ = ["make_env", "make_base_env", "make_batched_env", "batched_env", "PreviousActions", "FrameStride"]
 
 
 def _parse_obs(obs: str) -> tuple[bool, bool]:

@@ -45,6 +45,7 @@ def _goal_observable_cls(name: str):
 
 
 def _camera_names(model) -> set[str]:
+    """The names of the cameras of a MuJoCo model."""
     import mujoco
 
     return {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)}
@@ -52,6 +53,10 @@ def _camera_names(model) -> set[str]:
 
 class MetaWorldEnv(SeededTaskEnv):
     """One MetaWorld v3 task; batch size ``[]``.
+
+    Images are rendered without multisampling, shadows and reflections: on a CPU (OSMesa) that is about 20 times
+    faster, and collection and evaluation render alike (``docs/benchmarks.md`` §Pixels; pixel data collected
+    before this rendering looks different: re-collect it).
 
     Keys: ``"observation"`` (39,) float32 (when ``state``; with ``proprio`` the hand position and gripper opening,
     ``obs[:4]``, (4,)), ``"pixels"`` (3, h, w) uint8 (when ``pixels``),
@@ -67,9 +72,6 @@ class MetaWorldEnv(SeededTaskEnv):
         proprio: ``"observation"`` is the proprioception ``obs[:4]`` (hand xyz, gripper), not all 39 entries.
         image_size: square render size.
         camera: MetaWorld camera name (default ``"corner2"``, :data:`~torchrl_frmd.tasks.DEFAULT_CAMERA`).
-
-    Images are rendered without multisampling, shadows and reflections: on a CPU (OSMesa) that is about 20 times
-    faster, and collection and evaluation render alike (``docs/benchmarks.md`` §Pixels).
         terminate_on_success: set ``terminated`` at the first successful step.
     """
 

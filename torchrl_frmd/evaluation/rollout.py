@@ -44,6 +44,8 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_frmd import keys as K, metrics as M
+from torchrl_frmd.encoders import ImageEncoder
+from torchrl_frmd.keys import parse_obs_mode
 from torchrl_frmd.envs import batched_env, make_env
 from torchrl_frmd.evaluation.results import EvalResult
 from torchrl_frmd.interrupt import children_ignore_sigint, signal_point
@@ -85,9 +87,9 @@ def _check_dims(policy, env: EnvBase) -> None:
         if spec is None:
             raise ValueError("the policy reads pixels but the env emits none: build it with an observation mode "
                              "that has pixels (make_env(..., obs='proprio+pixels'))")
-        size = (getattr(policy, "env_kwargs", None) or {}).get("image_size")
-        if size is not None and tuple(spec.shape[-2:]) != (size, size):
-            raise ValueError(f"the policy was trained on {size}x{size} images but the env renders "
+        shape = network_image_shape(policy)
+        if shape is not None and tuple(spec.shape[-3:]) != shape:
+            raise ValueError(f"the policy was trained on {shape[-2]}x{shape[-1]} images but the env renders "
                              f"{spec.shape[-2]}x{spec.shape[-1]} ones")
     if getattr(policy, "use_state", True):
         spec = env.observation_spec.get(K.OBSERVATION, None)
@@ -121,10 +123,22 @@ def env_observations(policy, obs: str | None = None, image_size: int | None = No
             raise ValueError(f"the policy was trained on {name.replace('_', ' ')} {trained[name]!r}, not {value!r}: a "
                              "pixel policy sees only the camera and image size of its training data (collect demos "
                              "with that camera and size to train one for it)")
-    if "obs" not in trained:  # a policy built in code: what it reads
+    if "obs" not in trained:  # a policy built in code: what it reads, at its network's image size
         pixels, state = getattr(policy, "use_pixels", False), getattr(policy, "use_state", True)
         trained["obs"] = ("state+pixels" if state else "pixels") if pixels else "state"
+        shape = network_image_shape(policy)
+        if shape is not None:
+            trained["image_size"] = int(shape[-1])
+    if (image_size is not None or camera is not None) and not parse_obs_mode(obs or trained["obs"])[1]:
+        raise ValueError(f"a camera or image size was given, but the policy reads no images (observations "
+                         f"{trained['obs']!r})")
     return {**trained, **{k: v for k, v in asked.items() if v is not None}}
+
+
+def network_image_shape(policy) -> tuple[int, ...] | None:
+    """``(3, h, w)`` of the images the policy's network was built for (its first image encoder), or ``None``."""
+    modules = policy.modules() if isinstance(policy, nn.Module) else ()
+    return next((tuple(m.image_shape) for m in modules if isinstance(m, ImageEncoder)), None)
 
 
 def _seed_plan(seeds: list[int], num_envs: int) -> list[tuple[list[int], int, list[int]]]:

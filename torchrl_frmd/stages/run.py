@@ -40,6 +40,7 @@ def checkpoint_metadata(dataset) -> dict:
     info = DatasetInfo.of(dataset)
     md["obs_dim"] = md.get("obs_dim") or info.obs_dim
     md["action_dim"] = md.get("action_dim") or info.action_dim
+    md["obs_mode"] = info.obs_mode  # what the windows (and so the model) read, e.g. no pixels when left out
     md.pop("normalizer", None)
     return md
 
