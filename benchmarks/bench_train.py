@@ -14,8 +14,8 @@ Usage::
     python benchmarks/bench_train.py                       # cpu-small + paper, state + pixels, batch 128/256
     python benchmarks/bench_train.py --presets cpu-small --obs state --batch 128 --steps 10 --threads 2
     python benchmarks/bench_train.py --device cuda         # on a GPU machine
-    python benchmarks/bench_train.py --presets cpu-pixels paper --obs proprio+pixels --batch 128 --image-size 64 \
-        --threads 1                                        # the cpu-pixels encoder against the paper's ResNet-18
+    python benchmarks/bench_train.py --presets cpu-pixels cpu-pixels/resnet18 --obs proprio+pixels --batch 128 \
+        --image-size 64 --threads 1           # the cpu-pixels encoder against the paper's ResNet-18, same teacher
 """
 
 from __future__ import annotations
@@ -73,16 +73,30 @@ def _batch_fn(b: int, cfg, obs: str, image_size: int, device):
     return lambda: td
 
 
+def teacher_config(name: str, **overrides):
+    """The teacher config of a preset; ``PRESET/resnet18`` is that preset with the paper's image encoder (the
+    ResNet-18 with GroupNorm, 64 channels, 128 features), so the encoder's cost is seen alone."""
+    from torchrl_frmd.presets import TeacherConfig
+
+    preset, _, variant = name.partition("/")
+    if variant not in ("", "resnet18"):
+        raise ValueError(f"unknown variant {variant!r} of {preset!r} (only /resnet18)")
+    if variant:
+        paper = TeacherConfig.preset("paper")
+        overrides = {**{f: getattr(paper, f) for f in ("image_encoder", "image_width", "image_keypoints",
+                                                       "image_feature_dim")}, **overrides}
+    return TeacherConfig.preset(preset, **overrides)
+
+
 def run_one(preset: str, obs: str, batch: int, steps: int, warmup: int, image_size: int, device: str) -> dict:
     """One training configuration in this process (called in a subprocess by :func:`main`)."""
     import torch
 
     from torchrl_frmd.losses import MPDLoss
-    from torchrl_frmd.presets import TeacherConfig
     from torchrl_frmd.engine import Engine
 
-    cfg = TeacherConfig.preset(preset, steps=warmup + steps, batch_size=batch, eval_episodes=0, ckpt_every=0,
-                     logger="none", progress=False, device=device)
+    cfg = teacher_config(preset, steps=warmup + steps, batch_size=batch, eval_episodes=0, ckpt_every=0,
+                         logger="none", progress=False, device=device)
     torch.manual_seed(0)
     net = _model(cfg, obs, image_size)
     n_params = sum(p.numel() for p in net.parameters())
@@ -127,10 +141,9 @@ def latency(preset: str, num_steps_list, calls: int, device: str, sampler: str) 
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from torchrl_frmd.normalize import Normalizer
-    from torchrl_frmd.presets import TeacherConfig
     from torchrl_frmd.teacher import MPDTeacher
 
-    cfg = TeacherConfig.preset(preset)
+    cfg = teacher_config(preset)
     dev = engine_device(device)
     net = _model(cfg, "state", 0).to(dev).eval()
     norm = Normalizer.identity(OBS_DIM, ACTION_DIM).to(dev)
