@@ -156,6 +156,26 @@ def test_training_samples_are_shifted_and_evaluation_sees_the_rendered_frames(pi
     assert torch.equal(seen[0][0], first)
 
 
+def test_a_resumed_run_draws_the_same_shifts(pixel_demos, tmp_path):
+    cfg = TeacherConfig.preset("micro", steps=6, ckpt_every=2, **PIXEL_MICRO)
+    ref = build_engine("teacher", pixel_demos, tmp_path / "ref", cfg).run()
+
+    class Kill(Exception):
+        pass
+
+    def kill(engine, step, td):
+        if step == 5:
+            raise Kill
+
+    run = build_engine("teacher", pixel_demos, tmp_path / "run", cfg)
+    run.callbacks.append(kill)
+    with pytest.raises(Kill):
+        run.run()
+    torch.manual_seed(123)  # a fresh process: only the checkpoint can make the shifts match
+    resumed = build_engine("teacher", pixel_demos, tmp_path / "run", cfg).run(resume=True)
+    assert resumed.losses == ref.losses[4:]  # steps 5 and 6, bit for bit: the same windows and the same offsets
+
+
 def test_crop_pad_without_images_is_refused_before_training(toy_dataset, tmp_path):
     data = toy_dataset(tmp_path / "state")
     with pytest.raises(ValueError, match="crop_pad=2 shifts images, but the dataset has none"):
