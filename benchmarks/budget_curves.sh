@@ -9,6 +9,10 @@
 # QUEUE: a (the teachers), b (Diffusion Policy), pick (teacher then DP on PickCube), bin (the same on bin-picking),
 # or one run's name (teacher_PickCube, dp_PickCube, teacher_bin-picking, dp_bin-picking).
 #
+# Run it from a snapshot of a commit, not from a working tree you edit: a run imports modules lazily (the simulator
+# adapters at its first evaluation), so an edit made meanwhile reaches it half-way. For example:
+#   git worktree add --detach SNAP HEAD && PYTHONPATH=SNAP nohup bash SNAP/benchmarks/budget_curves.sh pick ... &
+#
 # DATA_ROOT holds maniskill_PickCube-v1 and metaworld_bin-picking-v3 (100 expert demos each,
 # `frmd collect --task T --num-demos 100 --out DATA_ROOT/<slug>`). One run is 2-4 h of one core on a 2-core CPU;
 # the two queues run side by side, one single-thread process each.
