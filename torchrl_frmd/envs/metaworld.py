@@ -54,8 +54,8 @@ def _camera_names(model) -> set[str]:
 class MetaWorldEnv(SeededTaskEnv):
     """One MetaWorld v3 task; batch size ``[]``.
 
-    Images are rendered without multisampling, shadows and reflections: on a CPU (OSMesa) that is about 20 times
-    faster, and collection and evaluation render alike (``docs/benchmarks.md`` §Pixels; pixel data collected
+    Images are rendered without multisampling, shadows and reflections, which dominate the cost of a software
+    (OSMesa) render; collection and evaluation render alike (``docs/benchmarks.md`` §Pixels; pixel data collected
     before this rendering looks different: re-collect it).
 
     Keys: ``"observation"`` (39,) float32 (when ``state``; with ``proprio`` the hand position and gripper opening,
