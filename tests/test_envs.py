@@ -89,14 +89,21 @@ def test_in_training_rollouts_use_validation_seeds(monkeypatch):
 
     seen = {}
 
-    def fake_rollout(policy, task, episodes, *, seeds, **kw):
-        seen["seeds"] = list(seeds)
+    def fake_rollout(policy, task, episodes, *, seeds, env_factory, **kw):
+        seen.update(seeds=list(seeds), env=env_factory.keywords, obs=kw["obs"])
         return type("R", (), {"success_rate": 0.5, "lengths": [10]})()
 
     monkeypatch.setattr(ev_mod, "evaluate", fake_rollout)
     out = rollout_evaluator(lambda m: m, "metaworld/reach-v3", episodes=3)(None, 0)
     assert seen["seeds"] == validation_seeds(3) and not set(seen["seeds"]) & set(eval_seeds(1000))
-    assert out["success_rate"] == 0.5
+    assert out == {"success_rate": 0.5, "episode_length": 10.0}
+    assert seen["obs"] == "state" and seen["env"]["frame_stack"] == 3
+    # the dataset's observation setup reaches the env the rollouts use (pixels of its size, from its camera)
+    pixels = {"obs": "proprio+pixels", "image_size": 32, "camera": "corner"}
+    rollout_evaluator(lambda m: m, "metaworld/reach-v3", episodes=1, frame_stack=2, env_kwargs=pixels)(None, 0)
+    assert seen["obs"] == "proprio+pixels"
+    assert {k: seen["env"][k] for k in (*pixels, "frame_stack", "terminate_on_success")} == {
+        **pixels, "frame_stack": 2, "terminate_on_success": True}
 
 
 def test_missing_extra_message(monkeypatch):

@@ -30,7 +30,6 @@ through :func:`evaluate` on the validation seeds.
 from __future__ import annotations
 
 import functools
-import inspect
 import math
 import time
 from functools import partial
@@ -378,37 +377,28 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
 
 
 def rollout_evaluator(policy_factory: Callable[[nn.Module], nn.Module], task: str, *, episodes: int,
-                      obs: str = "state", frame_stack: int = 3, image_size: int | None = None,
-                      camera: str | None = None, max_steps: int | None = None, seeds: Sequence[int] | None = None,
-                      **eval_kwargs) -> Callable[[nn.Module, int], dict]:
+                      frame_stack: int = 3, env_kwargs: dict | None = None, max_steps: int | None = None,
+                      seeds: Sequence[int] | None = None, **eval_kwargs) -> Callable[[nn.Module, int], dict]:
     """An ``evaluate(model, step)`` callback of the engine: build the policy around ``model`` and roll it out.
 
-    The rollouts go through :func:`evaluate` (looked up at each call). Episodes use the task's validation seeds
+    The rollouts go through :func:`evaluate`. Episodes use the task's validation seeds
     (:func:`torchrl_frmd.tasks.validation_seeds`, disjoint from the demo and the final evaluation seeds, since
     these rollouts pick ``best.pt``) unless ``seeds`` is given, so every evaluation of a run sees the same
-    episodes. The env is built with the dataset's observation mode ``obs``, ``frame_stack``, ``image_size`` and
-    ``camera`` (:attr:`~torchrl_frmd.data.info.DatasetInfo.env_kwargs`) so that it produces the windows the model
-    was trained on.
+    episodes. The env is :func:`~torchrl_frmd.envs.make_env` with ``frame_stack`` and ``env_kwargs``, the
+    dataset's :attr:`~torchrl_frmd.data.info.DatasetInfo.env_kwargs` (observation mode, image size, camera), so
+    that it produces the windows the model was trained on; ``eval_kwargs`` go to :func:`evaluate`.
     """
+    env_kw = {"obs": "state", **(env_kwargs or {}), "frame_stack": frame_stack, "max_steps": max_steps,
+              "terminate_on_success": True}
+    ep_seeds = list(seeds) if seeds is not None else list(validation_seeds(episodes))
 
     def evaluate_model(model: nn.Module, step: int) -> dict:
-        policy = policy_factory(model)
-        env_kw = {"obs": obs, "frame_stack": frame_stack, "max_steps": max_steps, "terminate_on_success": True}
-        if image_size:
-            env_kw["image_size"] = int(image_size)
-        if camera is not None:
-            env_kw["camera"] = camera
-        rollout = globals()["evaluate"]  # looked up per call: a test may replace it
-        kw = {"obs": obs, "max_steps": max_steps, "progress": False, "record": False,
-              "env_factory": functools.partial(make_env, task, **env_kw), **eval_kwargs}
-        accepted = inspect.signature(rollout).parameters
-        kw = {k: v for k, v in kw.items() if k in accepted}
-        ep_seeds = list(seeds) if seeds is not None else list(validation_seeds(episodes))
-        res = rollout(policy, task, len(ep_seeds), seeds=ep_seeds, **kw)
+        res = evaluate(policy_factory(model), task, len(ep_seeds), seeds=ep_seeds, obs=env_kw["obs"],
+                       max_steps=max_steps, progress=False, record=False,
+                       env_factory=functools.partial(make_env, task, **env_kw), **eval_kwargs)
         out = {"success_rate": float(res.success_rate)}
-        lengths = getattr(res, "lengths", None)
-        if lengths:
-            out["episode_length"] = float(sum(lengths) / len(lengths))
+        if res.lengths:
+            out["episode_length"] = float(sum(res.lengths) / len(res.lengths))
         return out
 
     return evaluate_model

@@ -113,7 +113,7 @@ def build_engine(stage: Stage | str, data: str | os.PathLike, out: str | os.Path
         dataset.task_spec(hint="pass --eval-episodes 0 to train without evaluation")
         evaluate = rollout_evaluator(setup.policy_factory, info.task, episodes=cfg.eval_episodes,
                                      frame_stack=frame_stack, max_steps=cfg.eval_max_steps or None,
-                                     **info.env_kwargs)
+                                     env_kwargs=info.env_kwargs)
     return Engine(setup.loss_module, dataset, cfg, model=setup.model, run_dir=out, kind=stage.kind,
                   target_updater=setup.target_updater, evaluate=evaluate, normalizer=dataset.normalizer,
                   metadata=checkpoint_metadata(dataset), checkpoint_extra=setup.checkpoint_extra)
