@@ -73,6 +73,7 @@ class ToyExpert(TensorDictModuleBase):
     def __init__(self, H=12, gain=0.5):
         super().__init__()
         self.in_keys, self.out_keys, self.H, self.gain = ["observation"], ["action_chunk"], H, gain
+        self.horizon = H  # the chunk length evaluate executes by default
 
     def forward(self, td):
         o = td["observation"][..., -1, :]
@@ -85,6 +86,7 @@ class RandomChunk(TensorDictModuleBase):
     def __init__(self, D, H=12):
         super().__init__()
         self.in_keys, self.out_keys, self.D, self.H = ["observation"], ["action_chunk"], D, H
+        self.horizon = H
         self.g = torch.Generator().manual_seed(0)
 
     def forward(self, td):
@@ -93,6 +95,8 @@ class RandomChunk(TensorDictModuleBase):
 
 
 class ZeroChunkPolicy(ChunkPolicy):
+    horizon = 12
+
     def _generate(self, observation, pixels, init_pos, init_vel):
         return torch.zeros(init_pos.shape[0], 12, init_pos.shape[-1])
 
@@ -162,8 +166,19 @@ def test_bad_inputs_raise_clear_errors():
     wrong_obs = ZeroChunkPolicy(Normalizer.identity(39, 3), dt=0.1)
     with pytest.raises(ValueError, match="39-D observations"):
         evaluate(wrong_obs, "toy", seeds=[0], env_factory=toy_factory, dt=0.1, progress=False)
-    with pytest.raises(RuntimeError, match="replan_interval"):
+    with pytest.raises(ValueError, match="n_exec=8 exceeds the policy's chunk of 4"):
         evaluate(ToyExpert(H=4), "toy", seeds=[0], env_factory=toy_factory, dt=0.1, n_exec=8, progress=False)
+    unsized = ToyExpert()
+    del unsized.horizon
+    with pytest.raises(ValueError, match="sets no horizon"):
+        evaluate(unsized, "toy", seeds=[0], env_factory=toy_factory, dt=0.1, progress=False)
+
+
+def test_n_exec_defaults_to_the_whole_chunk():
+    """A policy trained on H-step windows runs its whole chunk: H actions per call (H = 4 here), not 12."""
+    res = evaluate(ToyExpert(H=4, gain=0.2), "toy", seeds=[0, 1], env_factory=toy_factory, dt=0.1, progress=False)
+    assert res.n_exec == 4 and res.num_calls == [math.ceil(L / 4) for L in res.lengths]
+    assert min(res.lengths) > 4  # several calls per episode, so the count tells 4 from 12
 
 
 def test_chunk_policy_runs_in_the_harness():

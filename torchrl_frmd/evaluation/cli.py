@@ -40,7 +40,9 @@ def cli(argv: list[str] | None = None) -> int:
                    help="TorchRL exploration type: deterministic (the fixed initial latent) or random (sampled noise)")
     p.add_argument("--num-steps", type=int, default=None,
                    help="sampler steps (teacher, dp; the student's multistep consistency steps); default: the run's")
-    p.add_argument("--n-exec", type=int, default=12, help="actions executed per policy call (at the training rate)")
+    p.add_argument("--n-exec", type=int, default=None,
+                   help="actions executed per policy call, at the training rate (default: the whole chunk, the "
+                        "policy's horizon)")
     p.add_argument("--upsample", type=int, default=1,
                    help="run the controller K times faster and the ProDMP chunk at dt/K (ManiSkill absolute "
                         "controllers; docs/design.md, Control-rate upsampling)")
@@ -70,8 +72,9 @@ def cli(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
         seeds = (validation_seeds if a.split == "validation" else eval_seeds)(a.episodes)
         exploration = ExplorationType.RANDOM if a.exploration == "random" else ExplorationType.DETERMINISTIC
+        n_exec = None if a.n_exec is None else a.n_exec * a.upsample  # counted in fine steps
         res = evaluate(policy, task, a.episodes, seeds=seeds, max_steps=a.max_steps, num_envs=a.num_envs,
-                       n_exec=a.n_exec * a.upsample, exploration_type=exploration, progress=not a.no_progress,
+                       n_exec=n_exec, exploration_type=exploration, progress=not a.no_progress,
                        control_upsample=a.upsample, camera=a.camera, image_size=a.image_size)
     except (CheckpointError, ValueError, FileExistsError) as e:
         print(f"frmd evaluate: error: {e}", file=sys.stderr)

@@ -245,7 +245,7 @@ def _episode_metrics(path: torch.Tensor | None, dt: float) -> dict:
 # ---------------------------------------------------------------------------------------------------
 def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds: Sequence[int] | None = None, *,
              obs: str | None = None, image_size: int | None = None, camera: str | None = None,
-             max_steps: int | None = None, num_envs: int = 1, n_exec: int = 12,
+             max_steps: int | None = None, num_envs: int = 1, n_exec: int | None = None,
              progress: bool = True, record: bool = True,
              exploration_type: ExplorationType = ExplorationType.DETERMINISTIC,
              env_factory: Callable[..., EnvBase] | None = None, dt: float | None = None,
@@ -267,7 +267,9 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
         max_steps: episode limit; defaults to the task's evaluation limit.
         num_envs: env workers stepping side by side (the policy then sees batches of up to ``num_envs``).
             More than one uses a ``ParallelEnv`` unless ``parallel=False`` (then an in-process ``SerialEnv``).
-        n_exec: actions executed per policy call (``MultiStepActorWrapper(replan_interval=n_exec)``).
+        n_exec: actions executed per policy call (``MultiStepActorWrapper(replan_interval=n_exec)``); default
+            the whole chunk, ``policy.upsample * policy.horizon`` (12 for the built-in presets), as a policy
+            trained on H-step windows is meant to be run. It may not exceed the chunk.
         progress: show a tqdm bar. ``record``: keep paths/actions (metrics are computed either way).
         exploration_type: TorchRL interaction type of the rollout (the fixed initial latent under DETERMINISTIC).
         env_factory: ``(seed=..., seed_stride=...) -> unbatched EnvBase`` replacing ``make_env``; the k-th
@@ -297,8 +299,17 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
         raise ValueError("evaluate needs at least one episode, got an empty seed list")
     if len(set(seeds)) != len(seeds):
         raise ValueError("evaluation seeds must be distinct")
+    chunk = _chunk_length(policy)
+    if n_exec is None:
+        if chunk is None:
+            raise ValueError(f"{type(policy).__name__} sets no horizon (its chunk length): pass n_exec")
+        n_exec = chunk
     if int(n_exec) < 1:
         raise ValueError(f"n_exec must be >= 1, got {n_exec}")
+    if chunk is not None and int(n_exec) > chunk:
+        raise ValueError(f"n_exec={n_exec} exceeds the policy's chunk of {chunk} actions (upsample "
+                         f"{getattr(policy, 'upsample', 1)} x horizon {policy.horizon}): the wrapper would replay "
+                         f"stale actions; execute at most {chunk}")
     if int(num_envs) < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     spec = None
@@ -374,6 +385,12 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
                       actions=[r["action"] for r in records] if record else [],
                       call_times=list(timed.times), n_exec=int(n_exec), dt=dt, metrics=metrics, info=info,
                       num_calls=[r["num_calls"] for r in records])
+
+
+def _chunk_length(policy) -> int | None:
+    """Actions per emitted chunk (upsample x horizon) of a policy that says, else ``None``."""
+    horizon = getattr(policy, "horizon", None)
+    return None if horizon is None else int(getattr(policy, "upsample", 1)) * int(horizon)
 
 
 def rollout_evaluator(policy_factory: Callable[[nn.Module], nn.Module], task: str, *, episodes: int,
