@@ -251,3 +251,36 @@ def test_control_upsample_refuses_relative_actions():
     if _has_maniskill:
         with pytest.raises(ValueError, match="deltas"):
             make_env("maniskill/PushCube-v1", control_upsample=5, control_mode="pd_joint_delta_pos")
+
+
+@pytest.mark.skipif(not _has_maniskill, reason="mani-skill not installed")
+def test_a_policy_trained_in_another_controller_is_evaluated_in_it(tmp_path):
+    """The controller is part of what a policy was trained on (an action means a joint target in pd_joint_pos, an
+    end-effector pose in pd_ee_pose): the dataset records it, the training-time rollouts, the restored policy's
+    ``env_kwargs`` and ``evaluate`` use it; without it the 7-D pose actions do not fit the task's 8-D default."""
+    from torchrl_frmd.data.dataset import DatasetError, DemoDataset
+    from torchrl_frmd.evaluation import evaluate, load_policy
+    from torchrl_frmd.presets import TeacherConfig
+    from torchrl_frmd.stages import run_stage
+
+    task = "maniskill/PickCube-v1"
+    env = make_env(task, control_mode="pd_ee_pose", seed=0, max_steps=15)
+    td = env.rollout(30, break_when_any_done=False)  # two 15-step episodes of random pose targets
+    env.close()
+    steps = TensorDict({"observation": td["observation"][:, -1], "action": td["action"],
+                        "episode": torch.arange(2).repeat_interleave(15)}, [30])
+    with pytest.raises(DatasetError, match="action_dim: the task has 8, the data 7"):
+        DemoDataset.from_tensordict(steps, task=task, horizon=4, frame_stack=2).task_spec()
+    data = DemoDataset.from_tensordict(steps, task=task, control_mode="pd_ee_pose", out=tmp_path / "data",
+                                       horizon=4, frame_stack=2)
+    assert data.task_spec().control_mode == "pd_ee_pose"
+    assert data.info.env_kwargs == {"obs": "state", "control_mode": "pd_ee_pose"}
+
+    cfg = TeacherConfig.preset("micro", steps=2, horizon=4, num_basis=4, frame_stack=2, batch_size=4,
+                               eval_every=2, eval_episodes=1, eval_max_steps=3, progress=False)
+    result = run_stage("teacher", tmp_path / "data", tmp_path / "run", cfg)  # its rollouts run in pd_ee_pose
+    assert result.best_success_rate is not None
+    policy, _ = load_policy(tmp_path / "run" / "checkpoints" / "best.pt")
+    assert policy.env_kwargs == {"obs": "state", "control_mode": "pd_ee_pose"}
+    res = evaluate(policy, task, episodes=1, max_steps=3, progress=False)
+    assert res.lengths == [3] and res.actions[0].shape == (3, 7)

@@ -17,7 +17,7 @@ from torchrl_frmd.data.augment import RandomShift, shift_images
 from torchrl_frmd.encoders import ConvEncoder, ImageEncoder
 from torchrl_frmd.envs import make_env
 from torchrl_frmd.evaluation import evaluate, load_policy
-from torchrl_frmd.keys import observation_setup, parse_obs_mode
+from torchrl_frmd.keys import env_setup, parse_obs_mode
 from torchrl_frmd.presets import DistillConfig, DPConfig, TeacherConfig
 from torchrl_frmd.stages import run_stage
 from torchrl_frmd.stages.run import build_engine
@@ -92,9 +92,9 @@ def test_observation_modes_and_their_env_arguments():
     assert parse_obs_mode("proprio") == (True, False) and parse_obs_mode("pixels") == (False, True)
     with pytest.raises(ValueError, match="unknown observation mode 'rgb'"):
         parse_obs_mode("rgb")
-    assert observation_setup({"obs_mode": "proprio+pixels", "image_size": 64, "camera": "corner2"}) == {
+    assert env_setup({"obs_mode": "proprio+pixels", "image_size": 64, "camera": "corner2"}) == {
         "obs": "proprio+pixels", "image_size": 64, "camera": "corner2"}
-    assert observation_setup({"obs_mode": "state", "image_size": 64, "camera": "corner2"}) == {"obs": "state"}
+    assert env_setup({"obs_mode": "state", "image_size": 64, "camera": "corner2"}) == {"obs": "state"}
 
 
 # ------------------------------------------------------------------------------------------------ the dataset

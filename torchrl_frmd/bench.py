@@ -45,7 +45,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl_frmd import keys as K
 from torchrl_frmd.envs import make_env
 from torchrl_frmd.evaluation.load import load_policy
-from torchrl_frmd.evaluation.rollout import env_observations
+from torchrl_frmd.evaluation.rollout import policy_env_kwargs
 from torchrl_frmd.fastpath import present_inputs, trace_frozen
 from torchrl_frmd.registry import get_stage, register_stage, stage_names
 
@@ -282,8 +282,8 @@ def example_input(policy=None, *, task: str | None = None, obs_dim: int | None =
                   obs: str | None = None) -> TensorDictBase:
     """A batch-``batch`` env-like input (raw keys) for timing, built before the clock.
 
-    With ``task``, the observation is a real reset of :func:`torchrl_frmd.envs.make_env` (seed 100000) with the
-    policy's observations (:func:`~torchrl_frmd.evaluation.rollout.env_observations`: mode, image size, camera);
+    With ``task``, the observation is a real reset of :func:`torchrl_frmd.envs.make_env` (seed 100000) in the
+    policy's env (:func:`~torchrl_frmd.evaluation.rollout.policy_env_kwargs`: mode, image size, camera, controller);
     otherwise it is drawn around the policy normaliser's mean, and a pixel policy gets uint8 noise images of its
     training size. ``frame_stack`` defaults to the policy's history. Two previous actions (inside the demo action
     range) are set, so the initial-velocity path of the ProDMP policies is exercised.
@@ -291,7 +291,7 @@ def example_input(policy=None, *, task: str | None = None, obs_dim: int | None =
     g = torch.Generator().manual_seed(seed)
     norm = getattr(policy, "normalizer", None)
     frame_stack = int(frame_stack or getattr(policy, "obs_frames", None) or 3)
-    setup = env_observations(policy, obs) if policy is not None else {"obs": obs or "state"}
+    setup = policy_env_kwargs(policy, obs) if policy is not None else {"obs": obs or "state"}
     if task is not None:
         env = make_env(task, seed=100000, frame_stack=frame_stack, **setup)
         td = env.reset().unsqueeze(0).expand(batch).clone()
@@ -349,7 +349,7 @@ def policies_from_checkpoints(checkpoints: dict, *, task: str | None = None, fra
     if frame_stack is None and len(frames) > 1:
         raise ValueError(f"the policies read different observation histories {sorted(map(str, frames))}: one "
                          "example input cannot serve them all")
-    seen = {json.dumps(env_observations(p), sort_keys=True) for p in pols.values()}
+    seen = {json.dumps(policy_env_kwargs(p), sort_keys=True) for p in pols.values()}
     if len(seen) > 1:
         raise ValueError(f"the policies read different observations {sorted(seen)}: one example input cannot serve "
                          "them all")

@@ -70,16 +70,17 @@ def image_shape_of(meta) -> tuple[int, int, int] | None:
     return None
 
 
-def observation_setup(meta) -> dict:
-    """The :func:`torchrl_frmd.envs.make_env` arguments that give a policy the observations its training data had:
-    ``obs`` (the mode) and, with pixels, ``image_size`` and ``camera`` (the recorded one; else the simulator's
-    default, which every collection used before the camera was recorded).
+def env_setup(meta) -> dict:
+    """The :func:`torchrl_frmd.envs.make_env` arguments that give a policy the observations and the controller its
+    training data had: ``obs`` (the mode); with pixels, ``image_size`` and ``camera`` (the recorded one; else the
+    simulator's default, which every collection used before the camera was recorded); and the recorded
+    ``control_mode`` (ManiSkill: the controller the actions command, which fixes their meaning and size).
 
     Examples:
-        >>> observation_setup({"obs_mode": "proprio+pixels", "image_size": 64, "camera": "corner2"})
+        >>> env_setup({"obs_mode": "proprio+pixels", "image_size": 64, "camera": "corner2"})
         {'obs': 'proprio+pixels', 'image_size': 64, 'camera': 'corner2'}
-        >>> observation_setup({})
-        {'obs': 'state'}
+        >>> env_setup({"obs_mode": "state", "control_mode": "pd_ee_pose"}), env_setup({})
+        ({'obs': 'state', 'control_mode': 'pd_ee_pose'}, {'obs': 'state'})
     """
     meta = meta or {}
     out = {"obs": meta.get("obs_mode") or "state"}
@@ -89,4 +90,6 @@ def observation_setup(meta) -> dict:
         camera = meta.get("camera") or DEFAULT_CAMERA.get(meta.get("simulator"))  # older datasets: the default
         if camera is not None:
             out["camera"] = str(camera)
+    if meta.get("control_mode") is not None:
+        out["control_mode"] = str(meta["control_mode"])
     return out

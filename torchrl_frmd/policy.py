@@ -207,9 +207,10 @@ class ChunkPolicy(RestoreTemplate, TensorDictModuleBase):
             :meth:`set_deterministic_latent`.
         obs_frames: the observation history length m the network was built for (``None``: any); a ``(*B, S)``
             observation is a single frame, accepted only when m = 1.
-        env_kwargs: the :func:`torchrl_frmd.envs.make_env` arguments of the observations the policy was trained on
-            (``obs``, ``image_size``, ``camera``); set when it is loaded from a checkpoint, ``None`` otherwise.
-            :func:`torchrl_frmd.evaluation.evaluate` builds its env from them and refuses other cameras and sizes.
+        env_kwargs: the :func:`torchrl_frmd.envs.make_env` arguments of the observations and controller the
+            policy was trained on (``obs``, ``image_size``, ``camera``, ``control_mode``); set when it is loaded from
+            a checkpoint, ``None`` otherwise. :func:`torchrl_frmd.evaluation.evaluate` builds its env from them and
+            refuses other cameras and sizes.
         check_finite: screen every call's inputs and chunk (default True). Turning it off exists only to measure
             what the screen costs (``benchmarks/bench_latency.py --check-cost``); a policy without it can emit NaN.
     """

@@ -28,7 +28,7 @@ from typing import Any
 from torch import nn
 
 from torchrl_frmd.checkpoint import load_checkpoint
-from torchrl_frmd.keys import observation_setup
+from torchrl_frmd.keys import env_setup
 from torchrl_frmd.normalize import Normalizer
 
 __all__ = ["RestoreTemplate", "policy_class", "checkpoint_weights", "checkpoint_dt"]
@@ -86,15 +86,15 @@ class RestoreTemplate:
 
         The template: the network from ``model_config`` (:meth:`model_from_checkpoint`), the normaliser
         (``Normalizer.from_state_dict``), the control period (:func:`checkpoint_dt`), then
-        ``cls(network, normaliser, dt, **options)`` in eval mode, whose ``env_kwargs`` are the observations of the
-        training data (:func:`~torchrl_frmd.keys.observation_setup` of the checkpoint's ``metadata``: mode, image
-        size, camera), what an evaluation env must give it.
+        ``cls(network, normaliser, dt, **options)`` in eval mode, whose ``env_kwargs`` are the observations and the
+        controller of the training data (:func:`~torchrl_frmd.keys.env_setup` of the checkpoint's ``metadata``:
+        mode, image size, camera, control mode), what an evaluation env must give it.
         """
         model = cls.model_from_checkpoint(ckpt, use_ema=use_ema)
         normalizer = Normalizer.from_state_dict(ckpt.get("normalizer"))
         options = {**cls.checkpoint_options(ckpt), **{k: v for k, v in overrides.items() if v is not None}}
         policy = cls(model, normalizer, checkpoint_dt(ckpt), **options).eval()
-        policy.env_kwargs = observation_setup(ckpt.get("metadata"))
+        policy.env_kwargs = env_setup(ckpt.get("metadata"))
         return policy
 
     @classmethod

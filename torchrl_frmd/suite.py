@@ -69,7 +69,7 @@ from torchrl_frmd.checkpoint import FORMAT_VERSION, load_checkpoint, resolve_che
 from torchrl_frmd.data.collect import collect_demos
 from torchrl_frmd.engine.history import learning_curve
 from torchrl_frmd.evaluation import EVAL_FORMAT_VERSION, EvalResult, evaluate, load_policy
-from torchrl_frmd.keys import observation_setup
+from torchrl_frmd.keys import env_setup
 from torchrl_frmd.registry import STAGE_TARGETS, get_stage, stage_names
 from torchrl_frmd.report import (METHODS, aggregate_success, latency_table, smoothness_table, success_table,
                                  write_json, write_report)
@@ -351,7 +351,7 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
 
 def _check_observations(data_dir: pathlib.Path, preset: SuitePreset) -> None:
     """Refuse a (frozen) dataset whose observations are not the preset's: another mode, image size or camera."""
-    have = observation_setup(json.loads((data_dir / "metadata.json").read_text()))
+    have = env_setup(json.loads((data_dir / "metadata.json").read_text()))
     if have["obs"] != preset.obs:
         raise SuiteError(f"{data_dir} holds {have['obs']!r} observations but the preset trains on {preset.obs!r}: "
                          "collect a dataset with that --obs, or give another --data-root")

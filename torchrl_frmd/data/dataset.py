@@ -461,7 +461,7 @@ class DemoDataset(BaseDatasetExperienceReplay):
         if task is None:
             raise DatasetError(f"{meta_file} names no task, so nothing can be evaluated on this dataset{tail}")
         try:
-            spec = get_task(task)
+            spec = get_task(task, control_mode=self._meta.get("control_mode"))
         except (ValueError, TypeError) as e:
             raise DatasetError(f"{meta_file}: 'task' = {task!r} is not a task this torchrl_frmd can roll out ({e})"
                                f"{tail}") from None

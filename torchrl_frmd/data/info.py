@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
-from torchrl_frmd.keys import image_shape_of, observation_setup, parse_obs_mode
+from torchrl_frmd.keys import env_setup, image_shape_of, parse_obs_mode
 
 __all__ = ["DatasetInfo"]
 
@@ -38,6 +38,8 @@ class DatasetInfo:
         obs_mode: one of :data:`~torchrl_frmd.keys.OBS_MODES` (``"state"``, ``"proprio+pixels"``, ...).
         image_shape: ``(3, h, w)`` of the pixel observations (``None`` without pixels).
         camera: the camera the pixels come from (``None`` without pixels or when not recorded).
+        control_mode: the controller the actions command (ManiSkill, e.g. ``"pd_joint_pos"``; ``None`` for
+            MetaWorld).
         frame_stack: m, observation frames per window. horizon: H, the chunk length of the windows.
     """
 
@@ -48,6 +50,7 @@ class DatasetInfo:
     obs_mode: str = "state"
     image_shape: tuple[int, int, int] | None = None
     camera: str | None = None
+    control_mode: str | None = None
     frame_stack: int | None = None
     horizon: int | None = None
 
@@ -83,23 +86,24 @@ class DatasetInfo:
         return cls(task=md.get("task"), obs_dim=None if obs_dim is None else int(obs_dim),
                    action_dim=None if action_dim is None else int(action_dim),
                    dt=None if md.get("dt") is None else float(md["dt"]), obs_mode=mode, image_shape=image,
-                   camera=md.get("camera") if image is not None else None,
+                   camera=md.get("camera") if image is not None else None, control_mode=md.get("control_mode"),
                    frame_stack=None if frame_stack is None else int(frame_stack),
                    horizon=None if horizon is None else int(horizon))
 
     @property
     def env_kwargs(self) -> dict[str, Any]:
-        """The :func:`torchrl_frmd.envs.make_env` arguments that reproduce these observations online: ``obs``, and
-        with pixels ``image_size`` and ``camera`` (when recorded). A policy trained here is evaluated in that env.
+        """The :func:`torchrl_frmd.envs.make_env` arguments that reproduce these observations and this controller
+        online (:func:`~torchrl_frmd.keys.env_setup`): ``obs``, with pixels ``image_size`` and ``camera`` (when
+        recorded), and ``control_mode`` (when recorded). A policy trained here is evaluated in that env.
 
         Examples:
             >>> DatasetInfo(obs_mode="proprio+pixels", image_shape=(3, 64, 64), camera="corner2").env_kwargs
             {'obs': 'proprio+pixels', 'image_size': 64, 'camera': 'corner2'}
         """
-        meta: dict[str, Any] = {"obs_mode": self.obs_mode, "camera": self.camera}
+        meta: dict[str, Any] = {"obs_mode": self.obs_mode, "camera": self.camera, "control_mode": self.control_mode}
         if self.image_shape is not None:
             meta["shapes"] = {"pixels": list(self.image_shape)}
-        return observation_setup(meta)
+        return env_setup(meta)
 
     @classmethod
     def of(cls, dataset: Any) -> "DatasetInfo":

@@ -50,7 +50,7 @@ from torchrl_frmd.evaluation.results import EvalResult
 from torchrl_frmd.interrupt import children_ignore_sigint, signal_point
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
-__all__ = ["evaluate", "rollout_evaluator", "env_observations"]
+__all__ = ["evaluate", "rollout_evaluator", "policy_env_kwargs"]
 
 # ---------------------------------------------------------------------------------------------------
 # rollout pieces
@@ -97,9 +97,10 @@ def _check_dims(policy, env: EnvBase) -> None:
                              f"{spec.shape[-1]}-D ones: the checkpoint was trained on another task")
 
 
-def env_observations(policy, obs: str | None = None, image_size: int | None = None,
-                     camera: str | None = None) -> dict:
-    """The observation arguments of ``make_env`` for ``policy``: its ``env_kwargs`` with the given values on top.
+def policy_env_kwargs(policy, obs: str | None = None, image_size: int | None = None,
+                      camera: str | None = None) -> dict:
+    """The ``make_env`` arguments for ``policy``: its ``env_kwargs`` (observations and controller,
+    :func:`~torchrl_frmd.keys.env_setup`) with the given observation values on top.
 
     Raises ``ValueError`` when a given value differs from the one the policy was trained on (its
     ``env_kwargs``: a checkpoint's training data), naming both.
@@ -107,10 +108,10 @@ def env_observations(policy, obs: str | None = None, image_size: int | None = No
     Examples:
         >>> class P:
         ...     env_kwargs = {"obs": "proprio+pixels", "image_size": 64, "camera": "corner2"}
-        >>> env_observations(P())
+        >>> policy_env_kwargs(P())
         {'obs': 'proprio+pixels', 'image_size': 64, 'camera': 'corner2'}
         >>> try:
-        ...     env_observations(P(), camera="topview")
+        ...     policy_env_kwargs(P(), camera="topview")
         ... except ValueError as e:
         ...     str(e).startswith("the policy was trained on camera 'corner2', not 'topview'")
         True
@@ -328,10 +329,10 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
     if env_factory is None:
         frames = getattr(policy, "obs_frames", None)  # the env stacks the history the policy was trained on
         env_factory = partial(make_env, task, max_steps=max_steps, terminate_on_success=True,
-                              control_upsample=k, **env_observations(policy, obs, image_size, camera),
+                              control_upsample=k, **policy_env_kwargs(policy, obs, image_size, camera),
                               **({"frame_stack": int(frames)} if frames else {}))
     else:
-        env_observations(policy, obs, image_size, camera)  # a refused camera or size fails before any rollout
+        policy_env_kwargs(policy, obs, image_size, camera)  # a refused camera or size fails before any rollout
     parallel = num_envs > 1 if parallel is None else parallel
 
     timed = _TimedPolicy(policy)
