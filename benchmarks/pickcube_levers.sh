@@ -1,0 +1,64 @@
+#!/usr/bin/env bash
+# The PickCube lever study of docs/teacher.md (§Budget: the 30k curve plateaus at 10-25 %): the cpu-small teacher
+# on maniskill/PickCube-v1 with ONE change per row against a fixed baseline, 10000 steps (the cosine schedule spans
+# them), 1 thread, training-time rollouts on 40 *validation* episodes (seeds 200000+) every 2500 steps; then the
+# table. The levers are issue 20's: learning rate, batch size, fewer executed actions trained for it (a 6-step
+# chunk, all of it executed), and the controller (pd_ee_pose against pd_joint_pos, on the same motion-planning
+# demos converted by ManiSkill's own replay_trajectory).
+# Resumable: a finished row is skipped, an interrupted one resumes from its last.pt.
+#
+#   bash benchmarks/pickcube_levers.sh [DATA_ROOT] [RUNS]      # defaults: data, runs/pickcube_levers
+#
+# DATA_ROOT/maniskill_PickCube-v1 holds `frmd collect --task maniskill/PickCube-v1 --num-demos 100` (made here when
+# absent). The controller rows need ManiSkill's motion-planning demos, made here once (a few minutes):
+#   python -m mani_skill.examples.motionplanning.panda.run -e PickCube-v1 -n 100 --only-count-success -b cpu
+#   python -m mani_skill.trajectory.replay_trajectory --traj-path H5 -o state -c pd_joint_pos|pd_ee_pose --save-traj
+#   frmd import-demos maniskill CONVERTED.h5 --out DATA_ROOT/mp_PickCube_<controller>
+# Run it from a snapshot of a commit (see benchmarks/budget_curves.sh). One row is ~40-60 min of one core.
+set -euo pipefail
+DATA=${1:-data}
+RUNS=${2:-runs/pickcube_levers}
+TASK=maniskill/PickCube-v1
+mkdir -p "$RUNS" "$DATA"
+
+collected() {
+  local dir=$DATA/maniskill_PickCube-v1
+  [[ -f $dir/metadata.json ]] || frmd collect --task $TASK --num-demos 100 --out "$dir" --no-progress >&2
+  echo "$dir"
+}
+
+converted() {  # controller -> dataset of ManiSkill's motion-planning demos replayed in it
+  local mode=$1 dir=$DATA/mp_PickCube_$1 mp=$DATA/mp_PickCube_h5 h5
+  if [[ ! -f $dir/metadata.json ]]; then
+    if [[ ! -f $mp/DONE ]]; then
+      rm -rf "$mp"  # a partial generation of this script's own directory
+      python -m mani_skill.examples.motionplanning.panda.run -e PickCube-v1 -n 100 --only-count-success -b cpu \
+        --record-dir "$mp" --traj-name mp >&2
+      touch "$mp/DONE"
+    fi
+    h5=$(ls "$mp"/PickCube-v1/motionplanning/mp.h5)
+    [[ -f ${h5%.h5}.state.$mode.physx_cpu.h5 ]] || \
+      python -m mani_skill.trajectory.replay_trajectory --traj-path "$h5" -o state -c "$mode" --save-traj -b physx_cpu >&2
+    frmd import-demos maniskill "${h5%.h5}.state.$mode.physx_cpu.h5" --out "$dir" >&2
+  fi
+  echo "$dir"
+}
+
+row() {  # name dataset_dir [field overrides...]
+  local name=$1 dir=$2; shift 2
+  local out=$RUNS/$name extra=()
+  [[ -f $out/DONE ]] && return 0
+  [[ -f $out/checkpoints/last.pt ]] && extra=(--resume)
+  frmd train teacher --data "$dir" --out "$out" --preset cpu-small --num-threads 1 --steps 10000 \
+    --eval-every 2500 --eval-episodes 40 --ckpt-every 2500 --no-progress "${extra[@]}" "$@" && touch "$out/DONE"
+}
+
+row base      "$(collected)"                             # baseline: cpu-small (lr 3e-4, batch 128, 12-step chunks)
+row lr1e-4    "$(collected)" --lr 1e-4                   # learning rate: MPD's 1e-4
+row batch256  "$(collected)" --batch-size 256            # batch size: twice the windows per step
+row h6        "$(collected)" --horizon 6 --num-basis 6   # 6-step chunks, all executed: replanning every 6 steps
+row mp_joint  "$(converted pd_joint_pos)"                # ManiSkill's own demos, pd_joint_pos (control for mp_ee)
+row mp_ee     "$(converted pd_ee_pose)"                  # the same demos in pd_ee_pose (7-D absolute poses)
+
+python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/lr1e-4 "$RUNS"/batch256 "$RUNS"/h6 "$RUNS"/mp_joint \
+  "$RUNS"/mp_ee
