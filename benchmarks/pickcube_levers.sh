@@ -14,6 +14,8 @@
 #   python -m mani_skill.examples.motionplanning.panda.run -e PickCube-v1 -n 100 --only-count-success -b cpu
 #   python -m mani_skill.trajectory.replay_trajectory --traj-path H5 -o state -c pd_joint_pos|pd_ee_pose --save-traj
 #   frmd import-demos maniskill CONVERTED.h5 --out DATA_ROOT/mp_PickCube_<controller>
+# They are the collected demos: converted back to pd_joint_pos on 2026-12-23, their actions equalled the collected
+# dataset's bit for bit (observations within 0.01, the replayed physics), so mp_ee is compared with the baseline.
 # Run it from a snapshot of a commit (see benchmarks/budget_curves.sh). One row is ~40-60 min of one core.
 set -euo pipefail
 DATA=${1:-data}
@@ -57,8 +59,6 @@ row base      "$(collected)"                             # baseline: cpu-small (
 row lr1e-4    "$(collected)" --lr 1e-4                   # learning rate: MPD's 1e-4
 row batch256  "$(collected)" --batch-size 256            # batch size: twice the windows per step
 row h6        "$(collected)" --horizon 6 --num-basis 6   # 6-step chunks, all executed: replanning every 6 steps
-row mp_joint  "$(converted pd_joint_pos)"                # ManiSkill's own demos, pd_joint_pos (control for mp_ee)
 row mp_ee     "$(converted pd_ee_pose)"                  # the same demos in pd_ee_pose (7-D absolute poses)
 
-python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/lr1e-4 "$RUNS"/batch256 "$RUNS"/h6 "$RUNS"/mp_joint \
-  "$RUNS"/mp_ee
+python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/lr1e-4 "$RUNS"/batch256 "$RUNS"/h6 "$RUNS"/mp_ee
