@@ -36,12 +36,14 @@ row() {  # name image_size [field overrides...]
     --eval-episodes 40 --no-progress "${extra[@]}" "$@" && touch "$out/DONE"
 }
 
+# Order: the image levers first (the 2026-12-23 teacher's failures were drawers at the far left, where the hand
+# stopped at one point: a localisation failure, docs/results.md), then budget, augmentation, the second seed.
 row base      64                        # baseline: cpu-pixels, 3000 steps
-row steps6k   64 --steps 6000           # budget: twice the steps (the cosine schedule spans them)
-row width32   64 --image-width 32       # encoder: 32 channels per conv layer instead of 16
 row px84      84                        # image size: 84 px instead of 64
+row width32   64 --image-width 32       # encoder: 32 channels per conv layer instead of 16
+row steps6k   64 --steps 6000           # budget: twice the steps (the cosine schedule spans them)
 row noaug     64 --crop-pad 0           # augmentation: no random shifts
 row base_s1   64 --seed 1               # the baseline's second training seed
 
-python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/steps6k "$RUNS"/width32 "$RUNS"/px84 "$RUNS"/noaug \
+python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/px84 "$RUNS"/width32 "$RUNS"/steps6k "$RUNS"/noaug \
   "$RUNS"/base_s1
