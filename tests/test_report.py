@@ -128,3 +128,14 @@ def test_one_seed_shows_no_std_and_the_tier_std_uses_the_seeds_every_task_has():
     agg = R.aggregate_success([_task("a", "easy", [10, 14, 18]), _task("b", "easy", [4, 4])], "m")
     assert agg["tier_seed_means"]["easy"] == pytest.approx({"0": 0.35, "1": 0.45})
     assert agg["tier_std"]["easy"] == pytest.approx(math.sqrt(0.05 ** 2 * 2))
+
+
+def test_comparison_row_counts_the_actions_the_evaluation_executed():
+    """The per-step latency divides by the evaluation's n_exec (a 6-step policy runs 6 actions per call, not 12)."""
+    from torchrl_frmd.bench import LatencyStats
+
+    ev = EvalResult(TASK, seeds=[0, 1], success=[True, False], lengths=[12, 30], first_success=[11, -1], paths=None,
+                    actions=[], call_times=[1e-3] * 7, n_exec=6, dt=0.0125, metrics={"nonsmooth_robust": [1, 2]})
+    lat = LatencyStats(name="p", times_ms=[3.0] * 9, n_exec=6, nfe=1, flops=None, threads=1, warmup=0, iters=9)
+    row = R.comparison_row(ev, lat, nfe=1)
+    assert row["latency_p50_ms"] == 3.0 and row["per_step_ms"] == 0.5 and row["mean_length"] == 21

@@ -419,13 +419,14 @@ def write_report(out: str | os.PathLike) -> dict:
 # ---------------------------------------------------------------------------------------------------
 # a few policies side by side on one task (the examples)
 # ---------------------------------------------------------------------------------------------------
-def comparison_row(res: EvalResult, latency, nfe: int | None = None, chunk: int = 12) -> dict:
+def comparison_row(res: EvalResult, latency, nfe: int | None = None) -> dict:
     """One policy's row: success with its Wilson interval, latency per chunk (``bench.LatencyStats``) and per
-    env step (``chunk`` actions per call), in-loop call time, smoothness and episode length; ``paths`` for plots."""
+    env step (the evaluation's ``n_exec`` actions per call), in-loop call time, smoothness and episode length;
+    ``paths`` for plots."""
     metrics = res.metric_summary()
     return {"success_rate": res.success_rate, "ci95": list(res.ci95), "nfe": nfe,
             "latency_p50_ms": latency.p50_ms, "latency_p90_ms": latency.quantile(0.9),
-            "per_step_ms": latency.p50_ms / chunk, "in_loop_p50_ms": res.call_time_quantiles()["p50"],
+            "per_step_ms": latency.p50_ms / res.n_exec, "in_loop_p50_ms": res.call_time_quantiles()["p50"],
             "nonsmooth_robust": metrics.get("nonsmooth_robust/all"), "ldlj": metrics.get("ldlj/all"),
             "mean_length": sum(res.lengths) / len(res.lengths), "paths": res.paths}
 
