@@ -18,6 +18,7 @@
 # dataset's bit for bit (observations within 0.01, the replayed physics), so mp_ee is compared with the baseline.
 # Run it from a snapshot of a commit (see benchmarks/budget_curves.sh). One row is ~40-60 min of one core.
 set -euo pipefail
+shopt -s inherit_errexit  # a failure inside $(...) stops the script too
 DATA=${1:-data}
 RUNS=${2:-runs/pickcube_levers}
 TASK=maniskill/PickCube-v1
@@ -35,12 +36,14 @@ converted() {  # controller -> dataset of ManiSkill's motion-planning demos repl
     if [[ ! -f $mp/DONE ]]; then
       rm -rf "$mp"  # a partial generation of this script's own directory
       python -m mani_skill.examples.motionplanning.panda.run -e PickCube-v1 -n 100 --only-count-success -b cpu \
-        --record-dir "$mp" --traj-name mp >&2
-      touch "$mp/DONE"
+        --record-dir "$mp" --traj-name mp >&2 && touch "$mp/DONE"
     fi
-    h5=$(ls "$mp"/PickCube-v1/motionplanning/mp.h5)
-    [[ -f ${h5%.h5}.state.$mode.physx_cpu.h5 ]] || \
-      python -m mani_skill.trajectory.replay_trajectory --traj-path "$h5" -o state -c "$mode" --save-traj -b physx_cpu >&2
+    h5=$mp/PickCube-v1/motionplanning/mp.h5
+    # the replay writes its .h5 as it starts: only a finished replay (its marker) is imported
+    if [[ ! -f $mp/$mode.DONE ]]; then
+      python -m mani_skill.trajectory.replay_trajectory --traj-path "$h5" -o state -c "$mode" --save-traj \
+        -b physx_cpu >&2 && touch "$mp/$mode.DONE"
+    fi
     frmd import-demos maniskill "${h5%.h5}.state.$mode.physx_cpu.h5" --out "$dir" >&2
   fi
   echo "$dir"
@@ -55,10 +58,12 @@ row() {  # name dataset_dir [field overrides...]
     --eval-every 2500 --eval-episodes 40 --ckpt-every 2500 --no-progress "${extra[@]}" "$@" && touch "$out/DONE"
 }
 
-row base      "$(collected)"                             # baseline: cpu-small (lr 3e-4, batch 128, 12-step chunks)
-row lr1e-4    "$(collected)" --lr 1e-4                   # learning rate: MPD's 1e-4
-row batch256  "$(collected)" --batch-size 256            # batch size: twice the windows per step
-row h6        "$(collected)" --horizon 6 --num-basis 6   # 6-step chunks, all executed: replanning every 6 steps
-row mp_ee     "$(converted pd_ee_pose)"                  # the same demos in pd_ee_pose (7-D absolute poses)
+P=$(collected)               # assignments: a failed preparation stops the script here
+EE=$(converted pd_ee_pose)
+row base      "$P"                             # baseline: cpu-small (lr 3e-4, batch 128, 12-step chunks)
+row lr1e-4    "$P" --lr 1e-4                   # learning rate: MPD's 1e-4
+row batch256  "$P" --batch-size 256            # batch size: twice the windows per step
+row h6        "$P" --horizon 6 --num-basis 6   # 6-step chunks, all executed: replanning every 6 steps
+row mp_ee     "$EE"                            # the same demos in pd_ee_pose (7-D absolute poses)
 
 python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/lr1e-4 "$RUNS"/batch256 "$RUNS"/h6 "$RUNS"/mp_ee

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The pixel study of docs/results.md (§Pixels, drawer-open): the cpu-pixels teacher on metaworld/drawer-open-v3
+# The pixel study of docs/results.md (§2026-12-23, from pixels, drawer-open): the cpu-pixels teacher on metaworld/drawer-open-v3
 # from RGB + proprioception, with ONE field changed per row against the cpu-pixels baseline (3000 steps, 64 px,
 # 16-channel ConvEncoder, 4 px shifts), 1 thread, training-time rollouts on 40 *validation* episodes (seeds
 # 200000+) every 1000 steps; then the table. The levers are issue 22's: budget, encoder size, image size,
@@ -14,6 +14,7 @@
 # Run it from a snapshot of a commit (see benchmarks/budget_curves.sh). A 3000-step row is ~35-45 min of one core
 # on a 2-core CPU, the 6000-step row twice that.
 set -euo pipefail
+shopt -s inherit_errexit  # a failure inside $(...) stops the script too
 DATA=${1:-data}
 RUNS=${2:-runs/pixel_study}
 TASK=metaworld/drawer-open-v3

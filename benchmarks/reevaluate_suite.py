@@ -66,7 +66,7 @@ def rescore(task_dir: pathlib.Path, latent: str, threads: int = 1) -> tuple[dict
                     policy.set_seed(seeds[0])
                 else:
                     policy.set_deterministic_latent(latent)
-                ev = evaluate(policy, res["task"], seeds=seeds, max_steps=det.info.get("max_steps"),
+                ev = evaluate(policy, res["task"], seeds=seeds, max_steps=det.info.get("max_steps"), n_exec=det.n_exec,
                               exploration_type=mode, progress=False)
                 ev.info.update(checkpoint=ckpt, latent=latent)
                 ev.to_json(str(path))

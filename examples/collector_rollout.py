@@ -66,7 +66,8 @@ def main(argv=None) -> int:
     p.add_argument("--frames-per-batch", type=int, default=120, help="frames per collector batch (all envs)")
     p.add_argument("--total-frames", type=int, default=240)
     p.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's)")
-    p.add_argument("--replan", type=int, default=12, help="re-query the actor every this many steps")
+    p.add_argument("--replan", type=int, default=None,
+                   help="re-query the actor every this many steps (default: its whole chunk, actor.horizon)")
     p.add_argument("--num-collectors", type=int, default=1, help="worker processes (MultiSyncCollector when > 1)")
     p.add_argument("--seed", type=int, default=0, help="episode seed of the first env")
     a = p.parse_args(argv)
@@ -81,10 +82,13 @@ def main(argv=None) -> int:
     workers, per_worker = a.num_collectors, a.num_envs
     if workers == 1:  # the actor runs in this process: count its calls
         actor.register_forward_pre_hook(lambda module, args: calls.append(args[0]["step_count"].flatten().tolist()))
-    policy = MultiStepActorWrapper(actor, n_steps=actor.horizon, replan_interval=a.replan)
+    policy = MultiStepActorWrapper(actor, n_steps=actor.horizon, replan_interval=a.replan or actor.horizon)
     # worker w plays episode seeds seed + w*E + i + k*W*E (env i, k-th reset): disjoint across all envs
+    # the env of the actor's training data: its observations and controller (a loaded checkpoint's env_kwargs)
+    env_kw = dict(actor.env_kwargs or {}, frame_stack=actor.obs_frames or 3)
     env_fns = [functools.partial(make_batched_env, task, per_worker, seed=a.seed + w * per_worker,
-                                 seed_stride=workers * per_worker, max_steps=a.max_steps) for w in range(workers)]
+                                 seed_stride=workers * per_worker, max_steps=a.max_steps, **env_kw)
+               for w in range(workers)]
     common = dict(frames_per_batch=a.frames_per_batch, total_frames=a.total_frames,
                   exploration_type=ExplorationType.DETERMINISTIC)
     if workers == 1:

@@ -236,8 +236,8 @@ def test_cli_split_and_exploration_pick_the_seeds_and_the_noise(monkeypatch, cap
 
     seen = {}
 
-    def fake_evaluate(policy, task, episodes, seeds=None, exploration_type=None, **kw):
-        seen.update(seeds=list(seeds), exploration=exploration_type)
+    def fake_evaluate(policy, task, episodes, seeds=None, exploration_type=None, n_exec=-1, **kw):
+        seen.update(seeds=list(seeds), exploration=exploration_type, n_exec=n_exec)
         n = len(seeds)
         return EvalResult(task, seeds=seeds, success=[True] * n, lengths=[3] * n, first_success=[2] * n,
                           paths=[torch.zeros(4, 3)] * n, actions=[torch.zeros(3, 2)] * n, call_times=[1e-3] * n,
@@ -246,9 +246,11 @@ def test_cli_split_and_exploration_pick_the_seeds_and_the_noise(monkeypatch, cap
     monkeypatch.setattr(ev_mod, "load_policy", lambda *a, **k: (None, {"metadata": {"task": "toy"}}))
     monkeypatch.setattr(ev_mod, "evaluate", fake_evaluate)
     assert ev_mod.cli(["ckpt.pt", "--episodes", "3", "--no-progress"]) == 0
-    assert seen == {"seeds": [100000, 100001, 100002], "exploration": ExplorationType.DETERMINISTIC}
-    assert ev_mod.cli(["ckpt.pt", "--episodes", "2", "--split", "validation", "--exploration", "random"]) == 0
-    assert seen == {"seeds": [200000, 200001], "exploration": ExplorationType.RANDOM}
+    # n_exec None: evaluate executes the policy's whole chunk
+    assert seen == {"seeds": [100000, 100001, 100002], "exploration": ExplorationType.DETERMINISTIC, "n_exec": None}
+    assert ev_mod.cli(["ckpt.pt", "--episodes", "2", "--split", "validation", "--exploration", "random",
+                       "--n-exec", "4"]) == 0
+    assert seen == {"seeds": [200000, 200001], "exploration": ExplorationType.RANDOM, "n_exec": 4}
     assert "success 2/2" in capsys.readouterr().out
 
 

@@ -136,6 +136,6 @@ def test_comparison_row_counts_the_actions_the_evaluation_executed():
 
     ev = EvalResult(TASK, seeds=[0, 1], success=[True, False], lengths=[12, 30], first_success=[11, -1], paths=None,
                     actions=[], call_times=[1e-3] * 7, n_exec=6, dt=0.0125, metrics={"nonsmooth_robust": [1, 2]})
-    lat = LatencyStats(name="p", times_ms=[3.0] * 9, n_exec=6, nfe=1, flops=None, threads=1, warmup=0, iters=9)
+    lat = LatencyStats(name="p", times_ms=[3.0] * 9, n_exec=12, nfe=1, flops=None, threads=1, warmup=0, iters=9)
     row = R.comparison_row(ev, lat, nfe=1)
     assert row["latency_p50_ms"] == 3.0 and row["per_step_ms"] == 0.5 and row["mean_length"] == 21

@@ -351,8 +351,8 @@ def policies_from_checkpoints(checkpoints: dict, *, task: str | None = None, fra
                          "example input cannot serve them all")
     seen = {json.dumps(policy_env_kwargs(p), sort_keys=True) for p in pols.values()}
     if len(seen) > 1:
-        raise ValueError(f"the policies read different observations {sorted(seen)}: one example input cannot serve "
-                         "them all")
+        raise ValueError(f"the policies read different observations or command different controllers {sorted(seen)}: "
+                         "one example input cannot serve them all")
     return pols, example_input(next(iter(pols.values())), task=task, frame_stack=frame_stack)
 
 

@@ -224,8 +224,9 @@ def latency_table(results: Sequence[dict]) -> str:
     hw = next((s.get("hardware") for r in results for s in r.get("latency", {}).values()), "")
     thr = next((s.get("threads") for r in results for s in r.get("latency", {}).values()), "")
     it = next((s.get("iters") for r in results for s in r.get("latency", {}).values()), "")
+    n = next((s.get("n_exec") for r in results for s in r.get("latency", {}).values()), "")
     lines += ["", f"Batch 1, fp32, torch.inference_mode, {thr} thread(s), {it} timed calls after warm-up, methods "
-              f"interleaved in one process; n_exec = 12 actions per call (per step = per call / 12). Hardware: {hw}. "
+              f"interleaved in one process; n_exec = {n} actions per call (per step = per call / {n}). Hardware: {hw}. "
               "FLOPs counted with the fused-attention fast path disabled. 'in-loop' = median policy call inside "
               "the evaluation rollouts (a cross-check, not the protocol number)."]
     return "\n".join(lines)

@@ -300,6 +300,10 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
         raise ValueError("evaluate needs at least one episode, got an empty seed list")
     if len(set(seeds)) != len(seeds):
         raise ValueError("evaluation seeds must be distinct")
+    k = int(control_upsample)
+    if k != int(getattr(policy, "upsample", 1)):
+        raise ValueError(f"control_upsample={k} but the policy emits its chunk at upsample="
+                         f"{getattr(policy, 'upsample', 1)}: call policy.set_upsample({k}) first")
     chunk = _chunk_length(policy)
     if n_exec is None:
         if chunk is None:
@@ -320,10 +324,6 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
         except ValueError:
             if env_factory is None:
                 raise
-    k = int(control_upsample)
-    if k != int(getattr(policy, "upsample", 1)):
-        raise ValueError(f"control_upsample={k} but the policy emits its chunk at upsample="
-                         f"{getattr(policy, 'upsample', 1)}: call policy.set_upsample({k}) first")
     max_steps = int(max_steps if max_steps is not None else (k * spec.max_steps if spec is not None else 500))
     dt = float(dt if dt is not None else (spec.dt / k if spec is not None else 1.0))
     if env_factory is None:
@@ -403,7 +403,8 @@ def rollout_evaluator(policy_factory: Callable[[nn.Module], nn.Module], task: st
     (:func:`torchrl_frmd.tasks.validation_seeds`, disjoint from the demo and the final evaluation seeds, since
     these rollouts pick ``best.pt``) unless ``seeds`` is given, so every evaluation of a run sees the same
     episodes. The env is :func:`~torchrl_frmd.envs.make_env` with ``frame_stack`` and ``env_kwargs``, the
-    dataset's :attr:`~torchrl_frmd.data.info.DatasetInfo.env_kwargs` (observation mode, image size, camera), so
+    dataset's :attr:`~torchrl_frmd.data.info.DatasetInfo.env_kwargs` (observation mode, image size, camera,
+    controller), so
     that it produces the windows the model was trained on; ``eval_kwargs`` go to :func:`evaluate`.
     """
     env_kw = {"obs": "state", **(env_kwargs or {}), "frame_stack": frame_stack, "max_steps": max_steps,
