@@ -12,6 +12,7 @@ from tensordict import TensorDict
 
 from torchrl_frmd import cli
 from torchrl_frmd.bench import example_input
+from torchrl_frmd.checkpoint import load_checkpoint
 from torchrl_frmd.data import DemoDataset, collect_demos
 from torchrl_frmd.data.augment import RandomShift, shift_images
 from torchrl_frmd.encoders import ConvEncoder, ImageEncoder
@@ -309,3 +310,21 @@ def _recording_policy(seen: list):
             return init_pos[:, None].expand(-1, self.horizon, -1)
 
     return Still(Normalizer.identity(4, 4), dt=0.0125, use_pixels=True, writes_params=False)
+
+
+def test_a_frozen_encoder_distils_on_the_teachers_features(pixel_demos, pixel_teacher, tmp_path):
+    """``freeze_encoder``: the student's observation encoder (image backbone included) stays the teacher's, while
+    distillation still moves the rest of the network; without it the encoder trains too."""
+    teacher = load_checkpoint(pixel_teacher / "checkpoints" / "last.pt", expected_kind="teacher")["ema"]
+    moved = {}
+    for frozen in (True, False):
+        cfg = DistillConfig.preset("micro", steps=3, freeze_encoder=frozen, crop_pad=2, eval_episodes=0, logger="none")
+        run_stage("frmd", pixel_demos, tmp_path / f"s{frozen}", cfg, teacher=pixel_teacher)
+        student = load_checkpoint(tmp_path / f"s{frozen}" / "checkpoints" / "last.pt", expected_kind="frmd")["model"]
+        weights = {k.removeprefix("denoiser."): v for k, v in student.items() if k.removeprefix("denoiser.") in teacher}
+        enc = [k for k in weights if k.startswith("encoder.")]
+        rest = [k for k in weights if not k.startswith("encoder.") and weights[k].is_floating_point()]
+        assert any(k.startswith("encoder.image.") for k in enc) and rest
+        moved[frozen] = (any(not torch.equal(weights[k], teacher[k]) for k in enc),
+                         any(not torch.equal(weights[k], teacher[k]) for k in rest))
+    assert moved[True] == (False, True) and moved[False] == (True, True)

@@ -267,6 +267,9 @@ class DistillConfig(TrainConfig):
     target_ema: float = _f(0.95, "mu of the EMA target theta- <- mu theta- + (1-mu) theta (TorchRL SoftUpdate eps)")
     teacher_ema: bool = _f(True, "initialise the student from (and distil) the teacher's EMA weights")
     student_dropout: float = _f(0.0, "student attention dropout (the teacher runs in eval mode)")
+    freeze_encoder: bool = _f(False, "keep the student's observation encoder (state MLP, image backbone) at the "
+                              "teacher's weights: distillation trains the rest of the network on the teacher's "
+                              "features (docs/frmd.md)")
     eval_num_steps: int = _f(1, "consistency sampling steps during evaluation (1 = FRMD)", resume_ok=True)
 
     # a lower lr (the student starts from the teacher); evaluate the teacher-initialised student first

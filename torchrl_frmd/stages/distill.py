@@ -54,6 +54,8 @@ def build(dataset, cfg: DistillConfig, *, teacher) -> TrainingSetup:
     # branch shares its masks, see the loss), so it is rebuilt from the config with that rate.
     student_net = MPDDenoiser.from_config({**net.config, "dropout_attn": float(cfg.student_dropout)})
     student_net.load_state_dict(net.state_dict())
+    if cfg.freeze_encoder:  # the teacher's features, fixed: CD's gradients then reach only the denoiser
+        student_net.encoder.requires_grad_(False)
     student = ConsistencyModel(student_net, sigma_min=sigma_min, sigma_max=sigma_max, beta=cfg.boundary_beta,
                                gamma=cfg.boundary_gamma).train()
     loss = ConsistencyDistillationLoss(
