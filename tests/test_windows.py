@@ -5,6 +5,7 @@ class's); a stage name is resolved once and the object passed down."""
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import pytest
 
@@ -37,6 +38,14 @@ def test_distilling_a_teacher_of_other_windows_runs_end_to_end(demos, tmp_path, 
     assert cli.main(["evaluate", str(student), "--episodes", "1", "--max-steps", "16", "--n-exec", "16",
                      "--no-progress"]) == 0
     assert "metaworld/reach-v3: success " in capsys.readouterr().out  # one episode rolled out on 2-frame windows
+    # by default the whole 16-action chunk runs; RANDOM noise is seeded by the first episode seed (a re-run repeats it)
+    runs = []
+    for i in range(2):
+        out = tmp_path / f"random{i}.json"
+        assert cli.main(["evaluate", str(student), "--episodes", "1", "--max-steps", "16", "--exploration", "random",
+                         "--no-progress", "--out", str(out)]) == 0
+        runs.append(json.loads(out.read_text()))
+    assert runs[0]["n_exec"] == 16 and runs[0]["actions"] == runs[1]["actions"]
 
 
 def test_stage_windows_come_from_the_config_or_the_stage():

@@ -37,7 +37,8 @@ def cli(argv: list[str] | None = None) -> int:
                    help="episode seeds: test (100000+, for reported numbers) or validation (200000+, the seeds "
                         "that select best.pt and hyper-parameters)")
     p.add_argument("--exploration", choices=["deterministic", "random"], default="deterministic",
-                   help="TorchRL exploration type: deterministic (the fixed initial latent) or random (sampled noise)")
+                   help="TorchRL exploration type: deterministic (the fixed initial latent) or random (sampled noise, "
+                        "from a generator seeded with the first episode seed)")
     p.add_argument("--num-steps", type=int, default=None,
                    help="sampler steps (teacher, dp; the student's multistep consistency steps); default: the run's")
     p.add_argument("--n-exec", type=int, default=None,
@@ -72,6 +73,8 @@ def cli(argv: list[str] | None = None) -> int:
                   file=sys.stderr)
         seeds = (validation_seeds if a.split == "validation" else eval_seeds)(a.episodes)
         exploration = ExplorationType.RANDOM if a.exploration == "random" else ExplorationType.DETERMINISTIC
+        if a.exploration == "random" and hasattr(policy, "set_seed"):
+            policy.set_seed(seeds[0])  # the noise of a re-run is the same (as benchmarks/reevaluate_suite.py seeds it)
         n_exec = None if a.n_exec is None else a.n_exec * a.upsample  # counted in fine steps
         res = evaluate(policy, task, a.episodes, seeds=seeds, max_steps=a.max_steps, num_envs=a.num_envs,
                        n_exec=n_exec, exploration_type=exploration, progress=not a.no_progress,
