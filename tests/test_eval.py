@@ -168,9 +168,9 @@ def test_bad_inputs_raise_clear_errors():
         evaluate(wrong_obs, "toy", seeds=[0], env_factory=toy_factory, dt=0.1, progress=False)
     with pytest.raises(ValueError, match="n_exec=8 exceeds the policy's chunk of 4"):
         evaluate(ToyExpert(H=4), "toy", seeds=[0], env_factory=toy_factory, dt=0.1, n_exec=8, progress=False)
-    unsized = ToyExpert()
-    del unsized.horizon
-    with pytest.raises(ValueError, match="sets no horizon"):
+    unsized = ToyExpert(H=4)
+    del unsized.horizon  # no horizon to read: 12 actions per call, and TorchRL's wrapper refuses the 4-step chunk
+    with pytest.raises(RuntimeError, match="replan_interval"):
         evaluate(unsized, "toy", seeds=[0], env_factory=toy_factory, dt=0.1, progress=False)
 
 

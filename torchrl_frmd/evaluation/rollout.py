@@ -270,7 +270,8 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
             More than one uses a ``ParallelEnv`` unless ``parallel=False`` (then an in-process ``SerialEnv``).
         n_exec: actions executed per policy call (``MultiStepActorWrapper(replan_interval=n_exec)``); default
             the whole chunk, ``policy.upsample * policy.horizon`` (12 for the built-in presets), as a policy
-            trained on H-step windows is meant to be run. It may not exceed the chunk.
+            trained on H-step windows is meant to be run; :data:`DEFAULT_N_EXEC` (12) for a policy without a
+            ``horizon`` attribute. It may not exceed the chunk.
         progress: show a tqdm bar. ``record``: keep paths/actions (metrics are computed either way).
         exploration_type: TorchRL interaction type of the rollout (the fixed initial latent under DETERMINISTIC).
         env_factory: ``(seed=..., seed_stride=...) -> unbatched EnvBase`` replacing ``make_env``; the k-th
@@ -305,10 +306,8 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
         raise ValueError(f"control_upsample={k} but the policy emits its chunk at upsample="
                          f"{getattr(policy, 'upsample', 1)}: call policy.set_upsample({k}) first")
     chunk = _chunk_length(policy)
-    if n_exec is None:
-        if chunk is None:
-            raise ValueError(f"{type(policy).__name__} sets no horizon (its chunk length): pass n_exec")
-        n_exec = chunk
+    if n_exec is None:  # the whole chunk; 12 for a policy that states no horizon (the wrapper checks it at run time)
+        n_exec = chunk if chunk is not None else DEFAULT_N_EXEC
     if int(n_exec) < 1:
         raise ValueError(f"n_exec must be >= 1, got {n_exec}")
     if chunk is not None and int(n_exec) > chunk:
@@ -386,6 +385,10 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
                       actions=[r["action"] for r in records] if record else [],
                       call_times=list(timed.times), n_exec=int(n_exec), dt=dt, metrics=metrics, info=info,
                       num_calls=[r["num_calls"] for r in records])
+
+
+#: actions per call for a policy that states no ``horizon`` (TorchRL's wrapper refuses a shorter chunk when it runs)
+DEFAULT_N_EXEC = 12
 
 
 def _chunk_length(policy) -> int | None:
