@@ -139,3 +139,25 @@ def test_comparison_row_counts_the_actions_the_evaluation_executed():
     lat = LatencyStats(name="p", times_ms=[3.0] * 9, n_exec=12, nfe=1, flops=None, threads=1, warmup=0, iters=9)
     row = R.comparison_row(ev, lat, nfe=1)
     assert row["latency_p50_ms"] == 3.0 and row["per_step_ms"] == 0.5 and row["mean_length"] == 21
+
+
+def test_latency_per_step_defaults_to_each_policys_chunk():
+    """bench's timings divide by the actions a policy executes per call (as evaluate runs it): its whole chunk, or 12
+    for a module that states no horizon, unless n_exec is given."""
+    import torch
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule
+
+    from torchrl_frmd.bench import time_interleaved, time_policy
+
+    def module(horizon=None):
+        m = TensorDictModule(torch.nn.Linear(4, 4), in_keys=["observation"], out_keys=["action_chunk"])
+        if horizon is not None:
+            m.horizon = horizon
+        return m
+
+    td = TensorDict(observation=torch.randn(1, 4), batch_size=[1])
+    assert time_policy(module(6), td, warmup=0, iters=2, flops=False).n_exec == 6
+    assert time_policy(module(6), td, warmup=0, iters=2, flops=False, n_exec=3).n_exec == 3
+    out = time_interleaved({"six": module(6), "plain": module()}, td, warmup=0, iters=2, rounds=1, flops=False)
+    assert (out["six"].n_exec, out["plain"].n_exec) == (6, 12)

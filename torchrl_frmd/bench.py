@@ -45,7 +45,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl_frmd import keys as K
 from torchrl_frmd.envs import make_env
 from torchrl_frmd.evaluation.load import load_policy
-from torchrl_frmd.evaluation.rollout import policy_env_kwargs
+from torchrl_frmd.evaluation.rollout import default_n_exec, policy_env_kwargs
 from torchrl_frmd.fastpath import present_inputs, trace_frozen
 from torchrl_frmd.registry import get_stage, register_stage, stage_names
 
@@ -175,7 +175,7 @@ def count_flops(policy, example_td: TensorDictBase) -> int:
 
 
 def time_policy(policy, example_td: TensorDictBase, *, warmup: int = 30, iters: int = 300, min_time_s: float = 0.0,
-                threads: int | None = 1, n_exec: int = 12, nfe: int | None = None, name: str | None = None,
+                threads: int | None = 1, n_exec: int | None = None, nfe: int | None = None, name: str | None = None,
                 flops: bool = True, mode: str = "inference_mode") -> LatencyStats:
     """Time ``policy(example_td)`` under the latency protocol in *this* process (see :func:`time_isolated`).
 
@@ -188,7 +188,9 @@ def time_policy(policy, example_td: TensorDictBase, *, warmup: int = 30, iters: 
         warmup, iters: untimed and timed calls (protocol: >= 30 and >= 300).
         min_time_s: keep timing until this much time has passed (protocol: >= 2 s or >= 300 calls).
         threads: ``torch.set_num_threads``; ``None`` leaves the setting alone.
-        n_exec: actions executed per call, for the per-step numbers.
+        n_exec: actions executed per call, for the per-step numbers; default the policy's whole chunk
+            (:func:`~torchrl_frmd.evaluation.rollout.default_n_exec`, as :func:`~torchrl_frmd.evaluation.evaluate`
+            runs it).
         nfe: network evaluations per call; default ``policy.nfe`` when it has one.
         flops: also count FLOPs per call (:func:`count_flops`).
         mode: ``"inference_mode"`` (protocol), ``"no_grad"`` or ``"grad"`` (to show the cost of mistakes).
@@ -222,6 +224,7 @@ def time_policy(policy, example_td: TensorDictBase, *, warmup: int = 30, iters: 
         v = getattr(policy, "nfe", None)
         nfe = int(v) if isinstance(v, int) else None
     n_flops = count_flops(policy, example_td) if flops else None
+    n_exec = default_n_exec(policy) if n_exec is None else n_exec
     return LatencyStats(name=name or type(policy).__name__, times_ms=times, n_exec=int(n_exec), nfe=nfe,
                         flops=n_flops, threads=int(torch.get_num_threads()), warmup=int(warmup), iters=len(times),
                         batch=int(example_td.batch_size[0]) if example_td.batch_size else 1,
@@ -229,7 +232,7 @@ def time_policy(policy, example_td: TensorDictBase, *, warmup: int = 30, iters: 
 
 
 def time_interleaved(policies: dict, example_td: TensorDictBase, *, warmup: int = 30, iters: int = 300,
-                     rounds: int = 10, threads: int | None = 1, n_exec: int = 12, flops: bool = True,
+                     rounds: int = 10, threads: int | None = 1, n_exec: int | None = None, flops: bool = True,
                      nfe: dict | None = None) -> dict:
     """Time several policies in one process, interleaved in ``rounds`` (each gets ``iters/rounds`` per round).
 
@@ -268,7 +271,8 @@ def time_interleaved(policies: dict, example_td: TensorDictBase, *, warmup: int 
     out = {}
     for name, pol in policies.items():
         v = (nfe or {}).get(name, getattr(pol, "nfe", None))
-        out[name] = LatencyStats(name=name, times_ms=times[name], n_exec=int(n_exec),
+        out[name] = LatencyStats(name=name, times_ms=times[name],
+                                 n_exec=int(default_n_exec(pol) if n_exec is None else n_exec),
                                  nfe=int(v) if isinstance(v, int) else None,
                                  flops=count_flops(pol, example_td) if flops else None,
                                  threads=int(torch.get_num_threads()), warmup=int(warmup), iters=len(times[name]),
@@ -407,7 +411,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--warmup", type=int, default=30)
     p.add_argument("--iters", type=int, default=300)
-    p.add_argument("--n-exec", type=int, default=12)
+    p.add_argument("--n-exec", type=int, default=None, help="actions per call (default: the policy's whole chunk)")
     p.add_argument("--task", default=None, help="build the input from a real env reset of this task")
     a = p.parse_args(argv)
     if a.worker is not None:

@@ -365,13 +365,8 @@ def _check_observations(data_dir: pathlib.Path, preset: SuitePreset) -> None:
 
 def measure_latency(specs: dict, preset: SuitePreset, *, log=_log, task: str | None = None) -> dict:
     """Latency (``docs/protocol.md`` §Latency) of every method, interleaved in one (isolated, for real presets)
-    process; per env step = per call / the chunk length of the checkpoints' windows (each executes its chunk)."""
-    chunks = {int((load_checkpoint(s["path"]).get("metadata") or {}).get("horizon") or 12) for s in specs.values()}
-    if len(chunks) > 1:
-        raise SuiteError(f"the methods' chunks differ ({sorted(chunks)} actions): their per-step latencies would not "
-                         "compare")
-    kw = dict(warmup=preset.latency_warmup, iters=preset.latency_iters, rounds=preset.latency_rounds,
-              n_exec=chunks.pop())
+    process; per env step = per call / each policy's chunk (``bench`` reads it from the loaded policy)."""
+    kw = dict(warmup=preset.latency_warmup, iters=preset.latency_iters, rounds=preset.latency_rounds)
     threads = preset.threads or 1
     log(f"latency: {', '.join(specs)} ({'isolated process, ' if preset.latency_isolated else ''}{threads} thread(s))")
     if preset.latency_isolated:

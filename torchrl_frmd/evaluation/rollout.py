@@ -50,7 +50,7 @@ from torchrl_frmd.evaluation.results import EvalResult
 from torchrl_frmd.interrupt import children_ignore_sigint, signal_point
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
-__all__ = ["evaluate", "rollout_evaluator", "policy_env_kwargs"]
+__all__ = ["evaluate", "rollout_evaluator", "policy_env_kwargs", "chunk_length", "default_n_exec"]
 
 # ---------------------------------------------------------------------------------------------------
 # rollout pieces
@@ -305,9 +305,9 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
     if k != int(getattr(policy, "upsample", 1)):
         raise ValueError(f"control_upsample={k} but the policy emits its chunk at upsample="
                          f"{getattr(policy, 'upsample', 1)}: call policy.set_upsample({k}) first")
-    chunk = _chunk_length(policy)
-    if n_exec is None:  # the whole chunk; 12 for a policy that states no horizon (the wrapper checks it at run time)
-        n_exec = chunk if chunk is not None else DEFAULT_N_EXEC
+    chunk = chunk_length(policy)
+    if n_exec is None:
+        n_exec = default_n_exec(policy)
     if int(n_exec) < 1:
         raise ValueError(f"n_exec must be >= 1, got {n_exec}")
     if chunk is not None and int(n_exec) > chunk:
@@ -391,10 +391,18 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
 DEFAULT_N_EXEC = 12
 
 
-def _chunk_length(policy) -> int | None:
+def chunk_length(policy) -> int | None:
     """Actions per emitted chunk (upsample x horizon) of a policy that says, else ``None``."""
     horizon = getattr(policy, "horizon", None)
     return None if horizon is None else int(getattr(policy, "upsample", 1)) * int(horizon)
+
+
+def default_n_exec(policy) -> int:
+    """Actions executed per call unless told otherwise: the whole chunk (:func:`chunk_length`), or
+    :data:`DEFAULT_N_EXEC` for a policy that states no horizon. :func:`evaluate` runs it and the latency
+    benchmarks (:mod:`torchrl_frmd.bench`) divide by it for the per-step numbers."""
+    chunk = chunk_length(policy)
+    return DEFAULT_N_EXEC if chunk is None else chunk
 
 
 def rollout_evaluator(policy_factory: Callable[[nn.Module], nn.Module], task: str, *, episodes: int,
@@ -407,8 +415,7 @@ def rollout_evaluator(policy_factory: Callable[[nn.Module], nn.Module], task: st
     these rollouts pick ``best.pt``) unless ``seeds`` is given, so every evaluation of a run sees the same
     episodes. The env is :func:`~torchrl_frmd.envs.make_env` with ``frame_stack`` and ``env_kwargs``, the
     dataset's :attr:`~torchrl_frmd.data.info.DatasetInfo.env_kwargs` (observation mode, image size, camera,
-    controller), so
-    that it produces the windows the model was trained on; ``eval_kwargs`` go to :func:`evaluate`.
+    controller), so that it produces the windows the model was trained on; ``eval_kwargs`` go to :func:`evaluate`.
     """
     env_kw = {"obs": "state", **(env_kwargs or {}), "frame_stack": frame_stack, "max_steps": max_steps,
               "terminate_on_success": True}
