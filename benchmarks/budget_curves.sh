@@ -2,7 +2,7 @@
 # The budget study of docs/teacher.md (§Budget): the cpu-small teacher and Diffusion Policy trained to 30k optimiser
 # steps on two medium tasks, with training-time rollouts on 20 *validation* episodes (seeds 200000+) every 2500
 # steps. The cosine schedule spans the 30k steps, so each curve is one long run, not a set of short ones.
-# Resumable: a finished run is skipped, an interrupted one resumes from its last.pt (checkpoints every 2500).
+# Resumable: a finished run is skipped, an interrupted one resumes from its last.pt (checkpoints every 500: a session that ends mid-run loses at most 500 steps).
 #
 #   bash benchmarks/budget_curves.sh QUEUE [DATA_ROOT] [RUNS]
 #
@@ -28,7 +28,7 @@ run() {  # stage name dataset [field overrides...]
   [[ -f $out/DONE ]] && return 0
   [[ -f $out/checkpoints/last.pt ]] && extra=(--resume)
   frmd train "$stage" --data "$DATA/$data" --out "$out" --preset cpu-small --num-threads 1 \
-    --steps 30000 --eval-every 2500 --eval-episodes 20 --ckpt-every 2500 --no-progress "${extra[@]}" "$@" \
+    --steps 30000 --eval-every 2500 --eval-episodes 20 --ckpt-every 500 --no-progress "${extra[@]}" "$@" \
     && touch "$out/DONE"
 }
 

@@ -5,7 +5,7 @@
 # table. The levers are issue 20's: learning rate, batch size, fewer executed actions trained for it (a 6-step
 # chunk, all of it executed), and the controller (pd_ee_pose against pd_joint_pos, on the same motion-planning
 # demos converted by ManiSkill's own replay_trajectory).
-# Resumable: a finished row is skipped, an interrupted one resumes from its last.pt.
+# Resumable: a finished row is skipped, an interrupted one resumes from its last.pt (written every 500 steps).
 #
 #   bash benchmarks/pickcube_levers.sh [DATA_ROOT] [RUNS]      # defaults: data, runs/pickcube_levers
 #
@@ -55,7 +55,7 @@ row() {  # name dataset_dir [field overrides...]
   [[ -f $out/DONE ]] && return 0
   [[ -f $out/checkpoints/last.pt ]] && extra=(--resume)
   frmd train teacher --data "$dir" --out "$out" --preset cpu-small --num-threads 1 --steps 10000 \
-    --eval-every 2500 --eval-episodes 40 --ckpt-every 2500 --no-progress "${extra[@]}" "$@" && touch "$out/DONE"
+    --eval-every 2500 --eval-episodes 40 --ckpt-every 500 --no-progress "${extra[@]}" "$@" && touch "$out/DONE"
 }
 
 P=$(collected)               # assignments: a failed preparation stops the script here
