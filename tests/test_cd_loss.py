@@ -77,15 +77,75 @@ def test_grid_and_index_convention():
     ge = consistency_grid(10, 0.05, 10.0, schedule="exponential")
     ratios = ge[1:] / ge[:-1]
     assert torch.allclose(ratios, ratios[0].expand_as(ratios), rtol=1e-4)  # log-uniform
-    loss = ConsistencyDistillationLoss.from_teacher(GaussianDenoiser(), num_scales=6, skip=2)
-    SoftUpdate(loss, eps=0.95)
-    torch.manual_seed(0)
-    draws = torch.stack([loss(_batch(64, seed=i))["sigma_nk"] for i in range(3)])
-    assert float(draws.min()) >= float(loss.sigmas[2]) - 1e-6  # n+k >= 1+k: never below t_{k+1}
     with pytest.raises(ValueError, match="skip"):
         ConsistencyDistillationLoss.from_teacher(GaussianDenoiser(), num_scales=4, skip=4)
     with pytest.raises(ValueError, match="metric"):
         ConsistencyDistillationLoss.from_teacher(GaussianDenoiser(), metric="l1")
+    with pytest.raises(ValueError, match="levels"):
+        ConsistencyDistillationLoss.from_teacher(GaussianDenoiser(), levels="paper")
+
+
+@pytest.mark.parametrize("skip", [1, 2, 3])
+def test_levels_every_target_above_sigma_min_is_also_trained(skip):
+    n_scales = 8
+    torch.manual_seed(0)
+    drawn = {}
+    for levels in ("all", "eq12"):
+        loss = ConsistencyDistillationLoss.from_teacher(GaussianDenoiser(), num_scales=n_scales, skip=skip,
+                                                        levels=levels)
+        n, j = loss.levels_of(20000)
+        assert int(n.min()) >= 1 and int(j.max()) <= n_scales and bool((j > n).all())
+        assert bool((j - n <= skip).all())
+        drawn[levels] = (set(n.tolist()), set(j.tolist()))
+        if levels == "eq12":
+            assert bool((j - n == skip).all())  # Eq. 12 as written
+        else:
+            assert bool(((j - n == skip) | (n == 1)).all())  # a shorter jump only onto sigma_min
+    targets, online = drawn["all"]
+    assert online == set(range(2, n_scales + 1))  # every level above sigma_min is trained
+    assert targets - {1} <= online
+    targets, online = drawn["eq12"]
+    assert online == set(range(skip + 1, n_scales + 1))
+    assert (targets - {1}) - online == set(range(2, skip + 1))  # t_2..t_k: targets, never trained
+
+
+class BumpedConsistencyF(ExactConsistencyF):
+    """The exact consistency map plus a learnable error b_i·(x − m) per grid level, non-zero at level index 1 only:
+    a teacher-initialised student's start-up bump next to σ_min."""
+
+    def __init__(self, m, s, grid, bump=0.5):
+        super().__init__(m, s)
+        self.register_buffer("grid", grid.clone())
+        self.b = nn.Parameter(torch.zeros(len(grid)))
+        with torch.no_grad():
+            self.b[1] = bump
+
+    def forward(self, x, sigma, observation, init_pos, init_vel, pixels=None):
+        exact, _ = super().forward(x, sigma, observation, init_pos, init_vel)
+        level = (sigma.reshape(-1, 1) - self.grid).abs().argmin(-1)  # (B,) the grid index of each sigma
+        return exact + self.b[level].view(-1, 1, 1) * (x - self.m), None
+
+
+@pytest.mark.parametrize("levels", ["all", "eq12"])
+def test_levels_a_bump_next_to_sigma_min_is_repaired_or_copied_upwards(levels):
+    m, s, n_scales = 0.3, 0.5, 10
+    student = ConsistencyModel(BumpedConsistencyF(m, s, consistency_grid(n_scales, 0.05, 10.0)))
+    loss = ConsistencyDistillationLoss(student, GaussianDenoiser(m, s), num_scales=n_scales, skip=2, levels=levels,
+                                       solver=exact_ode_map(m, s))
+    updater = SoftUpdate(loss, eps=0.9)
+    opt = torch.optim.Adam(loss.parameters(), lr=0.05)
+    torch.manual_seed(0)
+    for i in range(200):
+        opt.zero_grad()
+        loss(_batch(256, seed=i))["loss_consistency"].backward()
+        opt.step()
+        updater.step()
+    b = loss.actor_network_params.get(("denoiser", "b")).detach()
+    if levels == "all":  # level 1 learns from its exact target at sigma_min, so nothing is copied upwards
+        assert float(b.abs().max()) < 0.05
+    else:  # level 1 is never trained, and level 3 (target at level 1) learns its error
+        assert float(b[1]) == 0.5
+        assert float(b[3].abs()) > 0.1
 
 
 def test_gradients_reach_only_the_student():

@@ -66,7 +66,8 @@ def test_golden_file_is_small_and_consistent(stored):
 # test id -> name prefixes of its golden entries (one test per module under test, for readable failures)
 GROUPS = {"init_weights": ("init_stats",), "prodmp_decoder": ("decoder_",), "denoiser": ("denoiser_",),
           "mpd_loss": ("mpd_loss/",), "teacher": ("teacher_",), "consistency_model": ("cm_out",),
-          "frmd_actor": ("actor_chunk",), "cd_loss": ("cd_loss/", "cd_loss_heun_k/")}
+          "frmd_actor": ("actor_chunk",), "cd_loss": ("cd_loss/", "cd_loss_heun_k/"),
+          "cd_loss_all_levels": ("cd_loss_all/", "cd_loss_all_heun_k/")}
 
 
 def _names(golden: dict, group: str) -> list[str]:

@@ -268,13 +268,18 @@ class ConsistencyDistillationLoss(LossModule):
 
     Per batch of normalised dataset windows (o, τ⁰):
 
-    1. n ~ U{1, …, N − k} per sample, on the ascending grid t_1 = σ_min < … < t_N = σ_max
-       (1-based as in the paper; stored 0-based, so ``σ_n = grid[n − 1]``). At n = 1 the target sits at
-       σ_min, where f(x, σ_min) = x exactly, so the target is the teacher estimate itself.
+    1. The online level t_{n+k} and the target level t_n per sample, on the ascending grid t_1 = σ_min < … <
+       t_N = σ_max (1-based as in the paper; stored 0-based, so ``σ_n = grid[n − 1]``). ``levels="all"``
+       (default): the online index j ~ U{2, …, N} and n = max(j − k, 1), so every level above σ_min is trained
+       as an online input, and the k − 1 levels next to σ_min take their target at σ_min. ``levels="eq12"``: n ~
+       U{1, …, N − k} and j = n + k, Eq. 12 as written, which leaves t_2 … t_k untrained while they serve as
+       targets (for n = 2 … k): whatever the student does there is copied upwards through the targets
+       (docs/frmd.md §The untrained levels). At n = 1 the target sits at σ_min, where f(x, σ_min) = x exactly,
+       so the target is the teacher estimate itself.
     2. τ^{n+k} = τ⁰ + t_{n+k}·ε, ε ~ N(0, I) (drawn here: losses run under DETERMINISTIC exploration).
     3. Teacher estimate τ̂ⁿ (Eq. 10 of FRMD) under ``no_grad`` with the teacher in eval mode:
        ``teacher_steps="one"`` (the paper as written): one solver update from t_{n+k} to t_n;
-       ``"k"``: k successive grid updates t_{n+k} → t_{n+k−1} → … → t_n.
+       ``"k"``: one update per grid interval, t_{n+k} → t_{n+k−1} → … → t_n.
     4. L = λ(t_n, t_{n+k})·d(f_θ(τ^{n+k}, o, t_{n+k}), f_θ⁻(τ̂ⁿ, o, t_n))  (Eq. 12); the online branch keeps
        its graph, the target branch (EMA params θ⁻) runs under ``no_grad``.
 
@@ -294,6 +299,7 @@ class ConsistencyDistillationLoss(LossModule):
         schedule: ``"karras"`` (ρ = ``rho``) or ``"exponential"``.
         rho: Karras ρ (7).
         skip: k, the skipping interval (2).
+        levels: ``"all"`` (every level above σ_min trained online) or ``"eq12"`` (n ~ U{1..N−k}); see step 1.
         solver: teacher ODE update: ``"euler"`` (= DDIM for this VE parameterisation), ``"heun"``, ``"ddim"``,
             or a callable ``solver(denoiser, x, sigma, sigma_next) -> x_next`` (e.g. an exact ODE map in tests).
         teacher_steps: ``"one"`` or ``"k"`` (see step 3).
@@ -362,8 +368,8 @@ class ConsistencyDistillationLoss(LossModule):
                 "teacher_step_norm", "student_x0_mse"]
 
     def __init__(self, actor_network: nn.Module, teacher_network: nn.Module, *, num_scales: int = 40,
-                 schedule: str = "karras", rho: float = 7.0, skip: int = 2, solver: str | Callable = "euler",
-                 teacher_steps: str = "one", metric: str = "l2", weighting: str = "uniform",
+                 schedule: str = "karras", rho: float = 7.0, skip: int = 2, levels: str = "all",
+                 solver: str | Callable = "euler", teacher_steps: str = "one", metric: str = "l2", weighting: str = "uniform",
                  share_dropout_rng: bool = True, mask_padding: bool = False, use_pixels: bool | None = None,
                  reduction: str = "mean"):
         super().__init__()
@@ -381,6 +387,8 @@ class ConsistencyDistillationLoss(LossModule):
                             f"{type(teacher_network).__name__}")
         if not 1 <= skip < num_scales:
             raise ValueError(f"skip k must satisfy 1 <= k < num_scales={num_scales}, got {skip}")
+        if levels not in ("all", "eq12"):
+            raise ValueError(f"levels must be 'all' or 'eq12', got {levels!r}")
         if teacher_steps not in ("one", "k"):
             raise ValueError(f"teacher_steps must be 'one' or 'k', got {teacher_steps!r}")
         if metric not in ("l2", "pseudo_huber"):
@@ -395,7 +403,8 @@ class ConsistencyDistillationLoss(LossModule):
         if shared:
             raise ValueError("the student and the teacher share parameters: pass a deep copy of the teacher as "
                              "the student (ConsistencyDistillationLoss.from_teacher does this)")
-        self.num_scales, self.skip, self.solver, self.teacher_steps = int(num_scales), int(skip), solver, teacher_steps
+        self.num_scales, self.skip, self.levels = int(num_scales), int(skip), levels
+        self.solver, self.teacher_steps = solver, teacher_steps
         self.metric, self.weighting, self.reduction = metric, weighting, reduction
         self.share_dropout_rng, self.mask_padding = share_dropout_rng, mask_padding
         self.use_state = actor_network.uses_state
@@ -498,9 +507,20 @@ class ConsistencyDistillationLoss(LossModule):
         return self
 
     # -- pieces of Algorithm 1 ----------------------------------------------------------------------
-    def teacher_estimate(self, x_nk: torch.Tensor, n: torch.Tensor, cond: tuple) -> torch.Tensor:
-        """τ̂ⁿ from τ^{n+k} (Eq. 10 of FRMD); ``n`` is the 1-based grid index (B,). No gradient."""
+    def levels_of(self, b: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Draw ``(n, j)`` (B,) each: 1-based target and online grid indices (step 1 of the class docstring)."""
+        if self.levels == "eq12":
+            n = torch.randint(1, self.num_scales - self.skip + 1, (b,), device=device)  # n ~ U{1..N-k}
+            return n, n + self.skip
+        j = torch.randint(2, self.num_scales + 1, (b,), device=device)  # j ~ U{2..N}
+        return (j - self.skip).clamp_min(1), j
+
+    def teacher_estimate(self, x_nk: torch.Tensor, n: torch.Tensor, cond: tuple,
+                         j: torch.Tensor | None = None) -> torch.Tensor:
+        """τ̂ⁿ from τ^{n+k} (Eq. 10 of FRMD); ``n`` and the online index ``j`` (default n + k) are 1-based grid
+        indices (B,). No gradient."""
         obs, pixels, init_pos, init_vel = cond
+        j = n + self.skip if j is None else j
 
         def denoiser(x, sigma):  # the edm.py convention: (B, H, D), (B, 1, 1) -> x0_hat (B, H, D)
             return self.teacher_network(x, sigma, obs, init_pos, init_vel, pixels=pixels)[0]
@@ -517,11 +537,14 @@ class ConsistencyDistillationLoss(LossModule):
                 self.teacher_network_params.to_module(self.teacher_network, preserve_module_state=False):
             # preserve_module_state=False: writing buffers into a module that holds Parameters would otherwise
             # turn them into Parameter(requires_grad=True) (docs/data.md §Frozen teacher and target parameters).
+            i_j = j - 1  # 0-based index of t_{n+k}
             if self.teacher_steps == "one":
-                return step(x_nk, i_n + self.skip, i_n)
-            x = x_nk
-            for j in range(self.skip, 0, -1):
-                x = step(x, i_n + j, i_n + j - 1)
+                return step(x_nk, i_j, i_n)
+            x, i = x_nk, i_j
+            for _ in range(self.skip):  # one update per interval; a sample already at t_n stays there
+                i_next = torch.maximum(i - 1, i_n)
+                x = torch.where((i > i_n).view(-1, 1, 1), step(x, i, i_next), x)
+                i = i_next
             return x
 
     def distance(self, online: torch.Tensor, target: torch.Tensor, pad: torch.Tensor | None = None):
@@ -554,11 +577,11 @@ class ConsistencyDistillationLoss(LossModule):
         init_pos, init_vel = v["init_pos"], v["init_vel"]  # (B, D) each
         b, device = x0.shape[0], x0.device
         cond = (obs, pixels, init_pos, init_vel)
-        n = torch.randint(1, self.num_scales - self.skip + 1, (b,), device=device)  # (B,) n ~ U{1..N-k}
+        n, j = self.levels_of(b, device)  # (B,) each: target and online grid indices (1-based)
         sigma_n = self.sigmas[n - 1].to(x0.dtype)  # (B,) t_n
-        sigma_nk = self.sigmas[n - 1 + self.skip].to(x0.dtype)  # (B,) t_{n+k}
+        sigma_nk = self.sigmas[j - 1].to(x0.dtype)  # (B,) t_{n+k}
         x_nk = x0 + sigma_nk.view(b, 1, 1) * torch.randn_like(x0)  # (B, H, D) τ^{n+k}
-        x_n = self.teacher_estimate(x_nk, n, cond)  # (B, H, D) τ̂ⁿ, no graph
+        x_n = self.teacher_estimate(x_nk, n, cond, j)  # (B, H, D) τ̂ⁿ, no graph
 
         # Dropout-mask sharing: the online call runs inside fork_rng, which restores the RNG state on exit,
         # so the target call below replays the same random stream and draws the *same* dropout masks.

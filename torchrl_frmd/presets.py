@@ -253,7 +253,10 @@ class DistillConfig(TrainConfig):
     num_scales: int = _f(40, "N: size of the Karras sigma discretisation on [sigma_min, sigma_max]")
     schedule: str = _f("karras", "sigma discretisation of the CD grid (Karras rho=7 or exponential)",
                        choices=("karras", "exponential"))
-    skip: int = _f(2, "k: the teacher ODE estimate jumps k intervals (n ~ U[1, N-k])")
+    skip: int = _f(2, "k: the teacher ODE estimate jumps k intervals")
+    levels: str = _f("all", "online levels: all (every level above sigma_min is trained; the k-1 next to it "
+                     "target sigma_min) or eq12 (n ~ U[1, N-k] as written, t_2..t_k untrained; docs/frmd.md)",
+                     choices=("all", "eq12"))
     teacher_steps: str = _f("one", "teacher estimate: one solver update over the k intervals, or k updates",
                             choices=("one", "k"))
     teacher_solver: str = _f("euler", "teacher ODE solver for the k-step estimate",

@@ -23,8 +23,10 @@ What is stored (all float32 tensors unless noted):
   clipping to the demo range would hide changes of the saturated entries);
 * ``cm_out``: ``ConsistencyModel`` output at several sigmas; ``actor_chunk_1``/``actor_chunk_2``:
   ``FRMDActor`` DETERMINISTIC chunks with 1 and 2 steps;
-* ``cd_loss/<key>``, ``cd_loss_heun_k/<key>``: ``ConsistencyDistillationLoss`` outputs (Euler/one-step/l2/uniform, and
-  Heun/k-step/pseudo-Huber/iCT weighting) for a fixed batch and ``torch.manual_seed``.
+* ``cd_loss/<key>``, ``cd_loss_heun_k/<key>``: ``ConsistencyDistillationLoss`` outputs with Eq. 12's level draw
+  (``levels="eq12"``; Euler/one-step/l2/uniform, and Heun/k-step/pseudo-Huber/iCT weighting) for a fixed batch and
+  ``torch.manual_seed``; ``cd_loss_all/<key>``, ``cd_loss_all_heun_k/<key>``: the default draw (``levels="all"``),
+  Euler/one-step and Heun/k-step.
 """
 
 from __future__ import annotations
@@ -172,9 +174,11 @@ def _student_golden(net, norm, batch, td, x, sigma) -> dict[str, torch.Tensor]:
         for k in (1, 2):
             actor = FRMDActor(cm, norm, DT, num_steps=k, clip=False).set_deterministic_latent("zero")
             out[f"actor_chunk_{k}"] = actor(td.clone())["action_chunk"]
-    for name, kwargs in (("cd_loss", {}),
-                         ("cd_loss_heun_k", dict(solver="heun", teacher_steps="k", metric="pseudo_huber",
-                                                 weighting="ict"))):
+    for name, kwargs in (("cd_loss", dict(levels="eq12")),
+                         ("cd_loss_heun_k", dict(levels="eq12", solver="heun", teacher_steps="k",
+                                                 metric="pseudo_huber", weighting="ict")),
+                         ("cd_loss_all", {}),
+                         ("cd_loss_all_heun_k", dict(solver="heun", teacher_steps="k"))):
         with warnings.catch_warnings():  # "no target network updater": none is needed for one forward
             warnings.simplefilter("ignore", UserWarning)
             loss = ConsistencyDistillationLoss(copy.deepcopy(cm).train(), net, num_scales=10, skip=2, **kwargs)

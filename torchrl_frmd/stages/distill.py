@@ -59,8 +59,9 @@ def build(dataset, cfg: DistillConfig, *, teacher) -> TrainingSetup:
     student = ConsistencyModel(student_net, sigma_min=sigma_min, sigma_max=sigma_max, beta=cfg.boundary_beta,
                                gamma=cfg.boundary_gamma).train()
     loss = ConsistencyDistillationLoss(
-        student, net, num_scales=cfg.num_scales, schedule=cfg.schedule, skip=cfg.skip, solver=cfg.teacher_solver,
-        teacher_steps=cfg.teacher_steps, metric=cfg.metric, weighting=cfg.weighting, use_pixels=bool(net.uses_pixels))
+        student, net, num_scales=cfg.num_scales, schedule=cfg.schedule, skip=cfg.skip, levels=cfg.levels,
+        solver=cfg.teacher_solver, teacher_steps=cfg.teacher_steps, metric=cfg.metric, weighting=cfg.weighting,
+        use_pixels=bool(net.uses_pixels))
     # μ = 0 (iCT-style "target = student") is tau = 1; SoftUpdate warns for eps < 0.5, so pass tau there.
     if cfg.target_ema >= 0.5:
         updater = SoftUpdate(loss, eps=cfg.target_ema)
