@@ -370,8 +370,8 @@ class ConsistencyDistillationLoss(LossModule):
     def __init__(self, actor_network: nn.Module, teacher_network: nn.Module, *, num_scales: int = 40,
                  schedule: str = "karras", rho: float = 7.0, skip: int = 2, levels: str = "all",
                  solver: str | Callable = "euler", teacher_steps: str = "one", metric: str = "l2",
-                 weighting: str = "uniform", share_dropout_rng: bool = True, mask_padding: bool = False, use_pixels: bool | None = None,
-                 reduction: str = "mean"):
+                 weighting: str = "uniform", share_dropout_rng: bool = True, mask_padding: bool = False,
+                 use_pixels: bool | None = None, reduction: str = "mean"):
         super().__init__()
         # the deployable policy, if given: kept out of the module tree (its weights are the student's, below)
         self.__dict__["_policy"] = actor_network if isinstance(actor_network, FRMDActor) else None
