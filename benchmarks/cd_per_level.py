@@ -28,7 +28,7 @@ from torchrl_frmd import edm
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.data.dataset import DemoDataset
 from torchrl_frmd.evaluation import load_policy
-from torchrl_frmd.files import check_writable
+from torchrl_frmd.files import check_writable, marker
 from torchrl_frmd.losses import consistency_grid
 from torchrl_frmd.networks import conditioned_denoiser
 
@@ -45,9 +45,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="also write the table as JSON here (a new file)")
     a = p.parse_args(argv)
     if a.out:
-        check_writable(a.out, "per-level table", hint="give a new file name for --out")
+        check_writable(a.out, "evaluation", hint="give a new file name for --out")  # before any work
     torch.set_num_threads(1)
-    torch.manual_seed(a.seed)
 
     teacher = load_policy(a.teacher)[0].eval()
     students = {path: load_policy(path)[0].eval() for path in a.student}
@@ -61,7 +60,7 @@ def main(argv=None) -> int:
     teacher_x0 = lambda x, s: bound(x, s)[0]  # noqa: E731
     cm = next(iter(students.values())).consistency_model
     grid = consistency_grid(a.num_scales, cm.sigma_min, cm.sigma_max)  # (N,) ascending
-    eps = torch.randn_like(x0)
+    eps = torch.randn(x0.shape, generator=torch.Generator().manual_seed(a.seed))  # the same draw for any students
     rows = []
     print(f"{'index':>5} {'sigma':>8} {'teacher D':>10} " + " ".join(f"{pathlib.Path(s).name:>20}" for s in students))
     with torch.no_grad():
@@ -79,8 +78,8 @@ def main(argv=None) -> int:
             print(f"{i:5d} {s:8.3f} {row['teacher_D']:10.6f} " + " ".join(f"{row[k]:20.6f}" for k in students),
                   flush=True)
     if a.out:
-        atomic_write_text(a.out, json.dumps({"teacher": a.teacher, "data": a.data, "windows": a.windows,
-                                             "rows": rows}, indent=1))
+        table = {**marker("evaluation"), "teacher": a.teacher, "data": a.data, "windows": a.windows, "rows": rows}
+        atomic_write_text(a.out, json.dumps(table, indent=1))
     return 0
 
 
