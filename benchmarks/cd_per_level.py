@@ -67,8 +67,7 @@ def main(argv=None) -> int:
         for i in sorted({1, 2, 3, 5, 8, 12, 16, 20, 25, 30, 35, a.num_scales - 1} & set(range(a.num_scales))):
             s = float(grid[i])
             x = x0 + s * eps
-            levels = [v for v in edm.karras_schedule(a.ode_steps, cm.sigma_min, s).flatten().tolist() if v > 0]
-            end = edm.sample(teacher_x0, x, sorted(levels, reverse=True) + [0.0], "heun")  # the ODE σ -> 0
+            end = edm.sample(teacher_x0, x, edm.karras_schedule(a.ode_steps, cm.sigma_min, s), "heun")  # σ -> 0
             sig = torch.full((x.shape[0], 1, 1), s)
             row = {"index": i, "sigma": s, "teacher_D": float((teacher_x0(x, sig) - end).pow(2).mean())}
             for path, st in students.items():

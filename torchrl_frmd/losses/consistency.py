@@ -16,12 +16,12 @@ from torchrl.objectives import LossModule
 
 from torchrl_frmd import edm
 from torchrl_frmd.actor import FRMDActor
+from torchrl_frmd.losses.windows import WindowKeys
 from torchrl_frmd.networks import ConsistencyModel
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.policy import ChunkPolicy
 from torchrl_frmd.screen import read_windows
 from torchrl_frmd.teacher import MPDTeacher
-from torchrl_frmd.losses.windows import WindowKeys
 
 
 def check_same_deployment(student: FRMDActor | None, teacher: MPDTeacher) -> None:

@@ -12,8 +12,8 @@ from torch import nn
 from torchrl.objectives import LossModule
 
 from torchrl_frmd import edm
-from torchrl_frmd.screen import read_windows
 from torchrl_frmd.losses.windows import WindowKeys
+from torchrl_frmd.screen import read_windows
 
 
 class MPDLoss(LossModule):
