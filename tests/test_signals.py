@@ -157,7 +157,7 @@ def _finish(proc, timeout=240):
     return proc.returncode, err
 
 
-# every command, signalled 0.4 s after the entry point started: in the middle of its imports
+# every command, signalled as torch.nn starts to import: in the middle of the command's imports (torch's own)
 STARTUP = [("SIGINT", ["train-teacher", "--data", "{data}", "--out", "{out}", "--preset", "micro"]),
            ("SIGTERM", ["distill", "--teacher", "{run}", "--data", "{data}", "--out", "{out}", "--preset", "micro"]),
            ("SIGINT", ["train-dp", "--data", "{data}", "--out", "{out}", "--preset", "micro"]),
@@ -173,7 +173,7 @@ def test_a_signal_during_the_start_up_of_every_command_stops_it_at_once(data, re
     for i, (sig, argv) in enumerate(STARTUP):  # all at once: each spends its life importing
         out = tmp_path / f"out{i}"
         argv = [a.format(data=data, run=reference, out=out) for a in argv]
-        procs.append((sig, argv, out, _spawn(argv, f"at=startup sig={sig} delay=0.4")))
+        procs.append((sig, argv, out, _spawn(argv, f"at=import:torch.nn sig={sig}")))
     for sig, argv, out, proc in procs:
         rc, err = _finish(proc)
         assert rc == CODE[sig], (argv, err)

@@ -28,14 +28,14 @@ Worker processes started inside :func:`children_ignore_sigint` ignore SIGINT fro
 the Ctrl-C a terminal sends to every process of the job reaches only the parent, which decides.
 
 Test hook (:func:`signal_point`): the code calls ``signal_point(name)`` at named moments (``startup``,
-``train-step``, ``evaluation``, ``checkpoint-write``, ``policy-call``, ``expert-episode``); when the
-environment variable ``FRMD_TEST_SIGNAL`` is set, the process signals itself there, so a test hits each moment
-deterministically. Its value is space-separated ``key=value`` pairs: ``at=POINT[@N][,POINT[@N]...]`` (the N-th
-time POINT is reached, N default 1, after the earlier points of the list were reached in order), ``sig=SIGINT``
-or ``SIGTERM``, ``times=K`` (K signals, default 1), ``delay=S`` (sent S seconds later from a timer thread, e.g.
-in the middle of the imports that follow ``startup``), ``group=1`` (to the whole process group, as a
-terminal's Ctrl-C). Counting starts again at each ``startup``. Unset, ``signal_point`` costs one dictionary
-look-up.
+``train-step``, ``evaluation``, ``checkpoint-write``, ``policy-call``, ``expert-episode``), and the import of any
+module ``M`` is the moment ``import:M``; when the environment variable ``FRMD_TEST_SIGNAL`` is set, the process
+signals itself there, so a test hits each moment deterministically (``at=import:torch.nn``: in the middle of
+importing torch, whatever the machine's speed). Its value is space-separated ``key=value`` pairs:
+``at=POINT[@N][,POINT[@N]...]`` (the N-th time POINT is reached, N default 1, after the earlier points of the
+list were reached in order), ``sig=SIGINT`` or ``SIGTERM``, ``times=K`` (K signals, default 1), ``group=1`` (to
+the whole process group, as a terminal's Ctrl-C). Counting starts again at each ``startup``. Unset,
+``signal_point`` costs one dictionary look-up.
 
 Examples:
     >>> import os, signal
@@ -62,8 +62,10 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import importlib.abc
 import os
 import signal
+import sys
 import threading
 from typing import Iterator
 
@@ -256,7 +258,15 @@ def _parse(spec: str) -> dict:
         name, _, n = part.partition("@")
         steps.append((name, int(n or 1)))
     return {"spec": spec, "steps": steps, "index": 0, "count": 0, "sig": signal.Signals[opts.get("sig", "SIGINT")],
-            "times": int(opts.get("times", 1)), "delay": float(opts.get("delay", 0)), "group": opts.get("group") == "1"}
+            "times": int(opts.get("times", 1)), "group": opts.get("group") == "1"}
+
+
+class _ImportPoints(importlib.abc.MetaPathFinder):
+    """Makes the start of every import the moment ``import:<module>`` (it finds nothing itself)."""
+
+    def find_spec(self, fullname, path, target=None):
+        signal_point("import:" + fullname)
+        return None
 
 
 def signal_point(name: str) -> None:
@@ -266,6 +276,9 @@ def signal_point(name: str) -> None:
         return
     if name == "startup" or _PLAN["spec"] != spec:  # a command starts: count from here
         _PLAN.update(_parse(spec))
+        if any(point.startswith("import:") for point, _ in _PLAN["steps"]) and not any(
+                isinstance(finder, _ImportPoints) for finder in sys.meta_path):
+            sys.meta_path.insert(0, _ImportPoints())
     plan = _PLAN
     if plan["index"] >= len(plan["steps"]) or plan["steps"][plan["index"]][0] != name:
         return
@@ -275,15 +288,8 @@ def signal_point(name: str) -> None:
     plan["index"], plan["count"] = plan["index"] + 1, 0
     if plan["index"] < len(plan["steps"]):
         return
-
-    def send():
-        for _ in range(plan["times"]):
-            if plan["group"]:
-                os.killpg(os.getpgid(0), plan["sig"])
-            else:
-                os.kill(os.getpid(), plan["sig"])
-
-    if plan["delay"] > 0:
-        threading.Timer(plan["delay"], send).start()
-    else:
-        send()
+    for _ in range(plan["times"]):
+        if plan["group"]:
+            os.killpg(os.getpgid(0), plan["sig"])
+        else:
+            os.kill(os.getpid(), plan["sig"])
