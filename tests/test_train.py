@@ -20,6 +20,7 @@ from torchrl_frmd.presets import (DPConfig, DistillConfig, TeacherConfig, TrainC
 from torchrl_frmd.data.info import DatasetInfo
 from torchrl_frmd.engine import Engine, NonFiniteLossError, ResumeError, make_ema
 from torchrl_frmd.stages.teacher import build as build_teacher
+from torchrl_frmd.suite import SUITE_PRESETS
 
 os.environ.setdefault("RL_WARNINGS", "0")
 W_TRUE = torch.tensor([[1.0, -2.0, 0.5, 0.0]])
@@ -357,7 +358,7 @@ def test_presets_validate(cls, kw, field):
 
 def test_presets_cover_every_stage_and_have_help():
     for cls in (TeacherConfig, DistillConfig, DPConfig):
-        assert set(cls.PRESETS) == {"micro", "cpu-small", "cpu-pixels", "paper"}
+        assert set(cls.PRESETS) == {"micro", "cpu-small", "cpu-long", "cpu-pixels", "paper"}
         for name in cls.PRESETS:
             assert isinstance(cls.preset(name), cls)
         assert all(f.metadata.get("help") for f in dataclasses.fields(cls))
@@ -374,6 +375,18 @@ def test_presets_cover_every_stage_and_have_help():
     assert DPConfig.preset("cpu-small").d_model == 128
     with pytest.raises(ValueError, match="unknown preset"):
         TeacherConfig.preset("huge")
+
+
+def test_cpu_long_is_cpu_small_at_five_times_the_budget():
+    """docs/teacher.md §Budget: only the budget changes, the same for the teacher and Diffusion Policy."""
+    for cls in (TeacherConfig, DPConfig):
+        small, long_ = dataclasses.asdict(cls.preset("cpu-small")), dataclasses.asdict(cls.preset("cpu-long"))
+        changed = {k for k in small if small[k] != long_[k]}
+        assert changed == {"steps", "eval_every"} and (long_["steps"], long_["eval_every"]) == (15_000, 2500)
+    assert DistillConfig.preset("cpu-long") == DistillConfig.preset("cpu-small")
+    suite = SUITE_PRESETS["cpu-long"]
+    assert suite.stage_preset == "cpu-long" and suite.episodes == 40 and suite.num_demos == 100
+    assert suite.stage_overrides["frmd"]["steps"] == SUITE_PRESETS["cpu-small"].stage_overrides["frmd"]["steps"]
 
 
 def test_argparse_exposes_every_field():

@@ -81,7 +81,8 @@ def test_the_presets_live_on_the_config_classes():
     assert not hasattr(presets, "get_preset") and not hasattr(presets, "STAGES") and not hasattr(presets, "PRESETS")
     assert "presets" not in {f.name for f in dataclasses.fields(Stage)}
     for cls, name in ((TeacherConfig, "teacher"), (DistillConfig, "frmd"), (DPConfig, "dp")):
-        assert set(cls.PRESETS) == {"micro", "cpu-small", "cpu-pixels", "paper"} and get_stage(name).config is cls
+        assert set(cls.PRESETS) == {"micro", "cpu-small", "cpu-long", "cpu-pixels", "paper"}
+        assert get_stage(name).config is cls
         assert get_stage(name).preset("micro", steps=3) == cls.preset("micro", steps=3)
     with pytest.raises(ValueError, match="unknown preset 'huge' for TeacherConfig"):
         TeacherConfig.preset("huge")

@@ -28,6 +28,9 @@ cpu-pixels cpu-small for RGB + proprioception datasets (``--obs proprio+pixels``
            :class:`~torchrl_frmd.encoders.ConvEncoder` (16 channels, 32 keypoints, 64 features per camera)
            instead of the paper's ResNet-18, and a 4 px random-shift augmentation of training images.
            Step times beside the paper-size encoder: ``docs/benchmarks.md`` §Pixels.
+cpu-long   cpu-small at five times the budget: 15 000 optimiser steps for the teacher and Diffusion Policy (one
+           cosine schedule over them), evaluation every 2500 steps; distillation as in cpu-small. Chosen from the
+           30k-step curves of ``docs/teacher.md`` §Budget, where both teacher curves peak at 15k.
 paper      FRMD Sec. IV: 6 layers, 4 heads, 256 wide, attention dropout 0.3, batch 128, AdamW lr 1e-4,
            wd 1e-6, 30k steps, cosine with 500 warm-up steps, EMA 0.999 (teacher), target mu 0.95 (student);
            images through a ResNet-18 with GroupNorm (128 features per camera). Meant for a GPU.
@@ -85,6 +88,8 @@ _CPU = dict(steps=3000, batch_size=128, lr=3e-4, eval_every=1000, eval_episodes=
             log_every=50)
 # the teacher: full-attention encoder read out at the sigma token, no dropout (docs/teacher.md: MPD's causal
 # decoder with dropout 0.1 learned several times slower at this budget; it stays `--backbone transformer`)
+# five times cpu-small's budget (docs/teacher.md §Budget: the teacher's 30k-step curves peak at 15k)
+_CPU_LONG = dict(steps=15_000, eval_every=2500)
 _CPU_TEACHER_NET = dict(n_layers=4, n_heads=4, d_model=128, backbone="encoder", dropout_attn=0.0)
 # pixels on a CPU (FRMD Sec. III-A observations at a CPU's size): 2 frames, the small conv encoder, 4 px shifts
 _CPU_PIXELS = dict(frame_stack=2, image_encoder="conv", image_width=16, image_keypoints=32, image_feature_dim=64,
@@ -230,6 +235,7 @@ class TeacherConfig(_ImageFields, _ModelFields, TrainConfig):
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "micro": {**_MICRO, **_MICRO_NET, "eval_num_steps": 2},
         "cpu-small": {**_CPU, **_CPU_TEACHER_NET},
+        "cpu-long": {**_CPU, **_CPU_LONG, **_CPU_TEACHER_NET},
         "cpu-pixels": {**_CPU, **_CPU_TEACHER_NET, **_CPU_PIXELS},
         "paper": {**_PAPER, **_PAPER_NET, "ema_decay": 0.999}}
 
@@ -279,6 +285,7 @@ class DistillConfig(TrainConfig):
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "micro": {**_MICRO, "num_scales": 10},
         "cpu-small": {**_CPU, "steps": 2000, "lr": 1e-4, "eval_every": 500, "eval_at_start": True},
+        "cpu-long": {**_CPU, "steps": 2000, "lr": 1e-4, "eval_every": 500, "eval_at_start": True},
         "cpu-pixels": {**_CPU, "steps": 2000, "lr": 1e-4, "eval_every": 500, "eval_at_start": True,
                        "crop_pad": _CPU_PIXELS["crop_pad"]},
         "paper": {**_PAPER, "target_ema": 0.95, "eval_at_start": True}}
@@ -320,6 +327,7 @@ class DPConfig(_ImageFields, TrainConfig):
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "micro": {**_MICRO, "d_model": 32, "num_train_timesteps": 10, "eval_num_steps": 2},
         "cpu-small": {**_CPU, "d_model": 128},
+        "cpu-long": {**_CPU, **_CPU_LONG, "d_model": 128},
         "cpu-pixels": {**_CPU, "d_model": 128, **_CPU_PIXELS},
         "paper": {**_PAPER, "d_model": 256}}
 

@@ -37,6 +37,8 @@ and the plots ``learning_curves_<slug>.png``, ``trajectories_<slug>.png``, ``lat
 Presets (:data:`SUITE_PRESETS`; stage presets from :mod:`torchrl_frmd.presets`):
 
 =========  ======================================================================================
+cpu-long   the medium and hard tiers' budget: cpu-small with the cpu-long stage presets, teacher and Diffusion
+           Policy 15 000 steps each (validation every 2500), distillation 1000 on top of the teacher.
 micro      seconds per task: 3 demos, micro networks (30 steps), 2 episodes of <= 40 steps, in-process
            latency with 5 calls. Tests and smoke runs only; its numbers mean nothing.
 cpu-pixels cpu-small's budget and sizes from RGB + proprioception: 100 demos recorded with ``--obs
@@ -131,6 +133,9 @@ SUITE_PRESETS = {
     "cpu-small": SuitePreset("cpu-small", num_demos=100, episodes=40, seeds=(0,),
                              stage_overrides={"frmd": {"steps": 1000, "warmup_steps": 100, "eval_every": 500},
                                               "dp": {"eval_every": 1000}}),
+    # cpu-small at five times the teacher and Diffusion Policy steps (docs/teacher.md §Budget)
+    "cpu-long": SuitePreset("cpu-long", num_demos=100, episodes=40, seeds=(0,),
+                            stage_overrides={"frmd": {"steps": 1000, "warmup_steps": 100, "eval_every": 500}}),
     # cpu-small's budget from RGB + proprioception (FRMD Sec. III-A): 64 px images of the default camera
     "cpu-pixels": SuitePreset("cpu-pixels", num_demos=100, episodes=40, seeds=(0,), obs="proprio+pixels",
                               image_size=64,
