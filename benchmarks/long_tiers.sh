@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Issue 20's suite runs (docs/results.md): the medium and hard tiers at the `cpu-long` budget (teacher and Diffusion
+# Policy 15k steps each, docs/teacher.md §Budget), and the easy tier at `cpu-small` with 3 training seeds. Every
+# cell: 40 test episodes, best.pt chosen on the validation seeds; both exploration types come from
+# `benchmarks/reevaluate_suite.py RUNS/long --latent random` afterwards.
+#
+#   bash benchmarks/long_tiers.sh LANE [DATA_ROOT] [RUNS]
+#
+# LANE: a or b (the medium and hard tasks, split in two so that two single-thread lanes fill a 2-core machine and
+# finish at about the same time), or easy (the easy tier, seeds 0 1 2). The lanes write into one results directory
+# per preset (RUNS/long, RUNS/easy3), one task per `frmd bench suite` call; the suite resumes a task stage by stage,
+# so the script can be stopped at any moment and started again with the same arguments. DATA_ROOT holds the frozen
+# 100-demo datasets (`--data-root`: a missing one is collected into the results directory).
+#
+# Cost on the 2-core CPU: a medium or hard task is about 4-5 core-hours at cpu-long (Diffusion Policy 2 h of it),
+# an easy task about 45 core-minutes per seed. Run it from a snapshot of a commit (see benchmarks/budget_curves.sh).
+set -euo pipefail
+LANE=${1:?usage: long_tiers.sh a|b|easy [DATA_ROOT] [RUNS]}
+DATA=${2:-data}
+RUNS=${3:-runs}
+
+suite() {  # preset out task [suite flags...]
+  local preset=$1 out=$2 task=$3; shift 3
+  frmd bench suite --preset "$preset" --out "$out" --data-root "$DATA" --no-progress --tasks "$task" "$@"
+}
+
+case $LANE in
+  a) for t in metaworld/bin-picking-v3 metaworld/basketball-v3 maniskill/StackCube-v1 maniskill/PegInsertionSide-v1; do
+       suite cpu-long "$RUNS/long" "$t"
+     done ;;
+  b) for t in maniskill/PickCube-v1 metaworld/hammer-v3 metaworld/pick-place-wall-v3 maniskill/PlugCharger-v1; do
+       suite cpu-long "$RUNS/long" "$t"
+     done ;;
+  easy) for t in metaworld/dial-turn-v3 metaworld/drawer-open-v3 maniskill/PushCube-v1 maniskill/PullCube-v1; do
+          suite cpu-small "$RUNS/easy3" "$t" --seeds 0 1 2
+        done ;;
+  *) echo "unknown lane $LANE (a, b or easy)" >&2; exit 2 ;;
+esac
