@@ -19,11 +19,9 @@ import sys
 import torch
 
 from torchrl_frmd.actor import FRMDActor
-from torchrl_frmd.bench import example_input, time_policy
 from torchrl_frmd.data.collect import collect_demos
-from torchrl_frmd.evaluation import evaluate
 from torchrl_frmd.presets import DistillConfig, TeacherConfig
-from torchrl_frmd.report import comparison_row, comparison_table, write_comparison
+from torchrl_frmd.report import compare_policies, comparison_table, write_comparison
 from torchrl_frmd.stages import run_stage
 from torchrl_frmd.teacher import MPDTeacher
 
@@ -72,13 +70,7 @@ def main(argv=None) -> int:
                 f"MPD teacher ({a.teacher_eval_steps} steps)": MPDTeacher.from_checkpoint(
                     teacher_dir, num_steps=a.teacher_eval_steps),
                 "MPD teacher (1 step)": MPDTeacher.from_checkpoint(teacher_dir, num_steps=1)}
-    rows = {}
-    for name, policy in policies.items():
-        print(f"\n=== evaluating {name} on {a.episodes} held-out episodes", flush=True)
-        res = evaluate(policy, a.task, a.episodes, max_steps=a.max_steps, progress=False)
-        lat = time_policy(policy, example_input(policy), warmup=30, iters=a.latency_iters, threads=None,
-                          flops=False, name=name)
-        rows[name] = comparison_row(res, lat, nfe=getattr(policy, "nfe", None))
+    rows = compare_policies(policies, a.task, a.episodes, max_steps=a.max_steps, latency_iters=a.latency_iters)
 
     table = comparison_table(rows, title=f"\n## {a.task}: {a.episodes} held-out episodes per policy (preset "
                                          f"{a.preset}, {torch.get_num_threads()} thread(s))")  # 5. report

@@ -24,15 +24,17 @@ import matplotlib.pyplot as plt
 
 from torchrl_frmd import metrics as M
 from torchrl_frmd import plots
+from torchrl_frmd.bench import example_input, time_policy
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.files import describe_entries
+from torchrl_frmd.evaluation import evaluate
 from torchrl_frmd.evaluation.results import EvalResult, wilson_interval
 from torchrl_frmd.tasks import task_slug
 
 __all__ = ["METHODS", "LABELS", "SMOOTHNESS_METRICS", "SMOOTHNESS_RATIOS", "aggregate_success", "seed_std",
            "report_methods", "success_table", "latency_table", "smoothness_stats", "smoothness_ratio",
            "task_smoothness", "load_task_evals", "smoothness_table", "write_report", "write_json",
-           "comparison_row", "comparison_table", "write_comparison"]
+           "compare_policies", "comparison_row", "comparison_table", "write_comparison"]
 
 #: the evaluation rows of the built-in stages (teacher, frmd, dp); a suite run has one row per
 #: ``Stage.evaluations`` entry of every stage it trains (:func:`torchrl_frmd.suite.evaluation_rows`)
@@ -420,6 +422,21 @@ def write_report(out: str | os.PathLike) -> dict:
 # ---------------------------------------------------------------------------------------------------
 # a few policies side by side on one task (the examples)
 # ---------------------------------------------------------------------------------------------------
+def compare_policies(policies: dict, task: str, episodes: int, *, max_steps: int | None = None,
+                     latency_iters: int = 300) -> dict:
+    """``{name: comparison_row}``: each policy rolled out on the task's first ``episodes`` test seeds
+    (:func:`~torchrl_frmd.evaluation.evaluate`) and timed at batch 1 after 30 warm-up calls
+    (:func:`~torchrl_frmd.bench.time_policy`, in this process and its thread setting), in the order given."""
+    rows = {}
+    for name, policy in policies.items():
+        print(f"\n=== evaluating {name} on {episodes} held-out episodes", flush=True)
+        res = evaluate(policy, task, episodes, max_steps=max_steps, progress=False)
+        lat = time_policy(policy, example_input(policy), warmup=30, iters=latency_iters, threads=None, flops=False,
+                          name=name)
+        rows[name] = comparison_row(res, lat, nfe=getattr(policy, "nfe", None))
+    return rows
+
+
 def comparison_row(res: EvalResult, latency, nfe: int | None = None) -> dict:
     """One policy's row: success with its Wilson interval, latency per chunk (``bench.LatencyStats``) and per
     env step (the evaluation's ``n_exec`` actions per call), in-loop call time, smoothness and episode length;
