@@ -4,7 +4,8 @@
 # them), 1 thread, training-time rollouts on 40 *validation* episodes (seeds 200000+) every 2500 steps; then the
 # table. The levers are issue 20's: learning rate, batch size, fewer executed actions trained for it (a 6-step
 # chunk, all of it executed), and the controller (pd_ee_pose against pd_joint_pos, on the same motion-planning
-# demos converted by ManiSkill's own replay_trajectory).
+# demos converted by ManiSkill's own replay_trajectory), and the teacher's width (the paper's 256 instead of 128:
+# Diffusion Policy's U-Net has four times the cpu-small teacher's parameters, docs/teacher.md §Budget).
 # Resumable: a finished row is skipped, an interrupted one resumes from its last.pt (written every 500 steps).
 #
 #   bash benchmarks/pickcube_levers.sh [DATA_ROOT] [RUNS]      # defaults: data, runs/pickcube_levers
@@ -16,7 +17,7 @@
 #   frmd import-demos maniskill CONVERTED.h5 --out DATA_ROOT/mp_PickCube_<controller>
 # They are the collected demos: converted back to pd_joint_pos on 2026-12-23, their actions equalled the collected
 # dataset's bit for bit (observations within 0.01, the replayed physics), so mp_ee is compared with the baseline.
-# Run it from a snapshot of a commit (see benchmarks/budget_curves.sh). One row is ~40-60 min of one core.
+# Run it from a snapshot of a commit (see benchmarks/budget_curves.sh). One row is ~40-60 min of one core (d256 longer: its step time is not measured yet).
 set -euo pipefail
 shopt -s inherit_errexit  # a failure inside $(...) stops the script too
 DATA=${1:-data}
@@ -65,5 +66,6 @@ row lr1e-4    "$P" --lr 1e-4                   # learning rate: MPD's 1e-4
 row batch256  "$P" --batch-size 256            # batch size: twice the windows per step
 row h6        "$P" --horizon 6 --num-basis 6   # 6-step chunks, all executed: replanning every 6 steps
 row mp_ee     "$EE"                            # the same demos in pd_ee_pose (7-D absolute poses)
+row d256      "$P" --d-model 256               # width: 256 (4.26 M parameters against 1.08 M)
 
-python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/lr1e-4 "$RUNS"/batch256 "$RUNS"/h6 "$RUNS"/mp_ee
+python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/lr1e-4 "$RUNS"/batch256 "$RUNS"/h6 "$RUNS"/mp_ee "$RUNS"/d256
