@@ -17,7 +17,8 @@
 #   frmd import-demos maniskill CONVERTED.h5 --out DATA_ROOT/mp_PickCube_<controller>
 # They are the collected demos: converted back to pd_joint_pos on 2026-12-23, their actions equalled the collected
 # dataset's bit for bit (observations within 0.01, the replayed physics), so mp_ee is compared with the baseline.
-# Run it from a snapshot of a commit (see benchmarks/budget_curves.sh). One row is ~40-60 min of one core (d256 longer: its step time is not measured yet).
+# Run it from a snapshot of a commit (see benchmarks/budget_curves.sh). One row is ~40-60 min of one core (d256
+# longer: its step time is not measured yet).
 set -euo pipefail
 shopt -s inherit_errexit  # a failure inside $(...) stops the script too
 DATA=${1:-data}
