@@ -16,6 +16,8 @@ Usage::
     python benchmarks/bench_train.py --device cuda         # on a GPU machine
     python benchmarks/bench_train.py --presets cpu-pixels cpu-pixels/resnet18 --obs proprio+pixels --batch 128 \
         --image-size 64 --threads 1           # the cpu-pixels encoder against the paper's ResNet-18, same teacher
+    python benchmarks/bench_train.py --presets cpu-small cpu-small/d256 --obs state --batch 128 --steps 10 \
+        --threads 1                           # the cpu-small teacher at width 128 and 256
 """
 
 from __future__ import annotations
@@ -75,13 +77,16 @@ def _batch_fn(b: int, cfg, obs: str, image_size: int, device):
 
 def teacher_config(name: str, **overrides):
     """The teacher config of a preset; ``PRESET/resnet18`` is that preset with the paper's image encoder (the
-    ResNet-18 with GroupNorm, 64 channels, 128 features), so the encoder's cost is seen alone."""
+    ResNet-18 with GroupNorm, 64 channels, 128 features), so the encoder's cost is seen alone, and ``PRESET/d256``
+    is that preset at the paper's transformer width (``d_model`` 256)."""
     from torchrl_frmd.presets import TeacherConfig
 
     preset, _, variant = name.partition("/")
-    if variant not in ("", "resnet18"):
-        raise ValueError(f"unknown variant {variant!r} of {preset!r} (only /resnet18)")
-    if variant:
+    if variant not in ("", "resnet18", "d256"):
+        raise ValueError(f"unknown variant {variant!r} of {preset!r} (only /resnet18 and /d256)")
+    if variant == "d256":
+        overrides = {"d_model": 256, **overrides}
+    elif variant:
         paper = TeacherConfig.preset("paper")
         overrides = {**{f: getattr(paper, f) for f in ("image_encoder", "image_width", "image_keypoints",
                                                        "image_feature_dim")}, **overrides}

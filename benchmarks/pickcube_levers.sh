@@ -18,7 +18,7 @@
 # They are the collected demos: converted back to pd_joint_pos on 2026-12-23, their actions equalled the collected
 # dataset's bit for bit (observations within 0.01, the replayed physics), so mp_ee is compared with the baseline.
 # Run it from a snapshot of a commit (see benchmarks/budget_curves.sh). One row is ~40-60 min of one core (d256
-# longer: its step time is not measured yet).
+# about twice that: 2.4x the step time, docs/benchmarks.md §Training speed).
 set -euo pipefail
 shopt -s inherit_errexit  # a failure inside $(...) stops the script too
 DATA=${1:-data}
@@ -67,6 +67,6 @@ row lr1e-4    "$P" --lr 1e-4                   # learning rate: MPD's 1e-4
 row batch256  "$P" --batch-size 256            # batch size: twice the windows per step
 row h6        "$P" --horizon 6 --num-basis 6   # 6-step chunks, all executed: replanning every 6 steps
 row mp_ee     "$EE"                            # the same demos in pd_ee_pose (7-D absolute poses)
-row d256      "$P" --d-model 256               # width: 256 (4.26 M parameters against 1.08 M)
+row d256      "$P" --d-model 256               # width: 256 (4.26 M parameters against 1.08 M, 2.4x the s/step)
 
 python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/lr1e-4 "$RUNS"/batch256 "$RUNS"/h6 "$RUNS"/mp_ee "$RUNS"/d256
