@@ -23,15 +23,12 @@ import math
 import os
 import sys
 import time
-from functools import partial
 
 import torch
 from torchrl.envs.utils import ExplorationType
 
 from torchrl_frmd import metrics as M
-from torchrl_frmd.envs import make_env
 from torchrl_frmd.evaluation import evaluate, load_policy, wilson_interval
-from torchrl_frmd.evaluation.rollout import policy_env_kwargs
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.files import check_writable, marker
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
@@ -60,12 +57,10 @@ def run(checkpoint: str, task: str, factors, episodes: int, split: str, explorat
     for k in factors:
         policy, _ = load_policy(checkpoint)
         policy.set_upsample(k)
-        horizon = getattr(policy, "horizon", None) or 12
-        factory = partial(make_env, task, control_upsample=k, max_steps=spec.max_steps * k,
-                          frame_stack=policy.obs_frames or 3, **policy_env_kwargs(policy))
         t0 = time.perf_counter()
-        res = evaluate(policy, task, seeds=seeds, env_factory=factory, max_steps=spec.max_steps * k,
-                       n_exec=horizon * k, dt=spec.dt / k, exploration_type=mode, progress=False)
+        # evaluate builds the k-times-faster env itself (its limit k times the task's, the same seconds), and
+        # executes the whole upsampled chunk per call
+        res = evaluate(policy, task, seeds=seeds, control_upsample=k, exploration_type=mode, progress=False)
         wall = time.perf_counter() - t0
         n, s = res.num_episodes, sum(bool(x) for x in res.success)
         lo, hi = wilson_interval(s, n)
