@@ -116,7 +116,10 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     if a.json:
-        check_writable(a.json, "evaluation", hint="give a new file name for --json")  # before the timings
+        try:  # before the timings
+            check_writable(a.json, "evaluation", hint="give a new file name for --json")
+        except FileExistsError as e:  # one line, no traceback: nothing was done yet
+            p.error(str(e))
     arch = {k: v for k, v in (kv.split("=") for kv in a.arch.split(","))}
     arch = {k: (v if k == "backbone" else (float(v) if k == "dt" else int(v))) for k, v in arch.items()}
     torch.set_num_threads(1)

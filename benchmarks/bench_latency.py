@@ -322,7 +322,10 @@ def main(argv=None) -> int:
     from torchrl_frmd.files import check_writable
 
     if a.json:  # a new file (its list of results carries no marker to prove an older one is ours)
-        check_writable(a.json, "evaluation", hint="give a new file name for --json")
+        try:
+            check_writable(a.json, "evaluation", hint="give a new file name for --json")
+        except FileExistsError as e:  # one line, no traceback: nothing was done yet
+            p.error(str(e))
     if a.warmup < 30 or a.iters < 300:
         print("note: below the protocol's 30 warm-up / 300 timed calls", file=sys.stderr)
     arch = {}

@@ -45,7 +45,10 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="also write the table as JSON here (a new file)")
     a = p.parse_args(argv)
     if a.out:
-        check_writable(a.out, "evaluation", hint="give a new file name for --out")  # before any work
+        try:  # before any work
+            check_writable(a.out, "evaluation", hint="give a new file name for --out")
+        except FileExistsError as e:  # one line, no traceback: nothing was done yet
+            p.error(str(e))
     torch.set_num_threads(1)
 
     teacher = load_policy(a.teacher)[0].eval()

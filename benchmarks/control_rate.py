@@ -89,7 +89,10 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     a = p.parse_args(argv)
     if a.out:
-        check_writable(a.out, "evaluation", hint="give a new file name for --out")  # before the rollouts
+        try:  # before the rollouts
+            check_writable(a.out, "evaluation", hint="give a new file name for --out")
+        except FileExistsError as e:  # one line, no traceback: nothing was done yet
+            p.error(str(e))
     torch.set_num_threads(a.threads)
     rows = run(a.checkpoint, a.task, a.factors, a.episodes, a.split, a.exploration)
     hz = round(1 / get_task(a.task).dt)

@@ -34,7 +34,10 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     if a.out:
-        check_writable(a.out, "evaluation", hint="give a new file name for --out")  # before the rollouts
+        try:  # before the rollouts
+            check_writable(a.out, "evaluation", hint="give a new file name for --out")
+        except FileExistsError as e:  # one line, no traceback: nothing was done yet
+            p.error(str(e))
     torch.set_num_threads(1)
     seeds = validation_seeds(a.episodes)
     out = {}
