@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# The bin-picking lever study of docs/teacher.md (§Budget): Diffusion Policy's 30k-step curve on bin-picking keeps
+# rising past 15k (80 % at 15k, 90 % at 20k) while the teacher's peaks at 15k (55 %) and falls; DP's U-Net has four
+# times the teacher's parameters. The `cpu-long` teacher (15k steps, one cosine schedule) on
+# metaworld/bin-picking-v3 with ONE change per row against that baseline, 1 thread, training-time rollouts on 40
+# *validation* episodes (seeds 200000+) every 2500 steps; then the table. The levers: the width (the paper's
+# d_model 256: 4.24 M parameters, 2.4x the step time, docs/benchmarks.md) and regularisation (attention dropout
+# 0.1; weight decay 1e-4), the two explanations of a curve that falls after its peak: too little capacity or
+# over-fitting 100 demos.
+# Resumable: a finished row is skipped, an interrupted one resumes from its last.pt (written every 500 steps).
+#
+#   bash benchmarks/bin_levers.sh [DATA_ROOT] [RUNS]      # defaults: data, runs/bin_levers
+#
+# DATA_ROOT/metaworld_bin-picking-v3 holds `frmd collect --task metaworld/bin-picking-v3 --num-demos 100` (made
+# here when absent). Run it from a snapshot of a commit (see benchmarks/budget_curves.sh). A row is ~1-1.5 h of one
+# core on a 2-core CPU (d256 about 2.5 h).
+set -euo pipefail
+shopt -s inherit_errexit  # a failure inside $(...) stops the script too
+DATA=${1:-data}
+RUNS=${2:-runs/bin_levers}
+TASK=metaworld/bin-picking-v3
+mkdir -p "$RUNS" "$DATA"
+
+collected() {
+  local dir=$DATA/metaworld_bin-picking-v3
+  [[ -f $dir/metadata.json ]] || frmd collect --task $TASK --num-demos 100 --out "$dir" --no-progress >&2
+  echo "$dir"
+}
+
+row() {  # name [field overrides...]
+  local name=$1; shift
+  local out=$RUNS/$name extra=()
+  [[ -f $out/DONE ]] && return 0
+  [[ -f $out/checkpoints/last.pt ]] && extra=(--resume)
+  frmd train teacher --data "$B" --out "$out" --preset cpu-long --num-threads 1 --eval-episodes 40 \
+    --ckpt-every 500 --no-progress "${extra[@]}" "$@" && touch "$out/DONE"
+}
+
+B=$(collected)               # an assignment: a failed collection stops the script here
+row base                            # baseline: cpu-long (width 128, no dropout, weight decay 1e-6)
+row d256      --d-model 256         # width: the paper's 256
+row drop01    --dropout-attn 0.1    # regularisation: attention dropout 0.1
+row wd1e-4    --weight-decay 1e-4   # regularisation: weight decay 1e-4
+
+python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/d256 "$RUNS"/drop01 "$RUNS"/wd1e-4
