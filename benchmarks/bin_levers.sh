@@ -37,9 +37,11 @@ row() {  # name [field overrides...]
 }
 
 B=$(collected)               # an assignment: a failed collection stops the script here
+# Order: regularisation first (the 30k teacher's training loss falls five-fold after its validation peak,
+# docs/teacher.md), then the width (the longest row).
 row base                            # baseline: cpu-long (width 128, no dropout, weight decay 1e-6)
-row d256      --d-model 256         # width: the paper's 256
 row drop01    --dropout-attn 0.1    # regularisation: attention dropout 0.1
 row wd1e-4    --weight-decay 1e-4   # regularisation: weight decay 1e-4
+row d256      --d-model 256         # width: the paper's 256
 
-python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/d256 "$RUNS"/drop01 "$RUNS"/wd1e-4
+python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/drop01 "$RUNS"/wd1e-4 "$RUNS"/d256
