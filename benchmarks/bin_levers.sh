@@ -5,7 +5,7 @@
 # metaworld/bin-picking-v3 with ONE change per row against that baseline, 1 thread, training-time rollouts on 40
 # *validation* episodes (seeds 200000+) every 2500 steps; then the table. The levers: the width (the paper's
 # d_model 256: 4.24 M parameters, 2.4x the step time, docs/benchmarks.md) and regularisation (attention dropout
-# 0.1; weight decay 1e-4), the two explanations of a curve that falls after its peak: too little capacity or
+# 0.1; AdamW weight decay 0.1), the two explanations of a curve that falls after its peak: too little capacity or
 # over-fitting 100 demos.
 # Resumable: a finished row is skipped, an interrupted one resumes from its last.pt (written every 500 steps).
 #
@@ -41,7 +41,7 @@ B=$(collected)               # an assignment: a failed collection stops the scri
 # docs/teacher.md), then the width (the longest row).
 row base                            # baseline: cpu-long (width 128, no dropout, weight decay 1e-6)
 row drop01    --dropout-attn 0.1    # regularisation: attention dropout 0.1
-row wd1e-4    --weight-decay 1e-4   # regularisation: weight decay 1e-4
+row wd0.1     --weight-decay 0.1    # regularisation: AdamW weight decay 0.1 (at lr 3e-4 over the cosine: ~20 % shrink)
 row d256      --d-model 256         # width: the paper's 256
 
-python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/drop01 "$RUNS"/wd1e-4 "$RUNS"/d256
+python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/drop01 "$RUNS"/wd0.1 "$RUNS"/d256
