@@ -24,13 +24,13 @@ cpu-small  smaller than the paper, for a small CPU: the teacher is a 4-layer 128
            shows why it replaces MPD's causal decoder at this budget), batch 128, lr 3e-4, 3000 steps, eval every
            1000 steps on 20 validation episodes. Diffusion Policy keeps d_model 128 for its U-Net widths
            (64, 128, 256). Step times: ``docs/benchmarks.md``.
+cpu-long   cpu-small at five times the budget: 15 000 optimiser steps for the teacher and Diffusion Policy (one
+           cosine schedule over them), evaluation every 2500 steps; distillation as in cpu-small. Chosen from the
+           30k-step curves of ``docs/teacher.md`` §Budget, where both teacher curves peak at 15k.
 cpu-pixels cpu-small for RGB + proprioception datasets (``--obs proprio+pixels``, 64 px): 2 frames, the small
            :class:`~torchrl_frmd.encoders.ConvEncoder` (16 channels, 32 keypoints, 64 features per camera)
            instead of the paper's ResNet-18, and a 4 px random-shift augmentation of training images.
            Step times beside the paper-size encoder: ``docs/benchmarks.md`` §Pixels.
-cpu-long   cpu-small at five times the budget: 15 000 optimiser steps for the teacher and Diffusion Policy (one
-           cosine schedule over them), evaluation every 2500 steps; distillation as in cpu-small. Chosen from the
-           30k-step curves of ``docs/teacher.md`` §Budget, where both teacher curves peak at 15k.
 paper      FRMD Sec. IV: 6 layers, 4 heads, 256 wide, attention dropout 0.3, batch 128, AdamW lr 1e-4,
            wd 1e-6, 30k steps, cosine with 500 warm-up steps, EMA 0.999 (teacher), target mu 0.95 (student);
            images through a ResNet-18 with GroupNorm (128 features per camera). Meant for a GPU.

@@ -37,17 +37,17 @@ and the plots ``learning_curves_<slug>.png``, ``trajectories_<slug>.png``, ``lat
 Presets (:data:`SUITE_PRESETS`; stage presets from :mod:`torchrl_frmd.presets`):
 
 =========  ======================================================================================
-cpu-long   the medium and hard tiers' budget: cpu-small with the cpu-long stage presets, teacher and Diffusion
-           Policy 15 000 steps each (validation every 2500), distillation 1000 on top of the teacher.
 micro      seconds per task: 3 demos, micro networks (30 steps), 2 episodes of <= 40 steps, in-process
            latency with 5 calls. Tests and smoke runs only; its numbers mean nothing.
-cpu-pixels cpu-small's budget and sizes from RGB + proprioception: 100 demos recorded with ``--obs
-           proprio+pixels --image-size 64`` (the simulator's default camera), the ``cpu-pixels`` stage presets
-           (small conv encoder, 2 frames, 4 px random shifts), 40 test episodes.
 cpu-small  a small CPU: 100 demos, cpu-small stage presets with teacher 3000 steps, Diffusion Policy
            3000 (the same optimiser steps), distillation 1000 on top of the teacher; batch 128, 1 thread;
            40 test episodes, 1 training seed, isolated latency (30 + 300 calls, 1 thread). Its time per task:
            ``docs/results.md``.
+cpu-long   the medium and hard tiers' budget: cpu-small with the cpu-long stage presets, teacher and Diffusion
+           Policy 15 000 steps each (validation every 2500), distillation 1000 on top of the teacher.
+cpu-pixels cpu-small's budget and sizes from RGB + proprioception: 100 demos recorded with ``--obs
+           proprio+pixels --image-size 64`` (the simulator's default camera), the ``cpu-pixels`` stage presets
+           (small conv encoder, 2 frames, 4 px random shifts), 40 test episodes.
 paper      GPU: 100 demos, paper stage presets (30k steps, batch 128), 20 episodes, seeds 0, 1, 2.
 =========  ======================================================================================
 """
