@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Issue 20's suite runs (docs/results.md): the medium and hard tiers at the `cpu-long` budget (teacher and Diffusion
 # Policy 15k steps each, docs/teacher.md §Budget), and the easy tier at `cpu-small` with 3 training seeds. Every
-# cell: 40 test episodes, best.pt chosen on the validation seeds; both exploration types come from
-# `benchmarks/reevaluate_suite.py RUNS/long --latent random` afterwards.
+# cell: 40 test episodes, best.pt chosen on the validation seeds, under both exploration types: the suite scores
+# DETERMINISTIC, then `benchmarks/reevaluate_suite.py --latent random` re-scores the task's checkpoints under RANDOM
+# (its table then holds that lane's tasks; `python benchmarks/reevaluate_suite.py RUNS/long --latent random` at
+# the end rebuilds it from every task's saved evaluations, in seconds).
 #
 #   bash benchmarks/long_tiers.sh LANE [DATA_ROOT] [RUNS]
 #
@@ -22,6 +24,7 @@ RUNS=${3:-runs}
 suite() {  # preset out task [suite flags...]
   local preset=$1 out=$2 task=$3; shift 3
   frmd bench suite --preset "$preset" --out "$out" --data-root "$DATA" --no-progress --tasks "$task" "$@"
+  python "$(dirname "$0")/reevaluate_suite.py" "$out" --latent random --tasks "$task"
 }
 
 case $LANE in
