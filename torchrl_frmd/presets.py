@@ -90,6 +90,9 @@ _CPU = dict(steps=3000, batch_size=128, lr=3e-4, eval_every=1000, eval_episodes=
 # decoder with dropout 0.1 learned several times slower at this budget; it stays `--backbone transformer`)
 # five times cpu-small's budget (docs/teacher.md §Budget: the teacher's 30k-step curves peak at 15k)
 _CPU_LONG = dict(steps=15_000, eval_every=2500)
+# distillation on a CPU: a lower lr (the student starts from the teacher); evaluate the teacher-initialised
+# student first
+_CPU_DISTILL = dict(steps=2000, lr=1e-4, eval_every=500, eval_at_start=True)
 _CPU_TEACHER_NET = dict(n_layers=4, n_heads=4, d_model=128, backbone="encoder", dropout_attn=0.0)
 # pixels on a CPU (FRMD Sec. III-A observations at a CPU's size): 2 frames, the small conv encoder, 4 px shifts
 _CPU_PIXELS = dict(frame_stack=2, image_encoder="conv", image_width=16, image_keypoints=32, image_feature_dim=64,
@@ -281,13 +284,11 @@ class DistillConfig(TrainConfig):
                               "features (docs/frmd.md)")
     eval_num_steps: int = _f(1, "consistency sampling steps during evaluation (1 = FRMD)", resume_ok=True)
 
-    # a lower lr (the student starts from the teacher); evaluate the teacher-initialised student first
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "micro": {**_MICRO, "num_scales": 10},
-        "cpu-small": {**_CPU, "steps": 2000, "lr": 1e-4, "eval_every": 500, "eval_at_start": True},
-        "cpu-long": {**_CPU, "steps": 2000, "lr": 1e-4, "eval_every": 500, "eval_at_start": True},
-        "cpu-pixels": {**_CPU, "steps": 2000, "lr": 1e-4, "eval_every": 500, "eval_at_start": True,
-                       "crop_pad": _CPU_PIXELS["crop_pad"]},
+        "cpu-small": {**_CPU, **_CPU_DISTILL},
+        "cpu-long": {**_CPU, **_CPU_DISTILL},
+        "cpu-pixels": {**_CPU, **_CPU_DISTILL, "crop_pad": _CPU_PIXELS["crop_pad"]},
         "paper": {**_PAPER, "target_ema": 0.95, "eval_at_start": True}}
 
     def __post_init__(self):

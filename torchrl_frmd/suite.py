@@ -123,6 +123,8 @@ class SuitePreset:
 
 
 _MICRO_STAGE = {"eval_max_steps": 40, "progress": False}
+# the CPU presets distil 1000 steps on top of the teacher
+_CPU_FRMD = {"steps": 1000, "warmup_steps": 100, "eval_every": 500}
 SUITE_PRESETS = {
     "micro": SuitePreset("micro", num_demos=3, episodes=2, seeds=(0,), eval_max_steps=40, latency_warmup=2,
                          latency_iters=5, latency_rounds=1, latency_isolated=False,
@@ -131,16 +133,14 @@ SUITE_PRESETS = {
     # sized for a small CPU: teacher and Diffusion Policy 3000 optimiser steps each, CD 1000 on top of the
     # teacher, plus training-time (validation) and final (40 test episodes) evaluations (docs/results.md)
     "cpu-small": SuitePreset("cpu-small", num_demos=100, episodes=40, seeds=(0,),
-                             stage_overrides={"frmd": {"steps": 1000, "warmup_steps": 100, "eval_every": 500},
-                                              "dp": {"eval_every": 1000}}),
+                             stage_overrides={"frmd": dict(_CPU_FRMD), "dp": {"eval_every": 1000}}),
     # cpu-small at five times the teacher and Diffusion Policy steps (docs/teacher.md §Budget)
     "cpu-long": SuitePreset("cpu-long", num_demos=100, episodes=40, seeds=(0,),
-                            stage_overrides={"frmd": {"steps": 1000, "warmup_steps": 100, "eval_every": 500}}),
+                            stage_overrides={"frmd": dict(_CPU_FRMD)}),
     # cpu-small's budget from RGB + proprioception (FRMD Sec. III-A): 64 px images of the default camera
     "cpu-pixels": SuitePreset("cpu-pixels", num_demos=100, episodes=40, seeds=(0,), obs="proprio+pixels",
                               image_size=64,
-                              stage_overrides={"frmd": {"steps": 1000, "warmup_steps": 100, "eval_every": 500},
-                                               "dp": {"eval_every": 1000}}),
+                              stage_overrides={"frmd": dict(_CPU_FRMD), "dp": {"eval_every": 1000}}),
     "paper": SuitePreset("paper", num_demos=100, episodes=20, seeds=(0, 1, 2), threads=0),
 }
 

@@ -5,12 +5,8 @@ denoisers ``D(x, sigma, observation, init_pos, init_vel, pixels=None) -> (traj, 
 TorchRL's functional parameters.
 """
 
-from torchrl_frmd.losses.consistency import (
-                                             ConsistencyDistillationLoss,
-                                             check_same_deployment,
-                                             consistency_grid,
-                                             pseudo_huber_distance,
-)
+from torchrl_frmd.losses.consistency import (ConsistencyDistillationLoss, check_same_deployment, consistency_grid,
+                                             pseudo_huber_distance)
 from torchrl_frmd.losses.mpd import MPDLoss
 from torchrl_frmd.losses.windows import WindowKeys
 
