@@ -37,7 +37,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_frmd.checkpoint import atomic_write_text
-from torchrl_frmd.files import check_writable, marker
+from torchrl_frmd.files import check_writable_arg, marker
 
 
 def import_renamed(tree: str, name: str = "torchrl_frmd_before"):
@@ -116,10 +116,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     if a.json:
-        try:  # before the timings
-            check_writable(a.json, "evaluation", hint="give a new file name for --json")
-        except FileExistsError as e:  # one line, no traceback: nothing was done yet
-            p.error(str(e))
+        check_writable_arg(p, a.json, "evaluation", hint="give a new file name for --json")  # before the timings
     arch = {k: v for k, v in (kv.split("=") for kv in a.arch.split(","))}
     arch = {k: (v if k == "backbone" else (float(v) if k == "dt" else int(v))) for k, v in arch.items()}
     torch.set_num_threads(1)

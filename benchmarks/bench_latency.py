@@ -319,13 +319,10 @@ def main(argv=None) -> int:
         print(json.dumps(worker(json.loads(a.worker))))
         return 0
     from torchrl_frmd.checkpoint import atomic_write_text  # here, not at the top: a worker sets its threads first
-    from torchrl_frmd.files import check_writable
+    from torchrl_frmd.files import check_writable_arg
 
     if a.json:  # a new file (its list of results carries no marker to prove an older one is ours)
-        try:
-            check_writable(a.json, "evaluation", hint="give a new file name for --json")
-        except FileExistsError as e:  # one line, no traceback: nothing was done yet
-            p.error(str(e))
+        check_writable_arg(p, a.json, "evaluation", hint="give a new file name for --json")
     if a.warmup < 30 or a.iters < 300:
         print("note: below the protocol's 30 warm-up / 300 timed calls", file=sys.stderr)
     arch = {}

@@ -28,7 +28,7 @@ from torchrl_frmd import edm
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.data.dataset import DemoDataset
 from torchrl_frmd.evaluation import load_policy
-from torchrl_frmd.files import check_writable, marker
+from torchrl_frmd.files import check_writable_arg, marker
 from torchrl_frmd.losses import consistency_grid
 from torchrl_frmd.networks import conditioned_denoiser
 
@@ -45,10 +45,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="also write the table as JSON here (a new file)")
     a = p.parse_args(argv)
     if a.out:
-        try:  # before any work
-            check_writable(a.out, "evaluation", hint="give a new file name for --out")
-        except FileExistsError as e:  # one line, no traceback: nothing was done yet
-            p.error(str(e))
+        check_writable_arg(p, a.out, "evaluation", hint="give a new file name for --out")  # before any work
     torch.set_num_threads(1)
 
     teacher = load_policy(a.teacher)[0].eval()

@@ -30,7 +30,7 @@ from torchrl.envs.utils import ExplorationType
 from torchrl_frmd import metrics as M
 from torchrl_frmd.evaluation import evaluate, load_policy, wilson_interval
 from torchrl_frmd.checkpoint import atomic_write_text
-from torchrl_frmd.files import check_writable, marker
+from torchrl_frmd.files import check_writable_arg, marker
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
 
@@ -89,10 +89,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     a = p.parse_args(argv)
     if a.out:
-        try:  # before the rollouts
-            check_writable(a.out, "evaluation", hint="give a new file name for --out")
-        except FileExistsError as e:  # one line, no traceback: nothing was done yet
-            p.error(str(e))
+        check_writable_arg(p, a.out, "evaluation", hint="give a new file name for --out")  # before the rollouts
     torch.set_num_threads(a.threads)
     rows = run(a.checkpoint, a.task, a.factors, a.episodes, a.split, a.exploration)
     hz = round(1 / get_task(a.task).dt)

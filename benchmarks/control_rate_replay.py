@@ -43,7 +43,7 @@ from torchrl_frmd import metrics as M
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.data.dataset import load_demos
 from torchrl_frmd.envs import make_env
-from torchrl_frmd.files import check_writable, marker
+from torchrl_frmd.files import check_writable_arg, marker
 from torchrl_frmd.prodmp import ProDMPDecoder
 
 VARIANTS = ("20hz", "hold", "linear", "prodmp", "prodmp+vel")
@@ -111,10 +111,7 @@ def main(argv=None) -> int:
     p.add_argument("--json", default=None, help="also write the per-episode rows here")
     a = p.parse_args(argv)
     if a.json:
-        try:  # before the replays
-            check_writable(a.json, "evaluation", hint="give a new file name for --json")
-        except FileExistsError as e:  # one line, no traceback: nothing was done yet
-            p.error(str(e))
+        check_writable_arg(p, a.json, "evaluation", hint="give a new file name for --json")  # before the replays
     torch.set_num_threads(1)
     raw, meta = load_demos(a.data)
     if meta.get("simulator") != "maniskill" or meta.get("control_mode") != "pd_joint_pos":

@@ -20,7 +20,7 @@ from torchrl.envs.utils import ExplorationType
 
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.evaluation import evaluate, load_policy, wilson_interval
-from torchrl_frmd.files import check_writable, marker
+from torchrl_frmd.files import check_writable_arg, marker
 from torchrl_frmd.tasks import validation_seeds
 
 SETTINGS = [("dpmpp_2m", 1), ("dpmpp_2m", 3), ("dpmpp_2m", 10), ("euler", 10), ("heun", 10)]
@@ -34,10 +34,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None)
     a = p.parse_args(argv)
     if a.out:
-        try:  # before the rollouts
-            check_writable(a.out, "evaluation", hint="give a new file name for --out")
-        except FileExistsError as e:  # one line, no traceback: nothing was done yet
-            p.error(str(e))
+        check_writable_arg(p, a.out, "evaluation", hint="give a new file name for --out")  # before the rollouts
     torch.set_num_threads(1)
     seeds = validation_seeds(a.episodes)
     out = {}

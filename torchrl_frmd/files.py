@@ -43,7 +43,8 @@ from pathlib import Path
 from typing import Callable
 
 __all__ = ["writer_tag", "writer_of", "pid_alive", "is_orphan", "remove_orphans", "describe_entries", "WRITTEN_BY",
-           "CONTENTS", "marker", "read_json_object", "project_contents", "describe_path", "check_writable"]
+           "CONTENTS", "marker", "read_json_object", "project_contents", "describe_path", "check_writable",
+           "check_writable_arg"]
 
 #: the ``"written_by"`` entry of every JSON file that marks what this project wrote
 WRITTEN_BY = "torchrl_frmd"
@@ -284,3 +285,12 @@ def check_writable(path: str | os.PathLike, contents: str, *, hint: str = "") ->
         return p
     raise FileExistsError(f"{p}: it is {describe_path(p)}, not {name}; it was not written by this command, so "
                           f"it is left untouched{tail}")
+
+
+def check_writable_arg(parser, path: str | os.PathLike, contents: str, *, hint: str = "") -> Path:
+    """:func:`check_writable` for a script's output flag: a refusal is ``parser.error`` (usage, one line naming
+    what is there, exit 2, no traceback), raised before any work. Returns the absolute path."""
+    try:
+        return check_writable(path, contents, hint=hint)
+    except FileExistsError as e:
+        parser.error(str(e))
