@@ -133,14 +133,14 @@ SUITE_PRESETS = {
     # sized for a small CPU: teacher and Diffusion Policy 3000 optimiser steps each, CD 1000 on top of the
     # teacher, plus training-time (validation) and final (40 test episodes) evaluations (docs/results.md)
     "cpu-small": SuitePreset("cpu-small", num_demos=100, episodes=40, seeds=(0,),
-                             stage_overrides={"frmd": dict(_CPU_FRMD), "dp": {"eval_every": 1000}}),
+                             stage_overrides={"frmd": dict(_CPU_FRMD)}),
     # cpu-small at five times the teacher and Diffusion Policy steps (docs/teacher.md §Budget)
     "cpu-long": SuitePreset("cpu-long", num_demos=100, episodes=40, seeds=(0,),
                             stage_overrides={"frmd": dict(_CPU_FRMD)}),
     # cpu-small's budget from RGB + proprioception (FRMD Sec. III-A): 64 px images of the default camera
     "cpu-pixels": SuitePreset("cpu-pixels", num_demos=100, episodes=40, seeds=(0,), obs="proprio+pixels",
                               image_size=64,
-                              stage_overrides={"frmd": dict(_CPU_FRMD), "dp": {"eval_every": 1000}}),
+                              stage_overrides={"frmd": dict(_CPU_FRMD)}),
     "paper": SuitePreset("paper", num_demos=100, episodes=20, seeds=(0, 1, 2), threads=0),
 }
 
