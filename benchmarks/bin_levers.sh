@@ -5,8 +5,9 @@
 # metaworld/bin-picking-v3 with ONE change per row against that baseline, 1 thread, training-time rollouts on 40
 # *validation* episodes (seeds 200000+) every 2500 steps; then the table. The levers: the width (the paper's
 # d_model 256: 4.24 M parameters, 2.4x the step time, docs/benchmarks.md) and regularisation (attention dropout
-# 0.1; AdamW weight decay 0.1), the two explanations of a curve that falls after its peak: too little capacity or
-# over-fitting 100 demos.
+# 0.1 and MPD's 0.3; AdamW weight decay 0.1), the two explanations of a curve that falls after its peak: too little
+# capacity or over-fitting 100 demos (the held-out loss of the 30k teachers points at the second, docs/teacher.md).
+# At the end: the table, then each row's loss on held-out demos beside its training demos' (heldout_loss.py).
 # Resumable: a finished row is skipped, an interrupted one resumes from its last.pt (written every 500 steps).
 #
 #   bash benchmarks/bin_levers.sh [DATA_ROOT] [RUNS]      # defaults: data, runs/bin_levers
@@ -42,6 +43,14 @@ B=$(collected)               # an assignment: a failed collection stops the scri
 row base                            # baseline: cpu-long (width 128, no dropout, weight decay 1e-6)
 row drop01    --dropout-attn 0.1    # regularisation: attention dropout 0.1
 row wd0.1     --weight-decay 0.1    # regularisation: AdamW weight decay 0.1 (at lr 3e-4 over the cosine: ~20 % shrink)
+row drop03    --dropout-attn 0.3    # regularisation: MPD's attention dropout (FRMD Table II)
 row d256      --d-model 256         # width: the paper's 256
 
-python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/drop01 "$RUNS"/wd0.1 "$RUNS"/d256
+ROWS=("$RUNS"/base "$RUNS"/drop01 "$RUNS"/wd0.1 "$RUNS"/drop03 "$RUNS"/d256)
+python "$(dirname "$0")/summarize_runs.py" "${ROWS[@]}"
+# the loss on 50 demos of other seeds beside the training demos' (benchmarks/heldout_loss.py): over-fitting
+H=$DATA/heldout_bin-picking-v3
+[[ -f $H/metadata.json ]] || frmd collect --task $TASK --num-demos 50 --seed-base 50000 --out "$H" --no-progress
+for r in "${ROWS[@]}"; do
+  echo "## $r"; python "$(dirname "$0")/heldout_loss.py" "$r" "$B" "$H"
+done
