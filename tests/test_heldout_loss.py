@@ -1,4 +1,4 @@
-"""benchmarks/heldout_loss.py: a teacher's loss on its training demos and on held-out demos, per checkpoint.
+"""benchmarks/heldout_loss.py: a policy's loss on its training demos and on held-out demos, per checkpoint.
 
 The comparison is only meaningful if both sets see the same noise draws and the checkpoint's own normaliser:
 scoring the training set against itself must give a ratio of exactly 1, and another dataset a different loss.
@@ -7,7 +7,9 @@ scoring the training set against itself must give a ratio of exactly 1, and anot
 import importlib.util
 from pathlib import Path
 
-from torchrl_frmd.stages.cli import cli_train_teacher
+import pytest
+
+from torchrl_frmd.stages.cli import cli_train_dp, cli_train_teacher
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "heldout_loss.py"
 spec = importlib.util.spec_from_file_location("_heldout_loss", _PATH)
@@ -19,11 +21,12 @@ def _rows(text):
     return [line.split("|")[1:-1] for line in text.splitlines() if line.startswith("| ") and ".pt" in line]
 
 
-def test_heldout_loss_scores_every_checkpoint_at_the_same_noise(tmp_path, capsys, toy_dataset):
+@pytest.mark.parametrize("train", [cli_train_teacher, cli_train_dp], ids=["teacher", "dp"])
+def test_heldout_loss_scores_every_checkpoint_at_the_same_noise(tmp_path, capsys, toy_dataset, train):
     data = toy_dataset(tmp_path / "data", seed=0)
     other = toy_dataset(tmp_path / "other", seed=1)
     run = tmp_path / "run"
-    assert cli_train_teacher(["--data", str(data), "--out", str(run), "--preset", "micro", "--eval-episodes", "0",
+    assert train(["--data", str(data), "--out", str(run), "--preset", "micro", "--eval-episodes", "0",
                               "--steps", "4", "--ckpt-every", "2", "--no-progress"]) == 0
     capsys.readouterr()
     assert hl.main([str(run), str(data), str(data), "--windows", "64"]) == 0
