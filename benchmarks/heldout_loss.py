@@ -3,7 +3,8 @@
 A diagnostic for the lever studies of ``docs/teacher.md`` (§Budget): when a teacher's validation success falls
 after a peak while its training loss keeps falling, either it over-fits the demos (the loss on demos it never saw
 rises again) or something else is wrong (both losses fall together). Policy quality is still judged by rollouts;
-this only says which explanation the loss curves support.
+this only says which explanation the loss curves support. (During training, ``--heldout-data DIR`` logs the same two
+losses at every evaluation.)
 
 Every checkpoint of the run (``checkpoints/*.pt``, EMA weights; an MPD teacher's or a Diffusion Policy's, each with
 its own training loss) scores the same windows of the training dataset and of a held-out dataset of the same task
@@ -21,46 +22,43 @@ Prints one markdown row per checkpoint: the mean loss on each set and their rati
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import pathlib
 
 import torch
 
-from torchrl_frmd.baselines.diffusion_policy import DiffusionPolicy, DiffusionPolicyLoss
 from torchrl_frmd.checkpoint import load_checkpoint
 from torchrl_frmd.data import DemoDataset
-from torchrl_frmd.losses import MPDLoss
-from torchrl_frmd.teacher import MPDTeacher
-
-#: checkpoint kind -> (policy class, the training loss of its network)
-KINDS = {
-    "teacher": (MPDTeacher, lambda policy: MPDLoss(policy.denoiser)),
-    "dp": (DiffusionPolicy, lambda policy: DiffusionPolicyLoss(
-        policy.model, num_train_timesteps=policy.schedule.num_train_timesteps)),
-}
+from torchrl_frmd.losses import fixed_noise_loss
+from torchrl_frmd.normalize import Normalizer
+from torchrl_frmd.registry import get_stage
+from torchrl_frmd.restore import checkpoint_weights
 
 
-def _windows(data: str, policy, limit: int, seed: int):
-    """At most ``limit`` windows of ``data`` (a seeded choice, the same for every checkpoint), normalised with
-    the policy's statistics."""
-    ds = DemoDataset(data, horizon=policy.horizon, frame_stack=policy.obs_frames, normalizer=policy.normalizer,
-                     verify=False)
-    windows = ds.windows()
-    n = windows.shape[0]
-    if n > limit:
-        windows = windows[torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:limit]]
-    return windows
-
-
-@torch.no_grad()
-def mean_loss(loss, windows, seed: int, batch: int = 512) -> float:
-    """``loss``'s ``loss_diffusion`` (mean over windows) at fixed noise draws (eval mode)."""
-    loss = loss.eval()
-    torch.manual_seed(seed)
-    total = 0.0
-    for i in range(0, windows.shape[0], batch):
-        part = windows[i:i + batch]
-        total += float(loss(part.clone())["loss_diffusion"]) * part.shape[0]
-    return total / windows.shape[0]
+def score(path: pathlib.Path, train_data: str, heldout_data: str, *, windows: int,
+          seed: int) -> tuple[int, float, float]:
+    """``(step, training-demo loss, held-out loss)`` of one checkpoint: its stage's training loss as configured
+    (the stage's ``loss_factory``) around the checkpoint's EMA weights, on the fixed windows of each dataset
+    (``DemoDataset.fixed_windows``) normalised with the checkpoint's statistics, at the same noise draws
+    (:func:`~torchrl_frmd.losses.fixed_noise_loss`): what ``--heldout-data`` logs during training."""
+    ckpt = load_checkpoint(path)
+    stage = get_stage(ckpt["kind"])
+    if stage.inputs:
+        raise ValueError(f"{path}: a {ckpt['kind']!r} checkpoint (its stage trains from {list(stage.inputs)}); "
+                         "this script reads the stages that train from demos alone (teacher, dp)")
+    names = {f.name for f in dataclasses.fields(stage.config)}
+    cfg = stage.config(**{k: v for k, v in ckpt["config"].items() if k in names})
+    horizon, frame_stack = stage.data_windows(cfg)
+    norm = Normalizer.from_state_dict(ckpt["normalizer"])
+    sets = [DemoDataset(d, horizon=horizon, frame_stack=frame_stack, normalizer=norm, verify=False)
+            for d in (train_data, heldout_data)]
+    setup = stage.build(sets[0], cfg)
+    if setup.loss_factory is None:
+        raise ValueError(f"{path}: the {stage.name!r} stage has no training loss to measure")
+    setup.model.load_state_dict(checkpoint_weights(ckpt))
+    loss = setup.loss_factory(setup.model.eval())
+    train, held = (fixed_noise_loss(loss, d.fixed_windows(windows, seed=seed), seed=seed) for d in sets)
+    return int(ckpt["step"]), train, held
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -78,15 +76,10 @@ def main(argv: list[str] | None = None) -> int:
     print("| checkpoint | step | training demos | held-out demos | held-out / training |")
     print("|---|---|---|---|---|")
     for path in ckpts:
-        ckpt = load_checkpoint(path)
-        if ckpt.get("kind") not in KINDS:
-            p.error(f"{path} holds a {ckpt.get('kind')!r} checkpoint; this script reads {' or '.join(KINDS)}")
-        policy_cls, make_loss = KINDS[ckpt["kind"]]
-        policy = policy_cls.from_checkpoint_dict(ckpt)
-        loss = make_loss(policy)
-        train = mean_loss(loss, _windows(args.train_data, policy, args.windows, args.seed), args.seed)
-        held = mean_loss(loss, _windows(args.heldout_data, policy, args.windows, args.seed), args.seed)
-        step = ckpt.get("step")
+        try:
+            step, train, held = score(path, args.train_data, args.heldout_data, windows=args.windows, seed=args.seed)
+        except ValueError as e:
+            p.error(str(e))
         print(f"| {path.name} | {step} | {train:.5f} | {held:.5f} | {held / train:.2f} |", flush=True)
     return 0
 

@@ -5,6 +5,7 @@ scoring the training set against itself must give a ratio of exactly 1, and anot
 """
 
 import importlib.util
+import re
 from pathlib import Path
 
 import pytest
@@ -38,3 +39,80 @@ def test_heldout_loss_scores_every_checkpoint_at_the_same_noise(tmp_path, capsys
     diff = _rows(capsys.readouterr().out)
     assert [r[2] for r in diff] == [r[2] for r in same]  # the training column does not depend on the other set
     assert all(r[2].strip() != r[3].strip() for r in diff)
+
+
+# ------------------------------------------------------------------------------------- --heldout-data in training
+REACH = {"task": "metaworld/reach-v3", "obs_dim": 39, "action_dim": 4, "dt": 0.0125}
+
+
+def _demos(path, toy_episodes, *, rng_seed, seed_offset, task=REACH["task"]):
+    from torchrl_frmd.data.store import episodes_to_tensordict, write_dataset
+
+    eps = toy_episodes((20, 25, 22), rng_seed, REACH["obs_dim"], REACH["action_dim"])
+    for e in eps:
+        e["seed"] += seed_offset
+    return write_dataset(path, episodes_to_tensordict(eps), {"task": task, "dt": REACH["dt"], "tier": None})
+
+
+def _no_rollouts(monkeypatch):
+    """The rollouts replaced by a constant (the held-out loss is what is tested; no simulator)."""
+    from torchrl_frmd.stages import run as run_mod
+
+    monkeypatch.setattr(run_mod, "rollout_evaluator", lambda *a, **k: (lambda model, step: {"success_rate": 0.5}))
+
+
+def test_heldout_data_logs_both_losses_at_every_evaluation(tmp_path, toy_episodes, monkeypatch):
+    import json
+
+    from torchrl_frmd.presets import TeacherConfig
+    from torchrl_frmd.stages import run_stage
+
+    _no_rollouts(monkeypatch)
+    data = _demos(tmp_path / "data", toy_episodes, rng_seed=0, seed_offset=0)
+    held = _demos(tmp_path / "held", toy_episodes, rng_seed=1, seed_offset=1000)
+    out = tmp_path / "run"
+    cfg = TeacherConfig.preset("micro", steps=4, eval_every=2, eval_episodes=1, ckpt_every=2, progress=False,
+                               heldout_data=str(held), heldout_windows=16)
+    run_stage("teacher", data, out, cfg)
+    history = [json.loads(line) for line in (out / "eval_history.jsonl").read_text().splitlines()]
+    assert [h["step"] for h in history] == [2, 4]
+    assert all(h["heldout_loss"] > 0 and h["train_loss"] > 0 and h["heldout_loss"] != h["train_loss"]
+               for h in history)
+    assert history[0]["train_loss"] != history[1]["train_loss"]  # the model changed between the two
+    # the benchmark script scores the saved EMA weights the same way: the logged values at step 4
+    step, train, heldout = hl.score(out / "checkpoints" / "last.pt", str(data), str(held), windows=16, seed=0)
+    assert step == 4
+    assert abs(train - history[1]["train_loss"]) < 1e-6 and abs(heldout - history[1]["heldout_loss"]) < 1e-6
+
+
+@pytest.mark.parametrize("case", ["same data", "shared seeds", "other task", "no evaluation"])
+def test_heldout_data_that_is_not_held_out_is_refused_before_training(tmp_path, toy_episodes, monkeypatch, case):
+    from torchrl_frmd.presets import TeacherConfig
+    from torchrl_frmd.stages import run_stage
+
+    _no_rollouts(monkeypatch)
+    data = _demos(tmp_path / "data", toy_episodes, rng_seed=0, seed_offset=0)
+    other = {"shared seeds": dict(rng_seed=1, seed_offset=2), "other task": dict(rng_seed=1, seed_offset=1000,
+             task="metaworld/push-v3"), "no evaluation": dict(rng_seed=1, seed_offset=1000)}
+    held = data if case == "same data" else _demos(tmp_path / "held", toy_episodes, **other[case])
+    episodes = 0 if case == "no evaluation" else 1
+    message = {"same data": "holds the training demos themselves",
+               "shared seeds": "shares 1 demo seeds with the training demos (e.g. [2])",
+               "other task": "task: metaworld/reach-v3 (training) vs metaworld/push-v3",
+               "no evaluation": "which are off (--eval-episodes 0)"}[case]
+    out = tmp_path / "run"
+    cfg = TeacherConfig.preset("micro", steps=2, eval_episodes=episodes, heldout_data=str(held))
+    with pytest.raises(ValueError, match=re.escape(message)):
+        run_stage("teacher", data, out, cfg)
+    assert not out.exists()
+
+
+def test_a_stage_without_a_training_loss_to_report_refuses_heldout_data(tmp_path, toy_dataset):
+    from torchrl_frmd.data import DemoDataset
+    from torchrl_frmd.presets import DistillConfig
+    from torchrl_frmd.stages.run import heldout_evaluator
+
+    ds = DemoDataset(toy_dataset(tmp_path / "d"))
+    cfg = DistillConfig.preset("micro", heldout_data=str(tmp_path / "elsewhere"))
+    with pytest.raises(ValueError, match="this stage has no training loss"):
+        heldout_evaluator(lambda model, step: {"success_rate": 0.0}, None, ds, cfg)

@@ -126,6 +126,12 @@ class TrainConfig:
     eval_at_start: bool = _f(False, "also evaluate before the first step (e.g. a teacher-initialised student)",
                              resume_ok=True)
     eval_max_steps: int = _f(0, "max env steps per eval episode; 0 = the task's default horizon", resume_ok=True)
+    heldout_data: str = _f("", "a dataset of the same task with other demo seeds: at every evaluation the training "
+                               "loss of the EMA weights on its windows and on as many training windows is logged "
+                               "(eval/heldout_loss, eval/train_loss), at fixed noise: over-fitting shows as a "
+                               "growing gap. '' disables", resume_ok=True)
+    heldout_windows: int = _f(4096, "windows of each set the held-out loss is measured on (a fixed, seeded choice)",
+                              resume_ok=True)
     # -- checkpoints and logging --
     ckpt_every: int = _f(1000, "write RUN_DIR/checkpoints/{step_N,last}.pt every this many steps", resume_ok=True)
     keep_checkpoints: int = _f(3, "periodic step_N.pt files kept (last.pt and best.pt are always kept); 0 = all",
@@ -175,6 +181,7 @@ class TrainConfig:
                      "num_threads", "crop_pad"):
             _check(getattr(self, name) >= 0, name, f"must be >= 0, got {getattr(self, name)}")
         _check(self.log_every >= 1, "log_every", f"must be >= 1, got {self.log_every}")
+        _check(self.heldout_windows >= 1, "heldout_windows", f"must be >= 1, got {self.heldout_windows}")
 
 
 @dataclass

@@ -519,6 +519,19 @@ class DemoDataset(BaseDatasetExperienceReplay):
         """All precomputed windows (without pixels), one row per step."""
         return self._storage._storage
 
+    def fixed_windows(self, limit: int, *, seed: int = 0) -> TensorDict:
+        """At most ``limit`` windows, chosen by ``seed`` alone (the same ones at every call), with their
+        ``"pixels"`` gathered and no ``image_transform``: the fixed set a held-out loss is measured on."""
+        windows = self.windows()
+        if windows.shape[0] > limit:
+            order = torch.randperm(windows.shape[0], generator=torch.Generator().manual_seed(seed))
+            windows = windows[order[:limit]]
+        else:
+            windows = windows.clone()
+        if self.use_pixels:
+            windows.set(K.PIXELS, self._pixels[windows.get("pixels_index")])
+        return windows
+
 
 # ------------------------------------------------------------------------------------------------ fit report
 def fit_report(path: str | Path, num_basis=(4, 6, 8, 10, 12, 16), *, horizon: int = 12, max_windows: int = 4096,

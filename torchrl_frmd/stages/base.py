@@ -17,6 +17,9 @@ target_updater    ``SoftUpdate(loss_module, eps=mu)`` or ``None``; built once, b
 checkpoint_extra  dict of plain data stored under ``extra`` (e.g. the teacher path); may be ``None``
 policy_factory    ``policy_factory(model) -> TensorDictModule`` building the env policy (raw obs in,
                   env-scale ``"action_chunk"`` out) around an (EMA) model, for evaluation; may be ``None``
+loss_factory      ``loss_factory(model) -> LossModule``: the stage's training loss, as configured, around
+                  another copy of the model (the EMA weights), for the held-out loss of the evaluations
+                  (``TrainConfig.heldout_data``); ``None`` when the stage has no such loss to report
 ================  ===========================================================================================
 """
 
@@ -40,6 +43,7 @@ class TrainingSetup(NamedTuple):
     target_updater: Any = None
     checkpoint_extra: dict | None = None
     policy_factory: Callable[[nn.Module], nn.Module] | None = None
+    loss_factory: Callable[[nn.Module], nn.Module] | None = None
 
 
 @dataclasses.dataclass(frozen=True, repr=False)

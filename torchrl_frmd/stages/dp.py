@@ -17,7 +17,7 @@ def build(dataset, cfg: DPConfig) -> TrainingSetup:
 
     Returns a :class:`~torchrl_frmd.stages.base.TrainingSetup`: (``DiffusionPolicyLoss``, the ``DiffusionUnet``
     (optimised and EMA'd), no target updater, ``{}``, a policy factory building a :class:`DiffusionPolicy`
-    with the config's ``eval_sampler`` and ``eval_num_steps``).
+    with the config's ``eval_sampler`` and ``eval_num_steps``, and the loss factory of the held-out loss).
     """
     info = DatasetInfo.of(dataset)
     info.check(cfg)
@@ -31,13 +31,15 @@ def build(dataset, cfg: DPConfig) -> TrainingSetup:
                           down_dims=down_dims, kernel_size=cfg.kernel_size, n_groups=cfg.n_groups,
                           **(cfg.image_network_kwargs() if info.use_pixels else {}))
     T = cfg.num_train_timesteps
-    loss = DiffusionPolicyLoss(model, num_train_timesteps=T, mask_padding=cfg.mask_padding)
     norm, dt, steps, sampler = dataset.normalizer, info.dt, min(cfg.eval_num_steps, T), cfg.eval_sampler
 
     def policy_factory(m: nn.Module) -> DiffusionPolicy:
         return DiffusionPolicy(m, norm, dt, num_steps=steps, sampler=sampler, num_train_timesteps=T)
 
-    return TrainingSetup(loss, model, None, {}, policy_factory)
+    def loss_factory(m: nn.Module) -> DiffusionPolicyLoss:
+        return DiffusionPolicyLoss(m, num_train_timesteps=T, mask_padding=cfg.mask_padding)
+
+    return TrainingSetup(loss_factory(model), model, None, {}, policy_factory, loss_factory)
 
 
 STAGE = Stage(

@@ -9,6 +9,7 @@ suite and the examples all train through it, so the sequence is written once::
     dataset = DemoDataset(data, horizon, frame_stack, ...) # this rank's shard; dataset.info
     setup = stage.build(dataset, cfg, **inputs)            # loss, model, target updater, policy factory
     evaluate = rollout_evaluator(setup.policy_factory, ...) # validation-seed rollouts for best.pt
+    evaluate = heldout_evaluator(evaluate, setup.loss_factory, ...)  # + the held-out loss (cfg.heldout_data)
     Engine(setup..., kind=stage.kind).run(resume)
 """
 
@@ -25,12 +26,13 @@ from torchrl_frmd.engine import Engine, TrainResult
 from torchrl_frmd.engine.distributed import current_dist
 from torchrl_frmd.engine.state import check_run_dir
 from torchrl_frmd.evaluation.rollout import rollout_evaluator
+from torchrl_frmd.losses import fixed_noise_loss
 from torchrl_frmd.presets import TrainConfig, check_finite_config
 from torchrl_frmd.registry import get_stage
 from torchrl_frmd.stages.base import Stage, TrainingSetup
 
 __all__ = ["run_stage", "build_engine", "BatchTooLargeError", "checkpoint_metadata",
-           "build_stage"]
+           "build_stage", "heldout_evaluator"]
 
 
 def checkpoint_metadata(dataset) -> dict:
@@ -43,6 +45,54 @@ def checkpoint_metadata(dataset) -> dict:
     md["obs_mode"] = info.obs_mode  # what the windows (and so the model) read, e.g. no pixels when left out
     md.pop("normalizer", None)
     return md
+
+
+def heldout_evaluator(evaluate, loss_factory, dataset: DemoDataset, cfg: TrainConfig):
+    """``evaluate`` (the rollouts) plus the held-out loss: the stage's training loss (``loss_factory``) of the
+    evaluated (EMA) model on fixed windows of ``cfg.heldout_data`` and on as many fixed training windows, at the
+    same noise draws (:func:`~torchrl_frmd.losses.fixed_noise_loss`), logged as ``heldout_loss`` and
+    ``train_loss``. The demos must be another sample of the same task: the held-out dataset is checked here,
+    before any training, against the training one (the same task, dims, observations and controller; other
+    demo seeds; not the same data).
+
+    Raises:
+        ValueError: the stage has no loss to report (``loss_factory`` is ``None``), evaluation is off, or the
+            held-out demos do not fit (the message names what differs). DatasetError: not a dataset.
+    """
+    where = f"--heldout-data {cfg.heldout_data}"
+    if loss_factory is None:
+        raise ValueError(f"{where}: this stage has no training loss to measure on held-out demos (the teacher and "
+                         "Diffusion Policy stages have one)")
+    if evaluate is None:
+        raise ValueError(f"{where}: the held-out loss is logged at the evaluations, which are off "
+                         "(--eval-episodes 0); set --eval-episodes")
+    held = DemoDataset(cfg.heldout_data, horizon=dataset.horizon, frame_stack=dataset.frame_stack,
+                       normalizer=dataset.normalizer, use_pixels=dataset.use_pixels)
+    differ = [f"{k}: {v} (training) vs {getattr(held.info, k)}" for k, v in vars(dataset.info).items()
+              if getattr(held.info, k) != v]
+    if differ:
+        raise ValueError(f"{where} is not a sample of the training demos' task: " + "; ".join(differ))
+    checksum = (dataset.metadata.get("checksum") or {}).get("data")
+    if checksum is not None and checksum == (held.metadata.get("checksum") or {}).get("data"):
+        raise ValueError(f"{where} holds the training demos themselves; collect others, e.g. frmd collect "
+                         f"--task {dataset.info.task} --seed-base 50000")
+    seeds = [set(d.raw["episode_seed"].unique().tolist()) - {-1} if "episode_seed" in d.raw.keys() else set()
+             for d in (dataset, held)]  # -1: an imported episode of unknown seed
+    shared = sorted(seeds[0] & seeds[1])
+    if shared:
+        raise ValueError(f"{where} shares {len(shared)} demo seeds with the training demos (e.g. {shared[:3]}): "
+                         "its loss would not be held out; collect it with another --seed-base")
+    sets = {"train_loss": dataset.fixed_windows(cfg.heldout_windows, seed=cfg.seed),
+            "heldout_loss": held.fixed_windows(cfg.heldout_windows, seed=cfg.seed)}
+
+    def evaluate_with_heldout(model, step: int) -> dict:
+        metrics = dict(evaluate(model, step))
+        loss = loss_factory(model)
+        for name, windows in sets.items():
+            metrics[name] = fixed_noise_loss(loss, windows, seed=cfg.seed)
+        return metrics
+
+    return evaluate_with_heldout
 
 
 def _resolve(stage: Stage | str) -> Stage:
@@ -114,6 +164,8 @@ def build_engine(stage: Stage | str, data: str | os.PathLike, out: str | os.Path
         evaluate = rollout_evaluator(setup.policy_factory, info.task, episodes=cfg.eval_episodes,
                                      frame_stack=frame_stack, max_steps=cfg.eval_max_steps or None,
                                      env_kwargs=info.env_kwargs)
+    if cfg.heldout_data:
+        evaluate = heldout_evaluator(evaluate, setup.loss_factory, dataset, cfg)
     return Engine(setup.loss_module, dataset, cfg, model=setup.model, run_dir=out, kind=stage.kind,
                   target_updater=setup.target_updater, evaluate=evaluate, normalizer=dataset.normalizer,
                   metadata=checkpoint_metadata(dataset), checkpoint_extra=setup.checkpoint_extra)

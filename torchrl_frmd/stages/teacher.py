@@ -15,7 +15,7 @@ __all__ = ["build", "STAGE"]
 
 
 def build(dataset, cfg: TeacherConfig) -> TrainingSetup:
-    """Denoiser + ``MPDLoss`` + teacher policy factory for a demo dataset (the teacher stage's builder)."""
+    """Denoiser + ``MPDLoss`` + teacher policy and loss factories for a demo dataset (the teacher stage's builder)."""
     info = DatasetInfo.of(dataset)
     info.check(cfg)
     denoiser = MPDDenoiser(info.obs_dim if info.use_state else None, info.action_dim, horizon=cfg.horizon,
@@ -23,14 +23,16 @@ def build(dataset, cfg: TeacherConfig) -> TrainingSetup:
                            n_heads=cfg.n_heads, d_model=cfg.d_model, dropout_attn=cfg.dropout_attn,
                            num_basis=cfg.num_basis, image_shape=info.image_shape if info.use_pixels else None,
                            **(cfg.image_network_kwargs() if info.use_pixels else {}))
-    loss = MPDLoss(denoiser, sigma_min=cfg.sigma_min, sigma_max=cfg.sigma_max)
     normalizer = dataset.normalizer
+
+    def loss_factory(model: nn.Module) -> MPDLoss:
+        return MPDLoss(model, sigma_min=cfg.sigma_min, sigma_max=cfg.sigma_max)
 
     def policy_factory(model: nn.Module) -> nn.Module:
         return MPDTeacher(model, normalizer, info.dt, num_steps=cfg.eval_num_steps, sampler=cfg.eval_sampler,
                           sigma_min=cfg.sigma_min, sigma_max=cfg.sigma_max)
 
-    return TrainingSetup(loss, denoiser, None, {}, policy_factory)
+    return TrainingSetup(loss_factory(denoiser), denoiser, None, {}, policy_factory, loss_factory)
 
 
 STAGE = Stage(
