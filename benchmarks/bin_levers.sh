@@ -7,7 +7,8 @@
 # d_model 256: 4.24 M parameters, 2.4x the step time, docs/benchmarks.md) and regularisation (attention dropout
 # 0.1 and MPD's 0.3; AdamW weight decay 0.1), the two explanations of a curve that falls after its peak: too little
 # capacity or over-fitting 100 demos (the held-out loss of the 30k teachers points at the second, docs/teacher.md).
-# At the end: the table, then each row's loss on held-out demos beside its training demos' (heldout_loss.py).
+# Every evaluation also logs the loss on held-out demos (--heldout-data); at the end: the table, then each row's
+# kept checkpoints scored on both sets (heldout_loss.py).
 # Resumable: a finished row is skipped, an interrupted one resumes from its last.pt (written every 500 steps).
 #
 #   bash benchmarks/bin_levers.sh [DATA_ROOT] [RUNS]      # defaults: data, runs/bin_levers
@@ -22,9 +23,10 @@ RUNS=${2:-runs/bin_levers}
 TASK=metaworld/bin-picking-v3
 mkdir -p "$RUNS" "$DATA"
 
-collected() {
-  local dir=$DATA/metaworld_bin-picking-v3
-  [[ -f $dir/metadata.json ]] || frmd collect --task $TASK --num-demos 100 --out "$dir" --no-progress >&2
+collected() {  # dir seed_base num_demos -> dir (collected once)
+  local dir=$1
+  [[ -f $dir/metadata.json ]] || frmd collect --task $TASK --num-demos "$3" --seed-base "$2" --out "$dir" \
+    --no-progress >&2
   echo "$dir"
 }
 
@@ -34,10 +36,13 @@ row() {  # name [field overrides...]
   [[ -f $out/DONE ]] && return 0
   [[ -f $out/checkpoints/last.pt ]] && extra=(--resume)
   frmd train teacher --data "$B" --out "$out" --preset cpu-long --num-threads 1 --eval-episodes 40 \
-    --ckpt-every 500 --no-progress "${extra[@]}" "$@" && touch "$out/DONE"
+    --ckpt-every 500 --heldout-data "$H" --no-progress "${extra[@]}" "$@" && touch "$out/DONE"
 }
 
-B=$(collected)               # an assignment: a failed collection stops the script here
+# assignments: a failed collection stops the script here. H: 50 demos of other seeds, whose loss every
+# evaluation logs beside the training demos' (--heldout-data, docs/data.md §5; the base row ran before it had it)
+B=$(collected "$DATA/metaworld_bin-picking-v3" 0 100)
+H=$(collected "$DATA/heldout_bin-picking-v3" 50000 50)
 # Order: regularisation first (the 30k teacher's training loss falls five-fold after its validation peak,
 # docs/teacher.md), then the width (the longest row).
 row base                            # baseline: cpu-long (width 128, no dropout, weight decay 1e-6)
@@ -48,9 +53,7 @@ row d256      --d-model 256         # width: the paper's 256
 
 ROWS=("$RUNS"/base "$RUNS"/drop01 "$RUNS"/wd0.1 "$RUNS"/drop03 "$RUNS"/d256)
 python "$(dirname "$0")/summarize_runs.py" "${ROWS[@]}"
-# the loss on 50 demos of other seeds beside the training demos' (benchmarks/heldout_loss.py): over-fitting
-H=$DATA/heldout_bin-picking-v3
-[[ -f $H/metadata.json ]] || frmd collect --task $TASK --num-demos 50 --seed-base 50000 --out "$H" --no-progress
+# every kept checkpoint's loss on the held-out demos beside the training demos' (benchmarks/heldout_loss.py)
 for r in "${ROWS[@]}"; do
   echo "## $r"; python "$(dirname "$0")/heldout_loss.py" "$r" "$B" "$H"
 done

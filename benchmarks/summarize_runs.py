@@ -8,8 +8,9 @@ this script reads what the engine wrote into each run directory and prints the t
 
 Columns: success (in %) at every training-time evaluation, with the Wilson 95 % interval of the best one and
 the number of episodes; the mean training loss over the last 250 steps; ``mse_low_sigma`` / ``mse_high_sigma``
-(the loss of the samples below / above the median noise level) over the same steps; the run's wall time per
-step, evaluations included, from ``--seconds`` if given (the queue's start/end times), else omitted.
+(the loss of the samples below / above the median noise level) over the same steps; for runs trained with
+``--heldout-data``, the held-out and training losses logged at the best evaluation (``eval/heldout_loss`` /
+``eval/train_loss``, ``docs/data.md`` §5), else "-".
 """
 
 from __future__ import annotations
@@ -64,7 +65,8 @@ def summarize(run: pathlib.Path) -> dict:
             "best_ci": _wilson(succ[best_step], n) if best_step is not None else None,
             "loss": _tail_mean(_series(run, "train/loss")),
             "mse_low": _tail_mean(_series(run, "train/mse_low_sigma")),
-            "mse_high": _tail_mean(_series(run, "train/mse_high_sigma")), "steps": int(cfg["steps"])}
+            "mse_high": _tail_mean(_series(run, "train/mse_high_sigma")), "steps": int(cfg["steps"]),
+            "heldout": _series(run, "eval/heldout_loss"), "train_fixed": _series(run, "eval/train_loss")}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -77,7 +79,8 @@ def main(argv: list[str] | None = None) -> None:
         p.error("give one label per run")
     rows = [summarize(r) for r in a.runs]
     evals = sorted({s for r in rows for s in r["success"]})
-    head = ["row"] + [f"success @ {s}" for s in evals] + ["best (95 % CI)", "loss", "mse σ<med", "mse σ>med"]
+    head = ["row"] + [f"success @ {s}" for s in evals] + ["best (95 % CI)", "loss", "mse σ<med", "mse σ>med",
+                                                           "held-out / training loss @ best"]
     print("| " + " | ".join(head) + " |")
     print("|" + "---|" * len(head))
     for label, r in zip(labels, rows):
@@ -89,6 +92,9 @@ def main(argv: list[str] | None = None) -> None:
             cells.append(f"{100 * r['success'][r['best_step']]:.1f} @ {r['best_step']} ({100 * lo:.0f}-{100 * hi:.0f}, "
                          f"n={r['episodes']})")
         cells += [_fmt(r["loss"]), _fmt(r["mse_low"]), _fmt(r["mse_high"])]
+        b = r["best_step"]  # the held-out loss of --heldout-data runs, at the best evaluation
+        cells.append(f"{r['heldout'][b]:.4g} / {r['train_fixed'][b]:.4g}" if b in r["heldout"] and b in r["train_fixed"]
+                     else "-")
         print("| " + " | ".join(cells) + " |")
 
 

@@ -16,6 +16,9 @@ _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "heldout_loss.py"
 spec = importlib.util.spec_from_file_location("_heldout_loss", _PATH)
 hl = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(hl)
+_SUMMARY = importlib.util.spec_from_file_location("_summarize_runs", _PATH.parent / "summarize_runs.py")
+summarize_runs = importlib.util.module_from_spec(_SUMMARY)
+_SUMMARY.loader.exec_module(summarize_runs)
 
 
 def _rows(text):
@@ -61,7 +64,7 @@ def _no_rollouts(monkeypatch):
     monkeypatch.setattr(run_mod, "rollout_evaluator", lambda *a, **k: (lambda model, step: {"success_rate": 0.5}))
 
 
-def test_heldout_data_logs_both_losses_at_every_evaluation(tmp_path, toy_episodes, monkeypatch):
+def test_heldout_data_logs_both_losses_at_every_evaluation(tmp_path, toy_episodes, monkeypatch, capsys):
     import json
 
     from torchrl_frmd.presets import TeacherConfig
@@ -83,6 +86,10 @@ def test_heldout_data_logs_both_losses_at_every_evaluation(tmp_path, toy_episode
     step, train, heldout = hl.score(out / "checkpoints" / "last.pt", str(data), str(held), windows=16, seed=0)
     assert step == 4
     assert abs(train - history[1]["train_loss"]) < 1e-6 and abs(heldout - history[1]["heldout_loss"]) < 1e-6
+    # the study table shows them at the best evaluation (ties: the later step, 4)
+    summarize_runs.main([str(out)])
+    row = capsys.readouterr().out.splitlines()[-1]
+    assert row.endswith(f"| {history[1]['heldout_loss']:.4g} / {history[1]['train_loss']:.4g} |")
 
 
 @pytest.mark.parametrize("case", ["same data", "shared seeds", "other task", "no evaluation"])
