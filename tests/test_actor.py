@@ -314,8 +314,9 @@ def test_the_distillation_builder_matches_the_engine_protocol():
         metadata = {"obs_dim": S_OBS, "action_dim": D, "dt": DT, "frame_stack": 3}
 
     cfg = DistillConfig.preset("micro", target_ema=0.9, student_dropout=0.1)
-    loss, model, updater, extra, factory = build(Data(), cfg, teacher=ckpt)
+    loss, model, updater, extra, factory, loss_factory = build(Data(), cfg, teacher=ckpt)
     assert isinstance(loss, ConsistencyDistillationLoss) and isinstance(updater, SoftUpdate)
+    assert loss_factory is None  # no held-out loss: the distillation loss needs the teacher, not demos alone
     assert {id(p) for p in model.parameters()} == {id(p) for p in loss.parameters()}  # the engine optimises these
     for k, v in teacher.state_dict().items():
         assert torch.equal(model.denoiser.state_dict()[k], v)  # student initialised from the teacher

@@ -48,13 +48,9 @@ def test_heldout_loss_scores_every_checkpoint_at_the_same_noise(tmp_path, capsys
 REACH = {"task": "metaworld/reach-v3", "obs_dim": 39, "action_dim": 4, "dt": 0.0125}
 
 
-def _demos(path, toy_episodes, *, rng_seed, seed_offset, task=REACH["task"]):
-    from torchrl_frmd.data.store import episodes_to_tensordict, write_dataset
-
-    eps = toy_episodes((20, 25, 22), rng_seed, REACH["obs_dim"], REACH["action_dim"])
-    for e in eps:
-        e["seed"] += seed_offset
-    return write_dataset(path, episodes_to_tensordict(eps), {"task": task, "dt": REACH["dt"], "tier": None})
+def _demos(path, toy_dataset, *, rng_seed, seed_offset, task=REACH["task"]):
+    return toy_dataset(path, lengths=(20, 25, 22), seed=rng_seed, obs_dim=REACH["obs_dim"],
+                       action_dim=REACH["action_dim"], task=task, dt=REACH["dt"], first_seed=seed_offset)
 
 
 def _no_rollouts(monkeypatch):
@@ -64,15 +60,15 @@ def _no_rollouts(monkeypatch):
     monkeypatch.setattr(run_mod, "rollout_evaluator", lambda *a, **k: (lambda model, step: {"success_rate": 0.5}))
 
 
-def test_heldout_data_logs_both_losses_at_every_evaluation(tmp_path, toy_episodes, monkeypatch, capsys):
+def test_heldout_data_logs_both_losses_at_every_evaluation(tmp_path, toy_dataset, monkeypatch, capsys):
     import json
 
     from torchrl_frmd.presets import TeacherConfig
     from torchrl_frmd.stages import run_stage
 
     _no_rollouts(monkeypatch)
-    data = _demos(tmp_path / "data", toy_episodes, rng_seed=0, seed_offset=0)
-    held = _demos(tmp_path / "held", toy_episodes, rng_seed=1, seed_offset=1000)
+    data = _demos(tmp_path / "data", toy_dataset, rng_seed=0, seed_offset=0)
+    held = _demos(tmp_path / "held", toy_dataset, rng_seed=1, seed_offset=1000)
     out = tmp_path / "run"
     cfg = TeacherConfig.preset("micro", steps=4, eval_every=2, eval_episodes=1, ckpt_every=2, progress=False,
                                heldout_data=str(held), heldout_windows=16)
@@ -93,15 +89,15 @@ def test_heldout_data_logs_both_losses_at_every_evaluation(tmp_path, toy_episode
 
 
 @pytest.mark.parametrize("case", ["same data", "shared seeds", "other task", "no evaluation"])
-def test_heldout_data_that_is_not_held_out_is_refused_before_training(tmp_path, toy_episodes, monkeypatch, case):
+def test_heldout_data_that_is_not_held_out_is_refused_before_training(tmp_path, toy_dataset, monkeypatch, case):
     from torchrl_frmd.presets import TeacherConfig
     from torchrl_frmd.stages import run_stage
 
     _no_rollouts(monkeypatch)
-    data = _demos(tmp_path / "data", toy_episodes, rng_seed=0, seed_offset=0)
+    data = _demos(tmp_path / "data", toy_dataset, rng_seed=0, seed_offset=0)
     other = {"shared seeds": dict(rng_seed=1, seed_offset=2), "other task": dict(rng_seed=1, seed_offset=1000,
              task="metaworld/push-v3"), "no evaluation": dict(rng_seed=1, seed_offset=1000)}
-    held = data if case == "same data" else _demos(tmp_path / "held", toy_episodes, **other[case])
+    held = data if case == "same data" else _demos(tmp_path / "held", toy_dataset, **other[case])
     episodes = 0 if case == "no evaluation" else 1
     message = {"same data": "holds the training demos themselves",
                "shared seeds": "shares 1 demo seeds with the training demos (e.g. [2])",
