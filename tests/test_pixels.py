@@ -157,6 +157,18 @@ def test_training_samples_are_shifted_and_evaluation_sees_the_rendered_frames(pi
     assert torch.equal(seen[0][0], first)
 
 
+def test_fixed_windows_carry_the_unshifted_frames_and_a_pixel_loss_reads_them(pixel_demos, tmp_path):
+    from torchrl_frmd.losses import fixed_noise_loss
+
+    engine = build_engine("teacher", pixel_demos, tmp_path / "t", TeacherConfig.preset("micro", **PIXEL_MICRO))
+    data = engine.data  # its image_transform shifts the sampled batches; the held-out loss's windows are not
+    windows = data.fixed_windows(16, seed=3)
+    assert windows.shape[0] == 16 and torch.equal(windows["pixels"], data.raw["pixels"][windows["pixels_index"]])
+    assert torch.equal(data.fixed_windows(16, seed=3)["pixels_index"], windows["pixels_index"])  # a fixed choice
+    value = fixed_noise_loss(engine.loss_module, windows)
+    assert value > 0 and value == fixed_noise_loss(engine.loss_module, windows)
+
+
 def test_a_resumed_run_draws_the_same_shifts(pixel_demos, tmp_path):
     cfg = TeacherConfig.preset("micro", steps=6, ckpt_every=2, **PIXEL_MICRO)
     ref = build_engine("teacher", pixel_demos, tmp_path / "ref", cfg).run()
