@@ -202,3 +202,26 @@ def test_reevaluate_suite_rescores_every_seed_with_the_same_tables(two_seed_dir)
     smooth = (two_seed_dir / "smoothness_table_zero.md").read_text()
     assert f"| {TASK} | Diffusion Policy | " in smooth and " / 4 |" in smooth
     assert " ± " in (two_seed_dir / "success_table_zero.md").read_text()
+
+
+def test_held_out_demos_are_collected_once_and_reach_the_stages_that_train_from_demos(tmp_path):
+    import dataclasses
+
+    from torchrl_frmd.data import DemoDataset
+    from torchrl_frmd.registry import get_stage
+    from torchrl_frmd.suite import _stage_config, run_task
+    from torchrl_frmd.tasks import HELDOUT_SEED_BASE
+
+    preset = dataclasses.replace(SUITE_PRESETS["micro"], heldout_demos=2)
+    held = tmp_path / "h"
+    # distillation trains from the teacher, not from demos alone: it gets no held-out data
+    assert _stage_config(get_stage("teacher"), preset, 0, None, held).heldout_data == str(held)
+    assert _stage_config(get_stage("dp"), preset, 0, None, held).heldout_data == str(held)
+    assert _stage_config(get_stage("frmd"), preset, 0, None, held).heldout_data == ""
+    task_dir = tmp_path / SLUG
+    run_task(TASK, task_dir, preset, stages=["teacher"], progress=False, log=lambda msg: None)
+    seeds = DemoDataset(task_dir / "heldout").raw["episode_seed"].unique().tolist()
+    assert len(seeds) == 2 and min(seeds) >= HELDOUT_SEED_BASE
+    last = json.loads((task_dir / "teacher_s0" / "eval_history.jsonl").read_text().splitlines()[-1])
+    assert last["heldout_loss"] > 0 and last["train_loss"] > 0
+    assert SUITE_PRESETS["cpu-long"].heldout_demos == 50 and SUITE_PRESETS["cpu-small"].heldout_demos == 0

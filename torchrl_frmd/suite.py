@@ -44,7 +44,8 @@ cpu-small  a small CPU: 100 demos, cpu-small stage presets with teacher 3000 ste
            40 test episodes, 1 training seed, isolated latency (30 + 300 calls, 1 thread). Its time per task:
            ``docs/results.md``.
 cpu-long   the medium and hard tiers' budget: cpu-small with the cpu-long stage presets, teacher and Diffusion
-           Policy 15 000 steps each (validation every 2500), distillation 1000 on top of the teacher.
+           Policy 15 000 steps each (validation every 2500), distillation 1000 on top of the teacher; 50
+           held-out demos per task, whose loss the teacher and Diffusion Policy log at each validation.
 cpu-pixels cpu-small's budget and sizes from RGB + proprioception: 100 demos recorded with ``--obs
            proprio+pixels --image-size 64`` (the simulator's default camera), the ``cpu-pixels`` stage presets
            (small conv encoder, 2 frames, 4 px random shifts), 40 test episodes.
@@ -76,7 +77,7 @@ from torchrl_frmd.registry import STAGE_TARGETS, get_stage, stage_names
 from torchrl_frmd.report import (METHODS, aggregate_success, latency_table, smoothness_table, success_table,
                                  write_json, write_report)
 from torchrl_frmd.stages import run_stage
-from torchrl_frmd.tasks import SUITE, eval_seeds, get_task, task_slug
+from torchrl_frmd.tasks import HELDOUT_SEED_BASE, SUITE, eval_seeds, get_task, task_slug
 
 __all__ = ["SuitePreset", "SUITE_PRESETS", "METHODS", "SuiteError", "run_suite", "run_task", "write_report",
            "aggregate_success", "success_table", "latency_table", "smoothness_table", "suite_stages",
@@ -104,6 +105,9 @@ class SuitePreset:
         stage_overrides: ``{"teacher"|"frmd"|"dp": {field: value}}`` on top of the stage presets.
         obs, image_size, camera: what the demos record (``frmd collect --obs --image-size --camera``; the camera
             ``None`` is the simulator's default); a frozen dataset (``--data-root``) must have the same ``obs``.
+        heldout_demos: demos of other seeds (from ``HELDOUT_SEED_BASE``) collected per task (or found frozen as
+            ``DATA_ROOT/<task slug>_heldout``); the stages that train from demos alone (teacher, Diffusion
+            Policy) log their loss on them at every evaluation (``--heldout-data``, ``docs/data.md`` §5); 0: none.
     """
 
     stage_preset: str
@@ -120,6 +124,7 @@ class SuitePreset:
     obs: str = "state"
     image_size: int = 84
     camera: str | None = None
+    heldout_demos: int = 0
 
 
 _MICRO_STAGE = {"eval_max_steps": 40, "progress": False}
@@ -135,7 +140,7 @@ SUITE_PRESETS = {
     "cpu-small": SuitePreset("cpu-small", num_demos=100, episodes=40, seeds=(0,),
                              stage_overrides={"frmd": dict(_CPU_FRMD)}),
     # cpu-small at five times the teacher and Diffusion Policy steps (docs/teacher.md §Budget)
-    "cpu-long": SuitePreset("cpu-long", num_demos=100, episodes=40, seeds=(0,),
+    "cpu-long": SuitePreset("cpu-long", num_demos=100, episodes=40, seeds=(0,), heldout_demos=50,
                             stage_overrides={"frmd": dict(_CPU_FRMD)}),
     # cpu-small's budget from RGB + proprioception (FRMD Sec. III-A): 64 px images of the default camera
     "cpu-pixels": SuitePreset("cpu-pixels", num_demos=100, episodes=40, seeds=(0,), obs="proprio+pixels",
@@ -222,8 +227,10 @@ def evaluation_rows(stages: Sequence) -> dict:
     return rows
 
 
-def _stage_config(stage, preset: SuitePreset, seed: int, extra: dict | None):
+def _stage_config(stage, preset: SuitePreset, seed: int, extra: dict | None, heldout: pathlib.Path | None = None):
     over = {**preset.stage_overrides.get(stage.name, {}), **(extra or {}).get(stage.name, {}), "seed": int(seed)}
+    if heldout is not None and not stage.inputs:  # a stage that trains from demos alone has a demo loss
+        over.setdefault("heldout_data", str(heldout))
     if preset.threads:
         over.setdefault("num_threads", preset.threads)
     if preset.eval_max_steps and "eval_max_steps" not in over:
@@ -296,6 +303,7 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
         collect_demos(task, preset.num_demos, data_dir, progress=progress, overwrite=data_dir.exists(),
                       obs=preset.obs, image_size=preset.image_size, camera=preset.camera)
     _check_observations(data_dir, preset)
+    heldout = _heldout_demos(task, task_dir, preset, data_root, progress, log) if preset.heldout_demos else None
     # -- training and evaluation per seed ---------------------------------------------------------------
     trained = suite_stages(stages)
     rows = evaluation_rows(trained)
@@ -307,7 +315,7 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
         ckpts = {}
         for stage in trained:
             run_dir = task_dir / f"{stage.method}_s{seed}"
-            cfg = _stage_config(stage, preset, seed, extra_overrides)
+            cfg = _stage_config(stage, preset, seed, extra_overrides, heldout)
             if reuse.get(stage.name) is not None and seed == preset.seeds[0]:
                 ckpts[stage.name] = _external_run(reuse[stage.name], stage, cfg.steps)
                 run_dir = ckpts[stage.name].parent.parent
@@ -352,6 +360,22 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
               "seconds": time.time() - t_task}
     write_json(done, result)
     return result
+
+
+def _heldout_demos(task: str, task_dir: pathlib.Path, preset: SuitePreset, data_root: str | None, progress: bool,
+                   log: Callable[[str], None]) -> pathlib.Path:
+    """The task's held-out demos: ``DATA_ROOT/<slug>_heldout`` when frozen there, else ``TASK_DIR/heldout``
+    (collected once, ``preset.heldout_demos`` demos from ``HELDOUT_SEED_BASE``, the preset's observations)."""
+    frozen = pathlib.Path(data_root) / f"{task_slug(task)}_heldout" if data_root is not None else None
+    if frozen is not None and (frozen / "metadata.json").exists():
+        _check_observations(frozen, preset)
+        return frozen
+    out = task_dir / "heldout"
+    if not (out / "metadata.json").exists():
+        log(f"{task}: collecting {preset.heldout_demos} held-out demos (seeds {HELDOUT_SEED_BASE}+)")
+        collect_demos(task, preset.heldout_demos, out, progress=progress, overwrite=out.exists(), obs=preset.obs,
+                      image_size=preset.image_size, camera=preset.camera, seed_base=HELDOUT_SEED_BASE)
+    return out
 
 
 def _check_observations(data_dir: pathlib.Path, preset: SuitePreset) -> None:

@@ -29,12 +29,15 @@ import difflib
 from typing import Optional
 
 __all__ = ["TaskSpec", "SUITE", "DEFAULT_CAMERA", "get_task", "task_slug", "eval_seeds", "validation_seeds",
-           "demo_seeds", "DEMO_SEED_BASE",
+           "demo_seeds", "DEMO_SEED_BASE", "HELDOUT_SEED_BASE",
            "EVAL_SEED_BASE", "VALIDATION_SEED_BASE",
            "metaworld_task_names", "maniskill_task_names", "MISSING_EXTRA", "mujoco_gl_defaults"]
 
 #: first episode seed of expert demonstrations (demo k uses ``DEMO_SEED_BASE + k`` or a later seed on failure)
 DEMO_SEED_BASE = 0
+#: first episode seed of held-out demos (``--heldout-data``: the loss on demos a policy never trained on); far
+#: above the training demos' attempts, below the evaluation seeds
+HELDOUT_SEED_BASE = 50_000
 #: first evaluation seed; demo seeds are always below it
 EVAL_SEED_BASE = 100_000
 #: first validation seed (in-training rollouts for checkpoint selection); evaluation seeds stay below it
