@@ -4,7 +4,8 @@
 # cell: 40 test episodes, best.pt chosen on the validation seeds, under both exploration types: the suite scores
 # DETERMINISTIC, then `benchmarks/reevaluate_suite.py --latent random` re-scores the task's checkpoints under RANDOM
 # (its table then holds that lane's tasks; `python benchmarks/reevaluate_suite.py RUNS/long --latent random` at
-# the end rebuilds it from every task's saved evaluations, in seconds).
+# the end rebuilds it from every task's saved evaluations, in seconds). The cpu-long suite also collects 50 held-out
+# demos per task and its teacher and Diffusion Policy log their loss on them at each validation (docs/data.md §5).
 #
 #   bash benchmarks/long_tiers.sh LANE [DATA_ROOT] [RUNS]
 #
