@@ -97,6 +97,7 @@ from torchrl_frmd.engine.history import EvalHistory, ScalarLog, make_logger
 from torchrl_frmd.engine.optim import make_ema, optimizer_groups, update_ema, warmup_cosine_schedule
 from torchrl_frmd.files import marker, remove_orphans, writer_of
 from torchrl_frmd.interrupt import signal_point, sigint_guard
+from torchrl_frmd.losses import optimised_loss
 from torchrl_frmd.presets import TrainConfig, check_finite_config
 
 __all__ = ["Engine", "TrainResult", "NonFiniteLossError", "TrainingInterrupted"]
@@ -385,12 +386,7 @@ class Engine:
             raise TypeError(f"the sampler must return a TensorDict, got {type(batch).__name__}")
         batch = batch.to(self.device)
         loss_td = self.loss_module(batch)
-        loss_keys = [k for k in loss_td.keys() if isinstance(k, str) and k.startswith("loss_")]
-        if not loss_keys:
-            raise KeyError(f"the loss module returned no 'loss_*' entry (keys: {list(loss_td.keys())})")
-        loss = sum(loss_td.get(k) for k in loss_keys)
-        if loss.ndim:
-            raise ValueError(f"loss entries must be scalars (reduced), got shape {tuple(loss.shape)}")
+        loss = optimised_loss(loss_td)
         step = self.step + 1
         if not self.dist.enabled and not torch.isfinite(loss):
             self._nonfinite(step, "loss", batch, loss_td)

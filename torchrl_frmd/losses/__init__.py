@@ -8,7 +8,7 @@ TorchRL's functional parameters.
 from torchrl_frmd.losses.consistency import (ConsistencyDistillationLoss, check_same_deployment, consistency_grid,
                                              pseudo_huber_distance)
 from torchrl_frmd.losses.mpd import MPDLoss
-from torchrl_frmd.losses.windows import WindowKeys, fixed_noise_loss
+from torchrl_frmd.losses.windows import WindowKeys, fixed_noise_loss, optimised_loss
 
-__all__ = ["WindowKeys", "fixed_noise_loss", "MPDLoss", "ConsistencyDistillationLoss", "check_same_deployment",
-           "consistency_grid", "pseudo_huber_distance"]
+__all__ = ["WindowKeys", "fixed_noise_loss", "optimised_loss", "MPDLoss", "ConsistencyDistillationLoss",
+           "check_same_deployment", "consistency_grid", "pseudo_huber_distance"]

@@ -25,10 +25,26 @@ class WindowKeys:
     init_vel: NestedKey = K.INIT_VEL
 
 
+def optimised_loss(loss_td: TensorDictBase) -> torch.Tensor:
+    """The scalar a loss module's output stands for: the sum of its ``loss_*`` entries (the other entries are
+    diagnostics), as the engine optimises it.
+
+    Raises:
+        KeyError: no ``loss_*`` entry. ValueError: an entry is not reduced to a scalar.
+    """
+    loss_keys = [k for k in loss_td.keys() if isinstance(k, str) and k.startswith("loss_")]
+    if not loss_keys:
+        raise KeyError(f"the loss module returned no 'loss_*' entry (keys: {list(loss_td.keys())})")
+    loss = sum(loss_td.get(k) for k in loss_keys)
+    if loss.ndim:
+        raise ValueError(f"loss entries must be scalars (reduced), got shape {tuple(loss.shape)}")
+    return loss
+
+
 @torch.no_grad()
 def fixed_noise_loss(loss: TensorDictModuleBase, windows: TensorDictBase, *, seed: int = 0,
                      batch_size: int = 512) -> float:
-    """The mean over ``windows`` of ``loss``'s ``loss_*`` entries (their sum, as the engine optimises it), with
+    """The mean over ``windows`` of ``loss``'s optimised value (:func:`optimised_loss`), with
     the global RNG seeded by ``seed`` first: the same noise draws (levels and eps) for the same windows at every
     call, so two models, or one model on two sets of windows of the same size, are scored at equal noise. The
     loss and the networks it holds (TorchRL keeps a functional loss's network outside its registered children)
@@ -60,7 +76,7 @@ def fixed_noise_loss(loss: TensorDictModuleBase, windows: TensorDictBase, *, see
         for i in range(0, n, batch_size):
             part = windows[i:i + batch_size]
             out = loss(part.clone())
-            total += sum(float(v) for k, v in out.items() if k.startswith("loss_")) * part.shape[0]
+            total += float(optimised_loss(out)) * part.shape[0]
     finally:
         for m, mode in zip(held, modes):
             m.train(mode)

@@ -29,6 +29,7 @@ from torchrl_frmd.evaluation.rollout import rollout_evaluator
 from torchrl_frmd.losses import fixed_noise_loss
 from torchrl_frmd.presets import TrainConfig, check_finite_config
 from torchrl_frmd.registry import get_stage
+from torchrl_frmd.tasks import HELDOUT_SEED_BASE
 from torchrl_frmd.stages.base import Stage, TrainingSetup
 
 __all__ = ["run_stage", "build_engine", "BatchTooLargeError", "checkpoint_metadata",
@@ -75,7 +76,7 @@ def heldout_evaluator(evaluate, loss_factory, dataset: DemoDataset, cfg: TrainCo
     checksum = (dataset.metadata.get("checksum") or {}).get("data")
     if checksum is not None and checksum == (held.metadata.get("checksum") or {}).get("data"):
         raise ValueError(f"{where} holds the training demos themselves; collect others, e.g. frmd collect "
-                         f"--task {dataset.info.task} --seed-base 50000")
+                         f"--task {dataset.info.task} --seed-base {HELDOUT_SEED_BASE}")
     seeds = [set(d.raw["episode_seed"].unique().tolist()) - {-1} if "episode_seed" in d.raw.keys() else set()
              for d in (dataset, held)]  # -1: an imported episode of unknown seed
     shared = sorted(seeds[0] & seeds[1])
