@@ -58,6 +58,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import datetime
+import functools
 import json
 import os
 import pathlib
@@ -77,7 +78,7 @@ from torchrl_frmd.registry import STAGE_TARGETS, get_stage, stage_names
 from torchrl_frmd.report import (METHODS, aggregate_success, latency_table, smoothness_table, success_table,
                                  write_json, write_report)
 from torchrl_frmd.stages import run_stage
-from torchrl_frmd.tasks import HELDOUT_SEED_BASE, SUITE, eval_seeds, get_task, task_slug
+from torchrl_frmd.tasks import DEMO_SEED_BASE, HELDOUT_SEED_BASE, SUITE, eval_seeds, get_task, task_slug
 
 __all__ = ["SuitePreset", "SUITE_PRESETS", "METHODS", "SuiteError", "run_suite", "run_task", "write_report",
            "aggregate_success", "success_table", "latency_table", "smoothness_table", "suite_stages",
@@ -294,16 +295,9 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
         return json.loads(done.read_text())
     t_task = time.time()
     # -- data ---------------------------------------------------------------------------------------
-    data_dir = task_dir / "data"
-    if data_root is not None and (pathlib.Path(data_root) / task_slug(task) / "metadata.json").exists():
-        data_dir = pathlib.Path(data_root) / task_slug(task)
-        log(f"{task}: using the frozen dataset {data_dir}")
-    elif not (data_dir / "metadata.json").exists():
-        log(f"{task}: collecting {preset.num_demos} demos ({preset.obs})")
-        collect_demos(task, preset.num_demos, data_dir, progress=progress, overwrite=data_dir.exists(),
-                      obs=preset.obs, image_size=preset.image_size, camera=preset.camera)
-    _check_observations(data_dir, preset)
-    heldout = _heldout_demos(task, task_dir, preset, data_root, progress, log) if preset.heldout_demos else None
+    demos = functools.partial(_task_demos, task, task_dir, preset, data_root, progress, log)
+    data_dir = demos("data", "", preset.num_demos, DEMO_SEED_BASE)
+    heldout = demos("heldout", "_heldout", preset.heldout_demos, HELDOUT_SEED_BASE) if preset.heldout_demos else None
     # -- training and evaluation per seed ---------------------------------------------------------------
     trained = suite_stages(stages)
     rows = evaluation_rows(trained)
@@ -362,19 +356,23 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
     return result
 
 
-def _heldout_demos(task: str, task_dir: pathlib.Path, preset: SuitePreset, data_root: str | None, progress: bool,
-                   log: Callable[[str], None]) -> pathlib.Path:
-    """The task's held-out demos: ``DATA_ROOT/<slug>_heldout`` when frozen there, else ``TASK_DIR/heldout``
-    (collected once, ``preset.heldout_demos`` demos from ``HELDOUT_SEED_BASE``, the preset's observations)."""
-    frozen = pathlib.Path(data_root) / f"{task_slug(task)}_heldout" if data_root is not None else None
+def _task_demos(task: str, task_dir: pathlib.Path, preset: SuitePreset, data_root: str | None, progress: bool,
+                log: Callable[[str], None], name: str, suffix: str, num_demos: int, seed_base: int) -> pathlib.Path:
+    """A dataset of the task: ``DATA_ROOT/<task slug><suffix>`` when frozen there, else ``TASK_DIR/<name>``
+    (collected once: ``num_demos`` demos from episode seed ``seed_base``, the preset's observations), checked
+    against the preset's observations. The training demos are ``("data", "", num_demos, DEMO_SEED_BASE)``, the
+    held-out ones ``("heldout", "_heldout", heldout_demos, HELDOUT_SEED_BASE)``."""
+    frozen = pathlib.Path(data_root) / f"{task_slug(task)}{suffix}" if data_root is not None else None
     if frozen is not None and (frozen / "metadata.json").exists():
-        _check_observations(frozen, preset)
-        return frozen
-    out = task_dir / "heldout"
-    if not (out / "metadata.json").exists():
-        log(f"{task}: collecting {preset.heldout_demos} held-out demos (seeds {HELDOUT_SEED_BASE}+)")
-        collect_demos(task, preset.heldout_demos, out, progress=progress, overwrite=out.exists(), obs=preset.obs,
-                      image_size=preset.image_size, camera=preset.camera, seed_base=HELDOUT_SEED_BASE)
+        out = frozen
+        log(f"{task}: using the frozen dataset {out}")
+    else:
+        out = task_dir / name
+        if not (out / "metadata.json").exists():
+            log(f"{task}: collecting {num_demos} demos into {out} ({preset.obs}, seeds {seed_base}+)")
+            collect_demos(task, num_demos, out, progress=progress, overwrite=out.exists(), obs=preset.obs,
+                          image_size=preset.image_size, camera=preset.camera, seed_base=seed_base)
+    _check_observations(out, preset)
     return out
 
 
