@@ -196,6 +196,21 @@ def test_huge_observation_never_yields_a_nan_chunk(policy):
             assert torch.isfinite(chunk).all()
 
 
+def test_huge_previous_action_is_named_as_the_input_to_look_at(policy):
+    td = _td()
+    td["observation"].zero_()
+    td["mp", "prev_action"][0] = 1e30
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        try:
+            chunk = policy(td)["action_chunk"]
+        except ValueError as err:  # named: the previous action first, the (zero) observation after it
+            msg = str(err)
+            assert "batch elements [0]" in msg and "largest |previous action| is 1e+30" in msg
+            assert msg.index("previous action") < msg.index("|observation|")
+        else:
+            assert torch.isfinite(chunk).all()
+
+
 def test_clean_input_passes_and_matches_the_unchecked_call(policy):
     td = _td()
     with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -219,6 +234,13 @@ def test_hold_repeats_the_last_commanded_action_and_warns(policy):
         assert any(issubclass(w.category, NonFiniteActionWarning) and "holding" in str(w.message) for w in rec)
         assert torch.isfinite(chunk).all()
         assert torch.equal(chunk[1], td["mp", "prev_action"][1, -1].expand(12, 2))
+        # a held action outside the demo range is projected onto the spec, like every emitted chunk
+        td["mp", "prev_action"][1] = 5.0
+        with set_exploration_type(ExplorationType.DETERMINISTIC), warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            chunk = policy(td.clone())["action_chunk"]
+        assert policy.spec["action_chunk"].is_in(chunk[1])
+        torch.testing.assert_close(chunk[1], policy.normalizer.action_max.expand(12, 2))
         td["mp", "num_prev"][1] = 0  # an episode start: no action to hold
         with set_exploration_type(ExplorationType.DETERMINISTIC), pytest.raises(ValueError, match="cannot hold"):
             with warnings.catch_warnings():

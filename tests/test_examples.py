@@ -93,7 +93,8 @@ def test_torchrl_user_tour(tmp_path):
     assert "2. teacher: 10 optimiser steps in a torchrl Trainer" in out
     # a ParallelEnv in a Collector, replanning through MultiStepActorWrapper (the cached chunk in the batch)
     assert "3. Collector on a ParallelEnv: batch (2, 12), keys action_chunk (2, 12, 12, 4)" in out
-    assert "policy in_keys ['state', ('mp', 'prev_action'), ('mp', 'num_prev')]; rollout (1, 36) steps" in out
+    assert ("policy in_keys ['state', ('mp', 'prev_action'), ('mp', 'num_prev'), 'is_init']; rollout (1, 36) "
+            "steps") in out
     assert "5. distillation: 6 optimiser steps; deployable FRMDActor, spec torch.Size([12, 4])" in out
     assert re.search(r"FRMD \(1 step\) +success \d/2", out)
     assert re.search(r"MPD teacher \(10 steps\) +success \d/2", out)

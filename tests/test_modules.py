@@ -164,7 +164,7 @@ def test_sequential_equals_the_policy(kind, upsample):
         policy = MPDTeacher(net, norm, DT, num_steps=4, upsample=upsample).eval()
     seq = policy.sequential()
     assert isinstance(seq, TensorDictSequential)
-    assert seq.in_keys == ["observation", K.PREV_ACTION, K.NUM_PREV]
+    assert seq.in_keys == policy.in_keys == ["observation", K.PREV_ACTION, K.NUM_PREV, "is_init"]
     for mode in (ExplorationType.DETERMINISTIC, ExplorationType.RANDOM):
         with torch.no_grad(), set_exploration_type(mode):
             ref = policy.set_seed(5)(_env_td())

@@ -2,6 +2,7 @@
 
 import pickle
 
+import pytest
 import torch
 
 from torchrl_frmd.normalize import Normalizer, init_conditions
@@ -35,6 +36,20 @@ def test_state_dict_holds_only_the_statistics_and_loading_refreshes_the_maps():
         torch.testing.assert_close(getattr(a, fn)(x), getattr(b, fn)(x), atol=0, rtol=0)
     o = torch.randn(4, 7)
     torch.testing.assert_close(a.normalize_obs(o), b.normalize_obs(o), atol=0, rtol=0)
+
+
+def test_a_constant_action_dim_keeps_its_value_as_the_range_and_normalises_to_zero():
+    # MetaWorld's drawer-open demos command the gripper at -1 throughout: the range (and so the policy's spec and
+    # clip) must not widen past what the env accepts (-1.0001 is outside MetaWorld's [-1, 1] action space)
+    act = torch.stack([torch.linspace(-0.5, 0.5, 50), torch.full((50,), -1.0)], -1)
+    norm = Normalizer.from_data(torch.randn(50, 4), act)
+    assert norm.action_min.tolist() == [-0.5, -1.0] and norm.action_max.tolist() == [0.5, -1.0]
+    torch.testing.assert_close(norm.normalize_action(act)[:, 1], torch.zeros(50))
+    assert torch.isfinite(norm.normalize_action(act)).all()
+    wide = torch.tensor([[0.2, 1.0], [0.2, -1.0]])  # a normalised output anywhere in [-1, 1] stays near the constant
+    assert (norm.unnormalize_action(wide)[:, 1] + 1).abs().max() <= 1e-4 + 1e-7
+    with pytest.raises(ValueError, match="action_max must be >= action_min"):
+        Normalizer(torch.zeros(2), torch.ones(2), torch.ones(1), torch.zeros(1))
 
 
 def test_init_conditions_accept_integer_and_float_counts():

@@ -67,7 +67,7 @@ def test_set_keys_renames_what_the_policy_reads_and_writes(kind):
     ref = _call(pol, _td())["action_chunk"]
     assert pol.set_keys(observation="obs", prev_action=("hist", "prev"), num_prev="count",
                         action_chunk="my_chunk") is pol
-    assert pol.in_keys == ["obs", ("hist", "prev"), "count"] and pol.out_keys[0] == "my_chunk"
+    assert pol.in_keys == ["obs", ("hist", "prev"), "count", "is_init"] and pol.out_keys[0] == "my_chunk"
     td = _td().rename_key_("observation", "obs").rename_key_(("mp", "prev_action"), ("hist", "prev"))
     td.rename_key_(("mp", "num_prev"), "count")
     out = _call(pol, td)
@@ -79,15 +79,32 @@ def test_set_keys_renames_what_the_policy_reads_and_writes(kind):
     assert pol.set_keys(observation=None).in_keys[0] == "observation"  # None restores the default
 
 
+@pytest.mark.parametrize("kind", ["frmd", "teacher", "dp"])
+def test_in_keys_name_everything_the_policy_reads(kind):
+    # an episode start flagged by InitTracker's is_init overrides a stale num_prev: selecting in_keys keeps it
+    pol = _policy(kind)
+    td = _td()
+    td["is_init"] = torch.ones(4, 1, dtype=torch.bool)
+    full = _call(pol, td.clone())["action_chunk"]
+    assert "is_init" in pol.in_keys
+    torch.testing.assert_close(_call(pol, td.select(*pol.in_keys))["action_chunk"], full)
+    if kind != "dp":  # the same through the parts
+        torch.testing.assert_close(_call(pol.sequential(), td.select(*pol.sequential().in_keys))["action_chunk"],
+                                   full, atol=1e-5, rtol=1e-5)
+    fresh = _td()
+    fresh["mp", "num_prev"].zero_()  # what is_init says, told by num_prev instead
+    torch.testing.assert_close(_call(pol, fresh)["action_chunk"], full)
+
+
 def test_assigning_in_keys_renames_the_entries_in_order():
     actor = _policy("frmd")
-    actor.in_keys = ["obs", K.PREV_ACTION, K.NUM_PREV]
+    actor.in_keys = ["obs", K.PREV_ACTION, K.NUM_PREV, "is_init"]
     assert actor.key("observation") == "obs"
     out = _call(actor, _td().rename_key_("observation", "obs"))
     assert out["action_chunk"].shape == (4, H, D)
     actor.out_keys = ["chunk", K.MP_PARAMS]
     assert "chunk" in _call(actor, _td().rename_key_("observation", "obs")).keys()
-    with pytest.raises(ValueError, match="reads 3 entries"):
+    with pytest.raises(ValueError, match="reads 4 entries"):
         actor.in_keys = ["obs"]
 
 

@@ -124,7 +124,7 @@ def test_keys_shapes_env_scale_and_init_conditions():
     # the emitted chunk starts from the previous action: the ProDMP joins consecutive chunks
     p0, _ = net.decoder.decode_at(torch.zeros(1), params, y0, dy0)
     torch.testing.assert_close(p0[:, 0], y0, atol=1e-5, rtol=0)
-    assert teacher.in_keys == ["observation", ("mp", "prev_action"), ("mp", "num_prev")]
+    assert teacher.in_keys == ["observation", ("mp", "prev_action"), ("mp", "num_prev"), "is_init"]
 
 
 def test_exploration_types_and_seeds():
@@ -206,7 +206,7 @@ def test_pixel_teacher_reads_pixels():
     net = MPDDenoiser(S, D, dt=0.1, n_layers=1, d_model=16, n_heads=2, image_shape=(3, 64, 64), image_feature_dim=8,
                       encoder_kwargs=dict(base_width=8, num_keypoints=4))
     teacher = MPDTeacher(net, Normalizer.identity(S, D), dt=0.1, num_steps=2)
-    assert teacher.in_keys == ["observation", "pixels", ("mp", "prev_action"), ("mp", "num_prev")]
+    assert teacher.in_keys == ["observation", "pixels", ("mp", "prev_action"), ("mp", "num_prev"), "is_init"]
     td = _env_td(2)
     td["pixels"] = torch.randint(0, 256, (2, 3, 3, 64, 64), dtype=torch.uint8)
     with set_exploration_type(ExplorationType.DETERMINISTIC):

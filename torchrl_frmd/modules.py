@@ -4,7 +4,7 @@
 compiled fast path. Their :meth:`sequential` returns the same policy, sharing its weights, as a
 ``TensorDictSequential`` of the modules below (FRMD Sec. III, Eq. 6 and Eq. 11)::
 
-    observation, ("mp","prev_action"), ("mp","num_prev")
+    observation, ("mp","prev_action"), ("mp","num_prev"), is_init (optional: InitTracker's)
       PolicyInputs            -> ("mp","observation") (normalised), ("mp","init_pos"), ("mp","init_vel")
       ObservationEncoderModule -> ("mp","embedding")   (B, m, E) per-frame features
       InitialLatent           -> ("mp","latent") (B, H, D), ("mp","sigma") (B, 1, 1)
@@ -83,8 +83,7 @@ class _KeyedModule(TensorDictModuleBase):
 
     def set_keys(self, **keys) -> "_KeyedModule":
         """Rename entries, e.g. ``set_keys(positions="action")``; unknown names raise a ``ValueError``."""
-        unknown = set(keys) - set(self.default_keys)
-        if unknown:
+        if unknown := set(keys) - set(self.default_keys):
             raise ValueError(f"{type(self).__name__} has no entries {sorted(unknown)}; its entries are "
                              f"{sorted(self.default_keys)}")
         self._keys.update(keys)  # names this instance does not use (velocities when off) are kept for later
@@ -92,9 +91,7 @@ class _KeyedModule(TensorDictModuleBase):
         return self
 
     def _get(self, td: TensorDictBase, name: str) -> torch.Tensor:
-        key = self._keys[name]
-        value = td.get(key, None)
-        if value is None:
+        if (value := td.get(key := self._keys[name], None)) is None:
             raise KeyError(f"{type(self).__name__} reads {key!r} ({name}), which the tensordict does not have; "
                            f"it has {sorted(map(str, td.keys(True, True)))}")
         return value
@@ -138,7 +135,7 @@ class PolicyInputs(_KeyedModule):
 
     def __init__(self, normalizer: Normalizer, prev_dt: float, *, use_state: bool = True, obs_frames: int | None = None,
                  far_observation: float | None = FAR_OBSERVATION):
-        names = (["observation"] if use_state else []) + ["prev_action", "num_prev"] + (
+        names = (["observation"] if use_state else []) + ["prev_action", "num_prev", "is_init"] + (
             ["observation_n"] if use_state else []) + ["init_pos", "init_vel"]
         super().__init__(names)
         if prev_dt <= 0:
@@ -437,7 +434,7 @@ class ChunkOutput(_KeyedModule):
     per second.
 
     Refuses a non-finite chunk with the single module's ``ValueError`` (:func:`~torchrl_frmd.screen.chunk_report`:
-    the batch elements, and the largest |observation| when the raw ``"observation"`` is in the tensordict); the
+    the batch elements, the largest |observation| and |previous action| of those in the tensordict); the
     policies' ``on_nonfinite="hold"`` lives in their single-module path.
 
     Args:
@@ -458,13 +455,14 @@ class ChunkOutput(_KeyedModule):
     """
 
     default_keys = {"positions": POSITIONS, "velocities": VELOCITIES, "action_chunk": POLICY_KEYS["action_chunk"],
-                    "chunk_velocity": CHUNK_VELOCITY, "observation": POLICY_KEYS["observation"]}
+                    "chunk_velocity": CHUNK_VELOCITY, "observation": POLICY_KEYS["observation"],
+                    "prev_action": POLICY_KEYS["prev_action"]}
     output_names = ("action_chunk", "chunk_velocity")
 
     def __init__(self, normalizer: Normalizer, *, horizon: int, clip: bool = True, velocities: bool = False):
         names = ["positions"] + (["velocities"] if velocities else []) + ["action_chunk"] + (
             ["chunk_velocity"] if velocities else [])
-        super().__init__(names)  # "observation" is read only to explain a refused chunk: not an input
+        super().__init__(names)  # "observation", "prev_action": read only to explain a refused chunk, not inputs
         self.normalizer, self.horizon = normalizer, int(horizon)
         self.clip, self.velocities = bool(clip), bool(velocities)
 
@@ -485,8 +483,9 @@ class ChunkOutput(_KeyedModule):
             _, low, high = cached_chunk_space(self, self._keys["action_chunk"], self.horizon, self.normalizer)
             chunk = torch.clamp(chunk, low, high)
         if not bool(torch.isfinite(chunk.sum())):  # the single module's message (and the largest |observation|)
-            batch, obs = tensordict.batch_size, tensordict.get(self._keys["observation"], None)
-            _, parts = chunk_report(_flat(chunk, batch), None if obs is None else _flat(obs, batch), batch)
+            batch = tensordict.batch_size
+            obs, prev = (tensordict.get(self._keys[n], None) for n in ("observation", "prev_action"))
+            _, parts = chunk_report(_flat(chunk, batch), obs, batch, prev=prev)
             if parts:
                 raise ValueError(refusal(parts))
         tensordict.set(self._keys["action_chunk"], chunk)
@@ -517,7 +516,7 @@ class PolicySequential(TensorDictSequential):
 
     #: policy entry -> the parts (by type) whose entry of that name it is
     ROUTES = {"observation": (PolicyInputs, ChunkOutput), "pixels": (ObservationEncoderModule,),
-              "prev_action": (PolicyInputs,), "num_prev": (PolicyInputs,), "is_init": (PolicyInputs,),
+              "prev_action": (PolicyInputs, ChunkOutput), "num_prev": (PolicyInputs,), "is_init": (PolicyInputs,),
               "action_chunk": (ChunkOutput,), "params": (ConsistencyHead, DenoisingSampler, ProDMPDecoderModule)}
 
     @property

@@ -11,7 +11,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["Normalizer", "init_conditions"]
+__all__ = ["Normalizer", "init_conditions", "ACTION_RANGE_FLOOR"]
+
+#: the smallest half-range an action dimension is scaled by (constant dims would divide by zero)
+ACTION_RANGE_FLOOR = 1e-4
 
 
 class Normalizer(nn.Module):
@@ -19,7 +22,10 @@ class Normalizer(nn.Module):
 
     Args:
         obs_loc, obs_scale: (S,) tensors; ``norm_obs = (obs - obs_loc) / obs_scale``.
-        action_min, action_max: (D,) tensors; actions are mapped to [-1, 1].
+        action_min, action_max: (D,) tensors, the demo action range; actions are mapped to [-1, 1]. A dimension
+            whose range is narrower than ``2 * ACTION_RANGE_FLOOR`` (a constant gripper command) is scaled by that
+            floor around its midpoint instead, so its normalised value is 0, while the range itself -- what the
+            policy's spec and clip use -- stays the demos' own (no action outside what the demos commanded).
 
     Examples:
         >>> import torch
@@ -37,6 +43,8 @@ class Normalizer(nn.Module):
         super().__init__()
         if (obs_scale <= 0).any():
             raise ValueError("obs_scale must be strictly positive")
+        if (action_max < action_min).any():
+            raise ValueError("action_max must be >= action_min in every dimension")
         self.register_buffer("obs_loc", obs_loc.detach().float().clone())
         self.register_buffer("obs_scale", obs_scale.detach().float().clone())
         self.register_buffer("action_min", action_min.detach().float().clone())
@@ -50,30 +58,35 @@ class Normalizer(nn.Module):
     @torch.no_grad()
     def _refresh_affine(self) -> None:
         """Recompute the gain/shift pairs from the saved statistics: ``y = x * gain + shift``."""
-        half = (self.action_max - self.action_min) / 2
+        mid = (self.action_max + self.action_min) / 2
+        half = ((self.action_max - self.action_min) / 2).clamp_min(ACTION_RANGE_FLOOR)
         self._obs_gain = 1 / self.obs_scale
         self._obs_shift = -self.obs_loc / self.obs_scale
         self._act_gain = 1 / half
-        self._act_shift = -self.action_min / half - 1
+        self._act_shift = -mid / half
         self._unact_gain = half
-        self._unact_shift = self.action_min + half
+        self._unact_shift = mid
 
     @classmethod
-    def from_data(cls, observations: torch.Tensor, actions: torch.Tensor, *, std_floor: float = 1e-2,
-                  range_floor: float = 1e-4) -> "Normalizer":
-        """Statistics from flat ``observations`` (T, S) and ``actions`` (T, D).
+    def from_data(cls, observations: torch.Tensor, actions: torch.Tensor, *, std_floor: float = 1e-2) -> "Normalizer":
+        """Statistics from flat ``observations`` (T, S) and ``actions`` (T, D): the observation mean and std, the
+        action range.
 
-        ``std_floor`` keeps constant observation dims from blowing up; ``range_floor`` widens constant
-        action dims symmetrically so their normalised value is 0.
+        ``std_floor`` keeps constant observation dims from blowing up; constant action dims keep their one value
+        as the range (scaled by :data:`ACTION_RANGE_FLOOR`, class docstring).
+
+        Examples:
+            >>> act = torch.stack([torch.linspace(-0.5, 0.5, 10), torch.full((10,), -1.0)], -1)
+            >>> norm = Normalizer.from_data(torch.randn(10, 3), act)
+            >>> norm.action_min.tolist(), norm.action_max.tolist(), norm.normalize_action(act)[0].tolist()
+            ([-0.5, -1.0], [0.5, -1.0], [-1.0, 0.0])
         """
         if not torch.isfinite(observations).all() or not torch.isfinite(actions).all():
             raise ValueError("observations/actions contain NaN or inf")
         obs = observations.double().reshape(-1, observations.shape[-1])
         act = actions.double().reshape(-1, actions.shape[-1])
         loc, std = obs.mean(0), obs.std(0, unbiased=False).clamp_min(std_floor)
-        amin, amax = act.min(0).values, act.max(0).values
-        mid, half = (amin + amax) / 2, ((amax - amin) / 2).clamp_min(range_floor)
-        return cls(loc, std, mid - half, mid + half)
+        return cls(loc, std, act.min(0).values, act.max(0).values)
 
     @classmethod
     def from_state_dict(cls, state) -> "Normalizer":

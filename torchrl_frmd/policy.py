@@ -28,7 +28,10 @@ latent under ``DETERMINISTIC``), drawn eagerly by :func:`initial_noise`, so expl
 behave exactly as in eager mode. What stays eager is the TensorDict wiring (a few ``get``/``set``).
 
 Keys, spec and checks. ``in_keys`` / ``out_keys`` are the truth: :meth:`ChunkPolicy.set_keys` renames the entries
-(as ``LossModule.set_keys`` does) and the policy reads and writes the renamed keys. :attr:`ChunkPolicy.spec` is a
+(as ``LossModule.set_keys`` does) and the policy reads and writes the renamed keys. ``in_keys`` ends with
+``"is_init"``, InitTracker's flag (every env of :func:`torchrl_frmd.envs.make_env` has one), which marks an episode
+start whatever ``num_prev`` says; it is listed because it is read, and optional as the recurrent states of
+TorchRL's ``LSTMModule`` are: without it ``num_prev`` alone decides. :attr:`ChunkPolicy.spec` is a
 ``Composite`` holding the chunk key, ``Bounded`` (k·H, D) by the demo action range; clipping projects onto it.
 Every input check lives in :mod:`torchrl_frmd.screen`, shared with the parts of :mod:`torchrl_frmd.modules`, so
 the single module, its compiled graph and its ``sequential()`` refuse the same inputs with the same messages: a
@@ -241,7 +244,7 @@ class ChunkPolicy(RestoreTemplate, TensorDictModuleBase):
     def _names(self) -> tuple[list, list]:
         """The entry names behind ``in_keys`` and ``out_keys``, in order."""
         return ((["observation"] if self.use_state else []) + (["pixels"] if self.use_pixels else []) + [
-            "prev_action", "num_prev"], ["action_chunk"] + (["params"] if self.writes_params else []))
+            "prev_action", "num_prev", "is_init"], ["action_chunk"] + (["params"] if self.writes_params else []))
 
     def _refresh_keys(self) -> None:
         ins, outs = self._names()
@@ -452,7 +455,7 @@ class ChunkPolicy(RestoreTemplate, TensorDictModuleBase):
         hold = self.on_nonfinite == "hold"
         if parts and not hold:  # the inputs are named first, as PolicyInputs does before any chunk exists
             raise ValueError(refusal(parts))
-        bad_out, out_parts = chunk_report(chunk, obs, batch, bad_in)
+        bad_out, out_parts = chunk_report(chunk, obs, batch, bad_in, prev)
         parts = parts + out_parts
         if not parts:  # far but finite, or the screen's sum overflowed on huge finite values
             return chunk
@@ -472,6 +475,9 @@ class ChunkPolicy(RestoreTemplate, TensorDictModuleBase):
                       "(on_nonfinite='hold')", NonFiniteActionWarning, stacklevel=3)
         chunk = chunk.clone()
         chunk[rows] = held[rows].to(chunk.dtype).unsqueeze(1).expand(-1, chunk.shape[1], -1)
+        if self.clip:  # the held action is an input: projected onto the spec like every emitted chunk
+            _, low, high = self._chunk_space(chunk.shape[-2])
+            chunk = torch.clamp(chunk, low, high)
         return chunk
 
     # -- deployment fast path ------------------------------------------------------------------------

@@ -246,17 +246,22 @@ def input_report(obs, obs_n, prev, num_prev, batch, keys: dict, far: float | Non
     return (rows if rows.any() else None), parts
 
 
-def chunk_report(chunk, obs, batch, known_bad=None) -> tuple[torch.Tensor | None, list]:
+def chunk_report(chunk, obs, batch, known_bad=None, prev=None) -> tuple[torch.Tensor | None, list]:
     """``(rows, parts)`` naming the batch elements whose chunk is NaN/inf although their inputs were finite
-    (``known_bad``: the rows already named as bad inputs), with the largest |observation| of those rows."""
+    (``known_bad``: the rows already named as bad inputs), with the largest |observation| and, given ``prev``,
+    the largest |previous action| of those rows, the larger named first: the input to look at. ``obs`` and ``prev``
+    may keep the batch dims (``(*batch, ...)``) or have them flattened like ``chunk``."""
     rows = nonfinite_rows(chunk)
     if known_bad is not None:
         rows = rows & ~known_bad
     if not rows.any():
         return None, []
-    big = "" if obs is None else f": its largest |observation| is {obs[rows].abs().max().item():.3g}"
+    flat = [(t.reshape(rows.shape[0], -1)[rows], name) for t, name in ((obs, "observation"), (prev, "previous action"))
+            if t is not None and t.numel()]
+    sizes = [(t.abs().max().item(), name) for t, name in flat if t.numel()]
+    big = ", ".join(f"its largest |{name}| is {v:.3g}" for v, name in sorted(sizes, key=lambda x: -x[0]))
     return rows, [f"the chunk it computed from finite inputs is NaN or inf at batch elements {where(rows, batch)} "
-                  f"(an input far outside the training data{big})"]
+                  f"(an input far outside the training data{': ' + big if big else ''})"]
 
 
 def refusal(parts: list) -> str:
