@@ -6,6 +6,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torch import nn
+from tensordict.nn import InteractionType
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import SoftUpdate
 
@@ -473,3 +474,20 @@ def test_gaussian_mixture_one_step_student_matches_multistep_teacher():
     for mode, sel in ((MEANS[1], right), (MEANS[0], ~right)):
         assert float((one_step[sel].mean(0) - mode).norm()) < 0.15
     assert float((one_step[:, 0].abs() < 1.0).float().mean()) < 0.05  # little mass between the modes
+
+
+def test_the_student_of_a_teacher_policy_keeps_its_deployment_settings():
+    teacher = MPDTeacher(_tiny_teacher(), Normalizer.identity(S_OBS, D), dt=0.1, on_nonfinite="hold",
+                         far_observation=None, default_interaction_type=InteractionType.DETERMINISTIC)
+    teacher.set_keys(observation="state", action_chunk=("plan", "chunk")).set_deterministic_latent("zero")
+    teacher.env_kwargs = {"control_mode": "pd_joint_pos"}
+    actor = ConsistencyDistillationLoss.from_teacher(teacher, num_scales=10).deployable_actor()
+    assert (actor.on_nonfinite, actor.far_observation, actor.default_interaction_type) == (
+        "hold", None, InteractionType.DETERMINISTIC)
+    assert actor.in_keys == teacher.in_keys and actor.out_keys[0] == ("plan", "chunk")
+    assert actor.deterministic_latent == "zero" and actor.env_kwargs == {"control_mode": "pd_joint_pos"}
+    assert actor.env_kwargs is not teacher.env_kwargs
+    # the defaults stay the defaults
+    plain = ConsistencyDistillationLoss.from_teacher(MPDTeacher(_tiny_teacher(), Normalizer.identity(S_OBS, D),
+                                                                dt=0.1), num_scales=10).deployable_actor()
+    assert plain.on_nonfinite == "raise" and plain.in_keys[0] == "observation"

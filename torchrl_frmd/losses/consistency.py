@@ -20,7 +20,7 @@ from torchrl_frmd.losses.windows import WindowKeys
 from torchrl_frmd.networks import ConsistencyModel
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.policy import ChunkPolicy
-from torchrl_frmd.screen import read_windows
+from torchrl_frmd.screen import POLICY_KEYS, read_windows
 from torchrl_frmd.teacher import MPDTeacher
 
 
@@ -250,7 +250,9 @@ class ConsistencyDistillationLoss(LossModule):
         """Student (and hence target) initialised from a deep copy of the teacher's weights (FRMD §III-D).
 
         From an :class:`~torchrl_frmd.teacher.MPDTeacher` the student is an :class:`~torchrl_frmd.actor.FRMDActor`
-        with the teacher's normaliser, ``dt`` and noise range (so :meth:`deployable_actor` needs no arguments);
+        with the teacher's normaliser, ``dt``, noise range and deployment settings (keys renamed by ``set_keys``,
+        ``clip``, ``on_nonfinite``, ``far_observation``, the default interaction type, the deterministic latent and
+        ``env_kwargs``), so :meth:`deployable_actor` needs no arguments and behaves as the teacher it replaces;
         from a bare denoiser it is a :class:`~torchrl_frmd.networks.ConsistencyModel`. ``sigma_min``/``sigma_max``
         default to the teacher's range (0.05, 10 for a bare denoiser).
         """
@@ -262,7 +264,12 @@ class ConsistencyDistillationLoss(LossModule):
                                    gamma=gamma).train()
         if policy is not None:
             student = FRMDActor(student, policy.normalizer, policy.dt, use_state=policy.use_state,
-                                use_pixels=policy.use_pixels, clip=policy.clip)
+                                use_pixels=policy.use_pixels, clip=policy.clip, on_nonfinite=policy.on_nonfinite,
+                                far_observation=policy.far_observation,
+                                default_interaction_type=policy.default_interaction_type)
+            student.set_keys(**{name: policy.key(name) for name in POLICY_KEYS})
+            student.set_deterministic_latent(policy.deterministic_latent)
+            student.env_kwargs = None if policy.env_kwargs is None else dict(policy.env_kwargs)
         return cls(student, net, **kwargs)
 
     def deployable_actor(self, normalizer: Normalizer | None = None, dt: float | None = None, *,
