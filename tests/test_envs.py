@@ -165,6 +165,21 @@ def test_previous_actions_semantics():
     assert torch.equal(prev[5, 1], a[4])
 
 
+def test_step_refuses_a_missing_or_nonfinite_action_before_the_simulator():
+    env = make_env("metaworld/reach-v3", seed=0, max_steps=4)
+    td = env.reset()
+    td["action_chunk"] = torch.zeros(12, 4)  # a chunk policy run without MultiStepActorWrapper
+    with pytest.raises(KeyError, match="MultiStepActorWrapper"):
+        env.step(td.clone())
+    td = env.reset()
+    td["action"] = torch.tensor([0.1, float("nan"), 0.0, 0.0])
+    with pytest.raises(ValueError, match="non-finite action"):
+        env.step(td.clone())
+    td["action"] = torch.full((4,), 0.1)  # the env is still usable, and nothing NaN was recorded
+    out = env.step(td)["next"]
+    assert torch.isfinite(out["observation"]).all() and torch.isfinite(out["mp", "prev_action"]).all()
+
+
 def test_previous_actions_partial_reset():
     t = PreviousActions()
     t._action_shape_dtype = lambda: ((3,), torch.float32)  # no parent env: give the action shape directly
@@ -258,7 +273,7 @@ def test_a_policy_trained_in_another_controller_is_evaluated_in_it(tmp_path):
     """The controller is part of what a policy was trained on (an action means a joint target in pd_joint_pos, an
     end-effector pose in pd_ee_pose): the dataset records it, the training-time rollouts, the restored policy's
     ``env_kwargs`` and ``evaluate`` use it; without it the 7-D pose actions do not fit the task's 8-D default."""
-    from torchrl_frmd.data.dataset import DatasetError, DemoDataset
+    from torchrl_frmd.data.dataset import DemoDataset
     from torchrl_frmd.evaluation import evaluate, load_policy
     from torchrl_frmd.presets import TeacherConfig
     from torchrl_frmd.stages import run_stage
@@ -269,8 +284,8 @@ def test_a_policy_trained_in_another_controller_is_evaluated_in_it(tmp_path):
     env.close()
     steps = TensorDict({"observation": td["observation"][:, -1], "action": td["action"],
                         "episode": torch.arange(2).repeat_interleave(15)}, [30])
-    with pytest.raises(DatasetError, match="action_dim: the task has 8, the data 7"):
-        DemoDataset.from_tensordict(steps, task=task, horizon=4, frame_stack=2).task_spec()
+    with pytest.raises(ValueError, match="action: the task's has 8 dims, the steps' 7"):  # refused when made
+        DemoDataset.from_tensordict(steps, task=task, horizon=4, frame_stack=2)
     data = DemoDataset.from_tensordict(steps, task=task, control_mode="pd_ee_pose", out=tmp_path / "data",
                                        horizon=4, frame_stack=2)
     assert data.task_spec().control_mode == "pd_ee_pose"

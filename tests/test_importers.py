@@ -112,6 +112,9 @@ def _toy(n=10):
     (lambda d: d["action"].__setitem__((4, 1), float("nan")), "'action' has NaN or inf values \\(first at row 4\\)"),
     (lambda d: d.pop("episode"), "no episode boundaries"),
     (lambda d: d.update(pixels=torch.rand(10, 3, 4, 4)), "'pixels' must be uint8"),
+    (lambda d: d.update({("next", "observation"): torch.randn(10, 5)}),
+     r"\('next', 'observation'\) has 5 columns, 'observation' has 3"),
+    (lambda d: d.update(ee_pos=torch.randn(10, 7)), "'ee_pos' has 7 columns, expected 3"),
 ])
 def test_from_tensordict_refuses_bad_steps_by_name(change, message):
     d = _toy()
@@ -126,6 +129,21 @@ def test_from_tensordict_refuses_bad_facts(tmp_path):
         DemoDataset.from_tensordict(steps, task="toy/line")
     with pytest.raises(ValueError, match=r"\['num_steps'\] are determined by the steps"):
         DemoDataset.from_tensordict(steps, task="toy/line", dt=0.1, num_steps=3)
+    for dt in (0, -1, float("nan"), float("inf"), "0.1", True):
+        with pytest.raises(ValueError, match=r"dt=.*must be a finite number of seconds > 0"):
+            DemoDataset.from_tensordict(steps, task="toy/line", dt=dt)
+    # a registered task: the steps' sizes and dt must be the task's (MetaWorld: 39 state dims, 4 actions, 0.0125 s)
+    mw = TensorDict({**_toy(), "observation": torch.randn(10, 39), "action": torch.randn(10, 4)}, [10])
+    assert DemoDataset.from_tensordict(mw, task="metaworld/reach-v3").num_episodes == 2
+    for bad, message in ((dict(action=torch.randn(10, 2)), "action: the task's has 4 dims, the steps' 2"),
+                         (dict(observation=torch.randn(10, 7)), "observation: the task's state has 39 dims")):
+        with pytest.raises(ValueError, match=f"do not fit task 'metaworld/reach-v3' \\({message}"):
+            DemoDataset.from_tensordict(TensorDict({**mw.to_dict(), **bad}, [10]), task="metaworld/reach-v3")
+    with pytest.raises(ValueError, match="dt: the task's is 0.0125, given 0.05"):
+        DemoDataset.from_tensordict(mw, task="metaworld/reach-v3", dt=0.05)
+    # proprioception only is not the task's state: its size is not checked against it
+    proprio = TensorDict({**mw.to_dict(), "observation": torch.randn(10, 4)}, [10])
+    assert DemoDataset.from_tensordict(proprio, task="metaworld/reach-v3", obs_mode="proprio").num_episodes == 2
     with pytest.raises(TypeError, match="fact source=.*cannot be stored in metadata.json"):
         DemoDataset.from_tensordict(steps, task="toy/line", dt=0.1, source=object())
     (tmp_path / "mine").mkdir()

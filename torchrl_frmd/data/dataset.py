@@ -441,7 +441,8 @@ class DemoDataset(BaseDatasetExperienceReplay):
 
     def extend(self, data, *args, **kwargs):
         """Refused: the windows are a dataset on disk. Say so, and what a ``torchrl.trainers.Trainer`` needs."""
-        raise RuntimeError(f"DemoDataset {self.root} is read-only: it does not allow writing. With torchrl's Trainer, "
+        raise RuntimeError(f"DemoDataset {self.root or '(in memory)'} is read-only: it does not allow writing. With "
+                           "torchrl's Trainer, "
                            f"register torchrl_frmd.data.OfflineReplayBufferTrainer(dataset) instead of "
                            f"ReplayBufferTrainer: it samples the dataset at every optimiser step and writes nothing")
 

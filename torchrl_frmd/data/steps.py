@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import datetime
 import json
+import math
 
 import torch
 from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 
 from torchrl_frmd.data.store import package_versions
-from torchrl_frmd.keys import parse_obs_mode
+from torchrl_frmd.keys import is_proprio, parse_obs_mode
 from torchrl_frmd.tasks import EVAL_SEED_BASE, get_task
 
 __all__ = ["steps_to_table", "steps_metadata", "DERIVED_FACTS"]
@@ -81,7 +82,8 @@ def steps_to_table(steps: TensorDictBase, *, where: str = "steps") -> tuple[Tens
 
     Raises:
         TypeError: ``steps`` is not a TensorDict.
-        ValueError: not flat, no action or observation, wrong shapes or dtypes, NaN/inf, no episode boundaries,
+        ValueError: not flat, no action or observation, wrong shapes or dtypes, a ``next`` entry of another width
+            than the step's, an end-effector position that is not (x, y, z), NaN/inf, no episode boundaries,
             episodes not contiguous or a ``("next", "done")`` inside an episode (each names the key).
 
     Examples:
@@ -141,11 +143,47 @@ def steps_to_table(steps: TensorDictBase, *, where: str = "steps") -> tuple[Tens
             if bad.numel():
                 raise ValueError(f"{where}: {_name(key)!r} has NaN or inf values (first at row {int(bad[0])})")
         cols[key] = value
+    _check_widths(cols, where)
     # plain tensors: a memory-mapped input (another dataset's table) cannot be memory-mapped to a new place
     table = TensorDict({k: cols[k].clone() if isinstance(cols[k], MemoryMappedTensor) else cols[k]
                         for k in _COLUMNS if k in cols}, batch_size=[n])
     ignored = sorted(_name(k) for k in keys if k not in cols and k not in _EPISODE_KEYS)
     return table, ignored
+
+
+def _check_widths(cols: dict, where: str) -> None:
+    """A step's ``next`` entry has the width of the step's own, and an end-effector position is (x, y, z)."""
+    for key in ("observation", "ee_pos"):
+        now, nxt = cols.get(key), cols.get(("next", key))
+        if now is not None and nxt is not None and nxt.shape[-1] != now.shape[-1]:
+            raise ValueError(f"{where}: ('next', {key!r}) has {nxt.shape[-1]} columns, {key!r} has "
+                             f"{now.shape[-1]}: the next step's entry must have the width of the step's own")
+    for key in ("ee_pos", ("next", "ee_pos")):
+        if key in cols and cols[key].shape[-1] != 3:
+            raise ValueError(f"{where}: {_name(key)!r} has {cols[key].shape[-1]} columns, expected 3: the "
+                             "end-effector position (x, y, z) the smoothness metrics read")
+
+
+def _check_task_fit(meta: dict, spec, task: str) -> None:
+    """The steps fit the task: a finite, positive ``dt`` (the task's own for a registered task) and, for a
+    registered task, its action size and (privileged-state observations) its observation size."""
+    dt = meta.get("dt")
+    if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not math.isfinite(dt) or dt <= 0:
+        raise ValueError(f"dt={dt!r}: the control period must be a finite number of seconds > 0")
+    if spec is None:
+        return
+    bad = []
+    if abs(float(dt) - float(spec.dt)) > 1e-9:
+        bad.append(f"dt: the task's is {spec.dt}, given {dt}")
+    if spec.action_dim is not None and meta["action_dim"] != int(spec.action_dim):
+        bad.append(f"action: the task's has {spec.action_dim} dims, the steps' {meta['action_dim']}")
+    privileged = meta.get("obs_dim") is not None and not is_proprio(meta.get("obs_mode"))
+    if privileged and spec.obs_dim is not None and meta["obs_dim"] != int(spec.obs_dim):
+        bad.append(f"observation: the task's state has {spec.obs_dim} dims, the steps' {meta['obs_dim']} (for "
+                   "proprioception only, give obs_mode='proprio')")
+    if bad:
+        raise ValueError(f"the steps do not fit task {task!r} ({'; '.join(bad)}): give the task they were "
+                         "recorded on")
 
 
 def _json_fact(name: str, value):
@@ -165,7 +203,8 @@ def steps_metadata(table: TensorDict, task: str, facts: dict, *, ignored: list[s
     :data:`DERIVED_FACTS`; ``source`` (where the data came from) and any other fact are added as given.
 
     Raises:
-        ValueError: a fact in :data:`DERIVED_FACTS`, an unregistered task without ``dt``, a bad ``obs_mode``.
+        ValueError: a fact in :data:`DERIVED_FACTS`, an unregistered task without ``dt``, a ``dt`` that is not a
+            finite number > 0, a bad ``obs_mode``, or steps whose sizes (or ``dt``) are not the registered task's.
         TypeError: a fact that JSON cannot store.
     """
     facts = {k: _json_fact(k, v) for k, v in facts.items()}
@@ -206,6 +245,7 @@ def steps_metadata(table: TensorDict, task: str, facts: dict, *, ignored: list[s
     }
     meta.update(facts)
     parse_obs_mode(meta["obs_mode"])  # validates a given obs_mode
+    _check_task_fit(meta, spec, task)
     if ignored:
         meta["ignored_keys"] = list(ignored)
     return meta

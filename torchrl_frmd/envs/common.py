@@ -98,7 +98,18 @@ class SeededTaskEnv(EnvBase):
         return TensorDict(out, batch_size=[], device=self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        obs, reward, success = self._sim_step(tensordict.get("action").detach())
+        action = tensordict.get(self.action_key, None)
+        if action is None:
+            have = sorted(map(str, tensordict.keys(True, True)))
+            hint = (": a chunk policy writes 'action_chunk'; wrap it in torchrl's MultiStepActorWrapper(policy, n_steps"
+                    "=policy.horizon, action_keys=['action']), which executes the chunk one action per step"
+                    if "action_chunk" in tensordict.keys() else "")
+            raise KeyError(f"{type(self).__name__}.step needs {self.action_key!r}, an env-scale action of shape "
+                           f"{tuple(self.action_spec.shape)}; the tensordict has {have}{hint}")
+        if not bool(torch.isfinite(action).all()):  # refused before the simulator sees it (or prev_action records it)
+            raise ValueError(f"{type(self).__name__}.step refuses a non-finite action {action.tolist()}: NaN/inf "
+                             "would reach the simulator (and the previous-action record the policy reads)")
+        obs, reward, success = self._sim_step(action.detach())
         self._t += 1
         terminated = bool(success) and self.terminate_on_success
         truncated = self._t >= self.max_steps
