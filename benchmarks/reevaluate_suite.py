@@ -26,9 +26,9 @@ import sys
 import torch
 from torchrl.envs.utils import ExplorationType
 
-from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.evaluation import EvalResult, evaluate, load_policy
-from torchrl_frmd.report import load_task_evals, smoothness_table, success_table, task_smoothness
+from torchrl_frmd.report import (check_outputs, load_task_evals, smoothness_table, success_table, task_smoothness,
+                                 write_markdown)
 from torchrl_frmd.suite import evaluation_rows, suite_stages
 from torchrl_frmd.tasks import eval_seeds, task_slug
 
@@ -94,6 +94,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"reevaluate_suite: error: {a.results} is not a results directory of `frmd bench suite` (no "
               "suite.json)", file=sys.stderr)
         return 2
+    tables = {name: a.results / f"{name}_{a.latent}.md" for name in ("success_table", "smoothness_table")}
+    try:  # before the rollouts: the tables replace only this script's own
+        check_outputs({path: "report" for path in tables.values()})
+    except FileExistsError as e:
+        print(f"reevaluate_suite: error: {e}", file=sys.stderr)
+        return 2
     dirs = sorted(d for d in a.results.iterdir() if (d / "task_result.json").exists())
     if a.tasks:
         wanted = {task_slug(t) for t in a.tasks}
@@ -111,8 +117,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"reevaluate_suite: error: {e}", file=sys.stderr)
         return 1
     for name, table in (("success_table", success_table(entries)), ("smoothness_table", smoothness_table(entries))):
-        path = a.results / f"{name}_{a.latent}.md"
-        atomic_write_text(path, f"{EXPLORATION[a.latent]}\n\n{table}\n")
+        path = tables[name]
+        write_markdown(path, f"{EXPLORATION[a.latent]}\n\n{table}")
         print(f"{table}\n\n(wrote {path})\n")
     return 0
 

@@ -21,7 +21,8 @@ import torch
 from torchrl_frmd.actor import FRMDActor
 from torchrl_frmd.data.collect import collect_demos
 from torchrl_frmd.presets import DistillConfig, TeacherConfig
-from torchrl_frmd.report import compare_policies, comparison_table, write_comparison
+from torchrl_frmd.report import (check_outputs, compare_policies, comparison_outputs, comparison_table,
+                                 write_comparison)
 from torchrl_frmd.stages import run_stage
 from torchrl_frmd.teacher import MPDTeacher
 
@@ -50,6 +51,7 @@ def main(argv=None) -> int:
     a = parse_args(argv)
     torch.set_num_threads(a.threads)
     work = pathlib.Path(a.workdir)
+    check_outputs(comparison_outputs(work, work / "plots" if a.plots else None))  # before any work (step 5's files)
     data_dir, teacher_dir, student_dir = work / "data", work / "teacher", work / "student"
     teacher_steps, distill_steps, train_eval = BUDGETS[a.preset]
     common = dict(seed=a.seed, num_threads=a.threads, progress=False, eval_episodes=train_eval,

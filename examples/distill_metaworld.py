@@ -40,7 +40,8 @@ import torch
 from torchrl_frmd.actor import FRMDActor
 from torchrl_frmd.data.collect import collect_demos
 from torchrl_frmd.presets import DistillConfig, TeacherConfig
-from torchrl_frmd.report import compare_policies, comparison_table, write_comparison
+from torchrl_frmd.report import (check_outputs, compare_policies, comparison_outputs, comparison_table,
+                                 write_comparison)
 from torchrl_frmd.stages import run_stage
 from torchrl_frmd.teacher import MPDTeacher
 
@@ -96,6 +97,8 @@ def main(argv=None) -> int:
     cfg = parse_args(argv)
     torch.set_num_threads(cfg.threads)
     work = pathlib.Path(cfg.workdir)
+    # the report's files (step 5) may replace only an earlier report's: refused now, before any training
+    check_outputs(comparison_outputs(work, work / "plots" if cfg.plots else None))
     work.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
     teacher_steps, distill_steps, train_eval = BUDGETS[cfg.preset]

@@ -40,8 +40,10 @@ from torchrl.modules import MultiStepActorWrapper, ProbabilisticActor, TanhNorma
 
 from torchrl_frmd import keys as K
 from torchrl_frmd.envs import make_batched_env
+from torchrl_frmd.files import check_writable_arg
 from torchrl_frmd.modules import ChunkOutput, PolicyInputs, ProDMPDecoderModule
 from torchrl_frmd.normalize import Normalizer
+from torchrl_frmd.plots import save_figure
 from torchrl_frmd.prodmp import ProDMPDecoder
 from torchrl_frmd.tasks import get_task
 
@@ -162,9 +164,8 @@ def plot_chunks(calls, data, decoder, dt: float, upsample: int, num_chunks: int,
     axes[0, 0].set_title(f"ProDMP chunks from random weights (episode seed {seed0}); circle + dashes: init_pos and "
                          f"init_vel; lines at dt/{upsample}", fontsize=9)
     axes[-1, 0].set_xlabel("time (s)")
-    os.makedirs(out, exist_ok=True)
     path = os.path.join(out, "chunks.png")
-    fig.savefig(path, dpi=80, bbox_inches="tight")
+    save_figure(fig, path)  # refuses a chunks.png this project did not write
     plt.close(fig)
     return path
 
@@ -185,6 +186,7 @@ def main(argv=None) -> dict:
     p.add_argument("--seed", type=int, default=0, help="torch seed and episode seed of the first env")
     p.add_argument("--out", default="runs/prodmp_head", help="output dir (chunks.png)")
     a = p.parse_args(argv)
+    check_writable_arg(p, os.path.join(a.out, "chunks.png"), "figure", hint="give a new --out")  # before any work
 
 
     torch.manual_seed(a.seed)

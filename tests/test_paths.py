@@ -356,3 +356,62 @@ def test_bench_report_writes_only_into_a_suite_results_directory(tmp_path, capsy
     assert "no suite.json" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["report.md"] and (tmp_path / "report.md").read_text() == \
         "my report"
+
+
+def _row(success: float) -> dict:
+    return {"nfe": 1, "success_rate": success, "ci95": [0.0, 1.0], "latency_p50_ms": 1.0, "latency_p90_ms": 1.0,
+            "per_step_ms": 0.1, "in_loop_p50_ms": 1.0, "nonsmooth_robust": 1.0, "ldlj": -5.0, "mean_length": 10,
+            "paths": [torch.rand(10, 3)]}
+
+
+def test_a_comparison_replaces_only_its_own_files(tmp_path):
+    from torchrl_frmd.report import write_comparison
+
+    out, plots = tmp_path / "cmp", tmp_path / "cmp" / "plots"
+    write_comparison(out, {"FRMD": _row(0.5)}, "| table |", {"task": "x"}, plots_dir=plots)
+    assert json.loads((out / "results.json").read_text())["results"]["FRMD"]["success_rate"] == 0.5
+    write_comparison(out, {"FRMD": _row(0.75)}, "| table 2 |", {"task": "x"}, plots_dir=plots)  # its own: replaced
+    assert json.loads((out / "results.json").read_text())["results"]["FRMD"]["success_rate"] == 0.75
+    assert (out / "results.md").read_text().startswith("| table 2 |")
+    for name, user in (("results.json", '{"mine": 1}'), ("results.md", "my notes"), ("plots/ee_paths.png", "png")):
+        other = tmp_path / f"user_{name.replace('/', '_')}"
+        other.mkdir()
+        (other / name).parent.mkdir(parents=True, exist_ok=True)
+        (other / name).write_text(user)
+        before = sorted(p.relative_to(other) for p in other.rglob("*"))
+        with pytest.raises(FileExistsError, match="not a torchrl_frmd"):
+            write_comparison(other, {"FRMD": _row(0.5)}, "| t |", {"task": "x"}, plots_dir=other / "plots")
+        assert (other / name).read_text() == user  # refused before anything was written
+        assert sorted(p.relative_to(other) for p in other.rglob("*")) == before
+
+
+def test_a_figure_replaces_only_a_figure_of_this_project(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from torchrl_frmd import plots
+
+    fig = plt.figure()
+    mine = tmp_path / "mine.png"
+    fig.savefig(mine)  # a real PNG, but not written by the project
+    data = mine.read_bytes()
+    with pytest.raises(FileExistsError, match="not a torchrl_frmd figure"):
+        plots.plot_learning_curves({"frmd": [([0, 1], [0.0, 0.5])]}, out=str(mine))
+    assert mine.read_bytes() == data
+    ours = tmp_path / "curves.png"
+    plt.close(plots.plot_learning_curves({"frmd": [([0, 1], [0.0, 0.5])]}, out=str(ours)))
+    plt.close(plots.plot_learning_curves({"frmd": [([0, 1], [0.0, 1.0])]}, out=str(ours)))  # its own: replaced
+    plt.close(fig)
+
+
+def test_the_prodmp_example_refuses_a_users_chunks_png_before_the_rollout(tmp_path, capsys):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("prodmp_head", Path(__file__).parents[1] / "examples" /
+                                                  "prodmp_head.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    (tmp_path / "chunks.png").write_bytes(b"mine")
+    with pytest.raises(SystemExit):
+        example.main(["--out", str(tmp_path)])
+    assert "not a torchrl_frmd figure" in capsys.readouterr().err
+    assert (tmp_path / "chunks.png").read_bytes() == b"mine"

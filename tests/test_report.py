@@ -8,6 +8,7 @@ import pytest
 
 from torchrl_frmd import report as R
 from torchrl_frmd.evaluation import EvalResult, wilson_interval
+from torchrl_frmd.files import marker_comment
 from torchrl_frmd.suite import cli
 
 TASK, SLUG = "metaworld/reach-v3", "metaworld_reach-v3"
@@ -68,7 +69,9 @@ def test_smoothness_on_successful_episodes_pools_every_seed_and_gives_the_frmd_d
     assert f"| {TASK} | FRMD | 3 / 8 | 3.0 | 7.9 | 10.8 | -6.00 | -8.14 (n = 7) |" in table
     assert f"| {TASK} | DP | 1 / 8 | 4.0 | 21.8 |" in table
     assert f"| {TASK} | 0.75 | 0.36 |" in table
-    assert "FRMD / DP robust N, succ." in table and table in (out / "report.md").read_text() + "\n"
+    body, marked = table.rstrip().rsplit("\n", 1)  # the table, then the project's marker (files.marker_comment)
+    assert marked == marker_comment() and (out / "report.md").read_text().rstrip().endswith(marker_comment())
+    assert "FRMD / DP robust N, succ." in body and body.rstrip() in (out / "report.md").read_text()
 
 
 def test_the_ratio_is_na_without_a_success_on_either_side(tmp_path):

@@ -3,7 +3,9 @@
 **The one rule for every path the project writes.** A command writes to a new path (missing, or an empty
 directory), or to a path it can prove it wrote: a directory or file carrying the project's *marker*
 (:func:`marker`: ``"written_by": "torchrl_frmd"`` and ``"contents"``, one of :data:`CONTENTS`) in the JSON file
-that describes it -- a dataset's ``metadata.json``, a run's ``config.json``, an evaluation's results JSON
+that describes it -- a dataset's ``metadata.json``, a run's ``config.json``, an evaluation's or a report's results
+JSON -- or in the file itself: a markdown report ends with the marker as an HTML comment (:func:`marker_comment`,
+invisible when rendered), a PNG figure carries it as text chunks (:func:`figure_metadata`)
 (:func:`project_contents` tells which, also for the layouts written before the marker existed). Anything else
 is refused by :func:`check_writable` with a ``FileExistsError`` that names what is there, before any work
 starts; nothing the project did not write is ever replaced or deleted.
@@ -44,16 +46,19 @@ from typing import Callable
 
 __all__ = ["writer_tag", "writer_of", "pid_alive", "is_orphan", "remove_orphans", "describe_entries", "WRITTEN_BY",
            "CONTENTS", "marker", "read_json_object", "project_contents", "describe_path", "check_writable",
-           "check_writable_arg"]
+           "check_writable_arg", "marker_comment", "figure_metadata", "png_text"]
 
 #: the ``"written_by"`` entry of every JSON file that marks what this project wrote
 WRITTEN_BY = "torchrl_frmd"
-#: what a marker may name: a dataset directory, a training run directory, an evaluation results file
-CONTENTS = ("dataset", "run", "evaluation")
+#: what a marker may name: a dataset directory, a training run directory, an evaluation results file, a report
+#: file (a results JSON or markdown table of a comparison or a suite), a figure (PNG)
+CONTENTS = ("dataset", "run", "evaluation", "report", "figure")
 #: the file of a marked directory that carries its marker
 MARKER_FILE = {"dataset": "metadata.json", "run": "config.json"}
 _NAMES = {"dataset": "a torchrl_frmd dataset", "run": "a torchrl_frmd training run",
-          "evaluation": "a torchrl_frmd evaluation result"}
+          "evaluation": "a torchrl_frmd evaluation result", "report": "a torchrl_frmd report file",
+          "figure": "a torchrl_frmd figure"}
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 _TAG = re.compile(r"(?<![0-9a-f])([0-9a-f]{6})-(\d+)-([0-9a-f]{6})(?![0-9a-f])")
 
@@ -156,6 +161,57 @@ def marker(contents: str) -> dict:
     return {"written_by": WRITTEN_BY, "contents": contents}
 
 
+def marker_comment(contents: str = "report") -> str:
+    """The marker as the last line of a markdown file: an HTML comment, which renders as nothing.
+
+    Examples:
+        >>> marker_comment()
+        '<!-- {"written_by": "torchrl_frmd", "contents": "report"} -->'
+    """
+    return f"<!-- {json.dumps(marker(contents))} -->"
+
+
+def figure_metadata() -> dict:
+    """The marker as the text chunks of a PNG (matplotlib's ``savefig(..., metadata=figure_metadata())``)."""
+    return {"Software": WRITTEN_BY, **marker("figure")}
+
+
+def png_text(path: str | os.PathLike, limit: int = 1 << 16) -> dict:
+    """The ``tEXt`` chunks of the PNG file ``path`` before its image data (``{}`` for anything else): the chunk
+    layout of the PNG specification, read without decoding the image."""
+    out = {}
+    try:
+        with open(path, "rb") as f:
+            if f.read(8) != _PNG_SIGNATURE:
+                return {}
+            while f.tell() < limit:
+                head = f.read(8)
+                if len(head) < 8:
+                    break
+                size, kind = int.from_bytes(head[:4], "big"), head[4:]
+                if kind in (b"IDAT", b"IEND") or size > limit:
+                    break
+                data = f.read(size)
+                f.seek(4, os.SEEK_CUR)  # the chunk's CRC
+                if kind == b"tEXt" and b"\0" in data:
+                    key, value = data.split(b"\0", 1)
+                    out[key.decode("latin-1")] = value.decode("latin-1")
+    except OSError:
+        return {}
+    return out
+
+
+def _marked_markdown(path: Path) -> bool:
+    """Whether the markdown file ends with :func:`marker_comment` (of a report)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(max(0, path.stat().st_size - 512))
+            tail = f.read().decode("utf-8", errors="replace")
+    except OSError:
+        return False
+    return tail.rstrip().endswith(marker_comment("report"))
+
+
 def read_json_object(path: str | os.PathLike) -> dict | None:
     """The JSON object in file ``path``, or ``None`` (missing, unreadable, not JSON, not an object)."""
     try:
@@ -181,10 +237,12 @@ def _older_layout(contents: str, obj: dict) -> bool:
 
 
 def project_contents(path: str | os.PathLike) -> str | None:
-    """What this project wrote at ``path``: ``"dataset"``, ``"run"``, ``"evaluation"``, or ``None``.
+    """What this project wrote at ``path``: one of :data:`CONTENTS`, or ``None``.
 
     A directory is a dataset or a run when its :data:`MARKER_FILE` carries the marker naming it (or the
-    older layout); a file is an evaluation when it is a JSON object with that marker (or the older layout).
+    older layout); a file is an evaluation or a report when it is a JSON object with that marker (an evaluation
+    also in the older layout), a report when it is markdown ending with :func:`marker_comment`, a figure when it
+    is a PNG whose text chunks carry the marker (:func:`png_text`).
     A hand-made ``metadata.json`` saying only ``"written_by"`` names no ``contents``: not ours.
 
     Examples:
@@ -203,10 +261,18 @@ def project_contents(path: str | os.PathLike) -> str | None:
             if obj is not None and (_marked(obj, contents) or _older_layout(contents, obj)):
                 return contents
         return None
-    if p.is_file() and p.suffix == ".json":
+    if not p.is_file():
+        return None
+    if p.suffix == ".json":
         obj = read_json_object(p)
         if obj is not None and (_marked(obj, "evaluation") or _older_layout("evaluation", obj)):
             return "evaluation"
+        if obj is not None and _marked(obj, "report"):
+            return "report"
+    elif p.suffix == ".md" and _marked_markdown(p):
+        return "report"
+    elif p.suffix == ".png" and _marked(png_text(p), "figure"):
+        return "figure"
     return None
 
 

@@ -21,10 +21,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from torchrl_frmd.files import remove_orphans, writer_tag  # noqa: E402
+from torchrl_frmd.files import check_writable, figure_metadata, remove_orphans, writer_tag  # noqa: E402
 from torchrl_frmd.metrics import nonsmooth_points_robust  # noqa: E402
 
-__all__ = ["plot_learning_curves", "plot_trajectories", "plot_latency", "plot_success_latency", "METHOD_COLORS"]
+__all__ = ["plot_learning_curves", "plot_trajectories", "plot_latency", "plot_success_latency", "save_figure",
+           "METHOD_COLORS"]
 
 #: fixed colours per method label prefix, so every figure reads the same way
 METHOD_COLORS = {"teacher": "tab:blue", "teacher-1": "tab:cyan", "frmd": "tab:red", "dp": "tab:green"}
@@ -35,16 +36,22 @@ def _color(name: str, i: int) -> str:
     return METHOD_COLORS.get(name, f"C{i % 10}")
 
 
-def _save(fig, out: str | None):
-    """Write ``fig`` as PNG to ``out`` atomically: a writer-tagged temporary beside it (:mod:`torchrl_frmd.files`,
-    whose orphans of a killed writer go first), then ``os.replace``."""
+def save_figure(fig, out: str | os.PathLike | None):
+    """Write ``fig`` as PNG to ``out`` atomically and return it (``out=None``: just return it).
+
+    ``out`` must be new or a figure this project wrote (:func:`torchrl_frmd.files.check_writable`: the PNG's text
+    chunks carry the project's marker, which this writes): any other file there is refused with a
+    ``FileExistsError`` before anything is written. The write goes through a writer-tagged temporary beside it
+    (:mod:`torchrl_frmd.files`, whose orphans of a killed writer go first), then ``os.replace``.
+    """
     if out is not None:
+        check_writable(out, "figure", hint="give a new file name for the figure")
         directory, name = os.path.split(os.path.abspath(out))
         os.makedirs(directory, exist_ok=True)
         remove_orphans(directory, lambda n: n.startswith(f".{name}.") and n.endswith(".tmp"))
         tmp = os.path.join(directory, f".{name}.{writer_tag()}.tmp")
         try:
-            fig.savefig(tmp, dpi=_DPI, bbox_inches="tight", format="png")
+            fig.savefig(tmp, dpi=_DPI, bbox_inches="tight", format="png", metadata=figure_metadata())
             os.replace(tmp, out)
         except BaseException:
             if os.path.exists(tmp):
@@ -88,7 +95,7 @@ def plot_learning_curves(curves: Mapping[str, Sequence[tuple[Sequence[float], Se
     ax.set_title(title, fontsize=9)
     if ax.lines:
         ax.legend(fontsize=7)
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def plot_trajectories(paths: Mapping[str, torch.Tensor], *, title: str = "", out: str | None = None,
@@ -122,7 +129,7 @@ def plot_trajectories(paths: Mapping[str, torch.Tensor], *, title: str = "", out
         ax.tick_params(labelsize=6)
     if title:
         fig.suptitle(title, fontsize=9)
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def plot_latency(stats: Mapping[str, object], *, title: str = "", out: str | None = None, log: bool = True):
@@ -156,7 +163,7 @@ def plot_latency(stats: Mapping[str, object], *, title: str = "", out: str | Non
         ax.set_yscale("log")
     ax.set_title(title, fontsize=9)
     ax.grid(alpha=0.3, axis="y")
-    return _save(fig, out)
+    return save_figure(fig, out)
 
 
 def plot_success_latency(rows: Mapping[str, Mapping], *, title: str = "", out: str | None = None):
@@ -184,4 +191,4 @@ def plot_success_latency(rows: Mapping[str, Mapping], *, title: str = "", out: s
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    return _save(fig, out)
+    return save_figure(fig, out)

@@ -26,7 +26,7 @@ from torchrl_frmd import metrics as M
 from torchrl_frmd import plots
 from torchrl_frmd.bench import example_input, time_policy
 from torchrl_frmd.checkpoint import atomic_write_text
-from torchrl_frmd.files import describe_entries
+from torchrl_frmd.files import check_writable, describe_entries, marker, marker_comment
 from torchrl_frmd.evaluation import evaluate
 from torchrl_frmd.evaluation.results import EvalResult, wilson_interval
 from torchrl_frmd.tasks import task_slug
@@ -34,7 +34,8 @@ from torchrl_frmd.tasks import task_slug
 __all__ = ["METHODS", "LABELS", "SMOOTHNESS_METRICS", "SMOOTHNESS_RATIOS", "aggregate_success", "seed_std",
            "report_methods", "success_table", "latency_table", "smoothness_stats", "smoothness_ratio",
            "task_smoothness", "load_task_evals", "smoothness_table", "write_report", "write_json",
-           "compare_policies", "comparison_row", "comparison_table", "write_comparison"]
+           "check_outputs", "write_report_json", "write_markdown", "compare_policies", "comparison_row",
+           "comparison_table", "comparison_outputs", "write_comparison"]
 
 #: the evaluation rows of the built-in stages (teacher, frmd, dp); a suite run has one row per
 #: ``Stage.evaluations`` entry of every stage it trains (:func:`torchrl_frmd.suite.evaluation_rows`)
@@ -46,6 +47,28 @@ LABELS = {"teacher": "MPD teacher", "teacher-1": "teacher, 1 step", "frmd": "FRM
 def write_json(path: pathlib.Path, data) -> None:
     """``data`` as indented JSON at ``path``, atomically."""
     atomic_write_text(str(path), json.dumps(data, indent=1, default=float))
+
+
+def check_outputs(outputs: dict) -> None:
+    """Refuse, before anything is written, when one of ``outputs`` (``{path: "report" | "figure"}``) holds a file
+    this project did not write as that (:func:`torchrl_frmd.files.check_writable`: a ``FileExistsError`` naming
+    it); a report overwrites only its own files."""
+    for path, contents in outputs.items():
+        check_writable(path, contents, hint="give a new output directory (nothing was written)")
+
+
+def write_report_json(path: pathlib.Path, data: dict) -> str:
+    """``data`` as a report's JSON at ``path``, atomically, with the project's marker (``files.marker``)."""
+    check_writable(path, "report")
+    write_json(path, {**marker("report"), **data})
+    return str(path)
+
+
+def write_markdown(path: pathlib.Path, text: str) -> str:
+    """``text`` as a report's markdown file at ``path``, atomically, ending with the project's marker as an HTML
+    comment (``files.marker_comment``: rendered as nothing) so a later report may replace it."""
+    check_writable(path, "report")
+    return str(atomic_write_text(path, f"{text.rstrip()}\n\n{marker_comment()}\n"))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -382,12 +405,14 @@ def write_report(out: str | os.PathLike) -> dict:
     files = {}
     tables = {"success_table.md": success_table(results), "latency_table.md": latency_table(results),
               "smoothness_table.md": smoothness_table(results)}
+    check_outputs({**{out / name: "report" for name in (*tables, "results.json", "report.md")},
+                   **{out / f"{kind}_{task_slug(r['task'])}.png": "figure" for r in results
+                      for kind in ("learning_curves", "trajectories", "latency")}})
     for name, text in tables.items():
-        files[name] = str(atomic_write_text(out / name, text + "\n"))
+        files[name] = write_markdown(out / name, text)
     summary = {"tasks": [r["task"] for r in results],
                "aggregates": {m: aggregate_success(results, m) for m in report_methods(results)}, "results": results}
-    write_json(out / "results.json", summary)
-    files["results.json"] = str(out / "results.json")
+    files["results.json"] = write_report_json(out / "results.json", summary)
     images = []
     for r in results:
         slug = task_slug(r["task"])
@@ -414,8 +439,7 @@ def write_report(out: str | os.PathLike) -> dict:
               "## Success", "", tables["success_table.md"], "", "## Latency", "", tables["latency_table.md"], "",
               "## Smoothness", "", tables["smoothness_table.md"], "", "## Plots", ""]
     report += [f"![{name}]({name})" for name in images]
-    atomic_write_text(out / "report.md", "\n".join(report) + "\n")
-    files["report.md"] = str(out / "report.md")
+    files["report.md"] = write_markdown(out / "report.md", "\n".join(report))
     return files
 
 
@@ -470,15 +494,27 @@ def comparison_table(rows: dict, *, title: str) -> str:
     return "\n".join(lines)
 
 
+def comparison_outputs(out: str | os.PathLike, plots_dir: str | os.PathLike | None = None) -> dict:
+    """``{path: "report" | "figure"}``: the files :func:`write_comparison` writes, for :func:`check_outputs`
+    before the work that produces them starts (the examples check at start-up)."""
+    out = pathlib.Path(out)
+    files = {out / "results.json": "report", out / "results.md": "report"}
+    if plots_dir is not None:
+        files.update({pathlib.Path(plots_dir) / name: "figure" for name in ("success_latency.png", "ee_paths.png")})
+    return files
+
+
 def write_comparison(out: str | os.PathLike, rows: dict, table: str, info: dict, *, plots_dir: str | None = None,
                      title: str = "") -> list[str]:
     """Write ``results.json`` (``info`` plus the rows without paths) and ``results.md`` (``table``) into ``out``,
     atomically, and with ``plots_dir`` the success/latency bars and the end-effector path of every policy's first
-    episode; returns the files written."""
+    episode; returns the files written. Each must be new or a file of an earlier comparison
+    (:func:`comparison_outputs`, checked before any is written: ``FileExistsError``)."""
+    check_outputs(comparison_outputs(out, plots_dir))
     out = pathlib.Path(out)
-    write_json(out / "results.json", {**info, "results": {n: {k: v for k, v in r.items() if k != "paths"}
-                                                          for n, r in rows.items()}})
-    files = [str(out / "results.json"), str(atomic_write_text(out / "results.md", table + "\n"))]
+    kept = {n: {k: v for k, v in r.items() if k != "paths"} for n, r in rows.items()}
+    files = [write_report_json(out / "results.json", {**info, "results": kept}),
+             write_markdown(out / "results.md", table)]
     if plots_dir is not None:
         pdir = pathlib.Path(plots_dir)
         plt.close(plots.plot_success_latency(rows, title=title, out=str(pdir / "success_latency.png")))
