@@ -14,8 +14,9 @@
 #   bash benchmarks/gpu_check.sh [OUT_DIR]     # default runs/gpu_check; STEPS=300 ITERS=300 DEVICE=cuda by default
 #   STEPS=5 ITERS=3 DEVICE=cpu bash benchmarks/gpu_check.sh runs/gpu_smoke    # a smoke run of the script on a CPU
 #
-# OUT_DIR must be new or a folder this script made before (it holds a .gpu_check marker); nothing else is
-# replaced. Everything printed also goes to OUT_DIR/gpu_check.log.
+# OUT_DIR must be new or a folder this script made before (it holds a .gpu_check marker) and nothing but what the
+# script writes there (data, teacher, frmd, dp, gpu_check.log): only those are replaced, anything else is refused
+# before any work. Everything printed also goes to OUT_DIR/gpu_check.log.
 set -euo pipefail
 OUT=${1:-runs/gpu_check}
 STEPS=${STEPS:-300}
@@ -24,10 +25,24 @@ DEVICE=${DEVICE:-cuda}
 PY=${PYTHON:-python}
 export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-egl} RL_WARNINGS=${RL_WARNINGS:-0}
 
-if [[ -e $OUT && ! -f $OUT/.gpu_check ]]; then
-  echo "gpu_check: $OUT exists and was not made by this script; give a new OUT_DIR" >&2; exit 2
+OWN=(.gpu_check gpu_check.log data teacher frmd dp)  # every entry this script writes into OUT
+if [[ -L $OUT ]] || [[ -e $OUT && ! -d $OUT ]]; then
+  echo "gpu_check: $OUT is a symbolic link or a file; give a new OUT_DIR" >&2; exit 2
 fi
-rm -rf "$OUT"; mkdir -p "$OUT"; touch "$OUT/.gpu_check"
+if [[ -d $OUT && -n $(ls -A "$OUT") ]]; then
+  [[ -f $OUT/.gpu_check ]] || { echo "gpu_check: $OUT exists and was not made by this script; give a new OUT_DIR" >&2
+                                exit 2; }
+  for entry in "$OUT"/* "$OUT"/.[!.]*; do
+    [[ -e $entry || -L $entry ]] || continue
+    name=$(basename "$entry")
+    if [[ ! " ${OWN[*]} " == *" $name "* ]]; then
+      echo "gpu_check: $OUT holds $name, which this script did not write; move it out or give a new OUT_DIR" >&2
+      exit 2
+    fi
+  done
+  for name in "${OWN[@]}"; do rm -rf "${OUT:?}/$name"; done  # the previous check's own outputs only
+fi
+mkdir -p "$OUT"; touch "$OUT/.gpu_check"
 exec > >(tee "$OUT/gpu_check.log") 2>&1
 SECONDS=0
 stamp() { echo "== [$SECONDS s] $*"; }

@@ -36,7 +36,12 @@ converted() {  # controller -> dataset of ManiSkill's motion-planning demos repl
   local mode=$1 dir=$DATA/mp_PickCube_$1 mp=$DATA/mp_PickCube_h5 h5
   if [[ ! -f $dir/metadata.json ]]; then
     if [[ ! -f $mp/DONE ]]; then
-      rm -rf "$mp"  # a partial generation of this script's own directory
+      if [[ -e $mp || -L $mp ]]; then  # a partial generation: only one this script started (its marker) is redone
+        [[ -f $mp/.pickcube_levers && ! -L $mp ]] || { echo "pickcube_levers: $mp exists and was not made by this" \
+          "script; move it away" >&2; exit 2; }
+        rm -rf "${mp:?}/PickCube-v1"  # the motion planner's own output tree, nothing else in the directory
+      fi
+      mkdir -p "$mp" && touch "$mp/.pickcube_levers"
       python -m mani_skill.examples.motionplanning.panda.run -e PickCube-v1 -n 100 --only-count-success -b cpu \
         --record-dir "$mp" --traj-name mp >&2 && touch "$mp/DONE"
     fi

@@ -20,6 +20,8 @@ import torch
 
 from torchrl_frmd.actor import FRMDActor
 from torchrl_frmd.data.collect import collect_demos
+from torchrl_frmd.data.store import check_out_dir
+from torchrl_frmd.engine.state import check_run_dir
 from torchrl_frmd.presets import DistillConfig, TeacherConfig
 from torchrl_frmd.report import (check_outputs, compare_policies, comparison_outputs, comparison_table,
                                  write_comparison)
@@ -51,8 +53,16 @@ def main(argv=None) -> int:
     a = parse_args(argv)
     torch.set_num_threads(a.threads)
     work = pathlib.Path(a.workdir)
-    check_outputs(comparison_outputs(work, work / "plots" if a.plots else None))  # before any work (step 5's files)
     data_dir, teacher_dir, student_dir = work / "data", work / "teacher", work / "student"
+    try:  # every output is checked now, before any work: new, or what this project wrote there
+        if not (data_dir / "metadata.json").is_file():
+            check_out_dir(data_dir, overwrite=False)
+        for run in (teacher_dir, student_dir):
+            check_run_dir(run, data_dir)
+        check_outputs(comparison_outputs(work, work / "plots" if a.plots else None))
+    except FileExistsError as e:
+        print(f"distill_maniskill: error: {e}", file=sys.stderr)
+        return 2
     teacher_steps, distill_steps, train_eval = BUDGETS[a.preset]
     common = dict(seed=a.seed, num_threads=a.threads, progress=False, eval_episodes=train_eval,
                   eval_max_steps=a.max_steps or 0)

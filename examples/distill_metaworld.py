@@ -39,6 +39,8 @@ import torch
 
 from torchrl_frmd.actor import FRMDActor
 from torchrl_frmd.data.collect import collect_demos
+from torchrl_frmd.data.store import check_out_dir
+from torchrl_frmd.engine.state import check_run_dir
 from torchrl_frmd.presets import DistillConfig, TeacherConfig
 from torchrl_frmd.report import (check_outputs, compare_policies, comparison_outputs, comparison_table,
                                  write_comparison)
@@ -97,8 +99,18 @@ def main(argv=None) -> int:
     cfg = parse_args(argv)
     torch.set_num_threads(cfg.threads)
     work = pathlib.Path(cfg.workdir)
-    # the report's files (step 5) may replace only an earlier report's: refused now, before any training
-    check_outputs(comparison_outputs(work, work / "plots" if cfg.plots else None))
+    data_dir = pathlib.Path(cfg.data) if cfg.data else work / "data"
+    teacher_dir = pathlib.Path(cfg.teacher) if cfg.teacher else work / "teacher"
+    student_dir = work / "student"
+    try:  # every output of steps 1-5 is checked now, before any work: new, or what this project wrote there
+        if not (data_dir / "metadata.json").is_file():
+            check_out_dir(data_dir, overwrite=False)
+        for run in ([] if cfg.teacher else [teacher_dir]) + [student_dir]:
+            check_run_dir(run, data_dir)
+        check_outputs(comparison_outputs(work, work / "plots" if cfg.plots else None))
+    except FileExistsError as e:
+        print(f"distill_metaworld: error: {e}", file=sys.stderr)
+        return 2
     work.mkdir(parents=True, exist_ok=True)
     t_start = time.time()
     teacher_steps, distill_steps, train_eval = BUDGETS[cfg.preset]
@@ -109,7 +121,6 @@ def main(argv=None) -> int:
                   eval_max_steps=cfg.max_steps or 0)
 
     # -- 1. demos ------------------------------------------------------------------------------------
-    data_dir = pathlib.Path(cfg.data) if cfg.data else work / "data"
     if not (data_dir / "metadata.json").is_file():
         print(f"\n=== collecting {cfg.num_demos} expert demos of {cfg.task} into {data_dir}", flush=True)
         collect_demos(cfg.task, cfg.num_demos, data_dir, progress=False)
@@ -117,7 +128,6 @@ def main(argv=None) -> int:
         print(f"\n=== reusing demos in {data_dir}")
 
     # -- 2. teacher (MPD) ----------------------------------------------------------------------------
-    teacher_dir = pathlib.Path(cfg.teacher) if cfg.teacher else work / "teacher"
     if cfg.teacher or has_checkpoint(teacher_dir):
         print(f"\n=== reusing the teacher in {teacher_dir}")
     else:
@@ -127,7 +137,6 @@ def main(argv=None) -> int:
         run_stage("teacher", data_dir, teacher_dir, teacher_cfg)
 
     # -- 3. student (FRMD consistency distillation) --------------------------------------------------
-    student_dir = work / "student"
     if has_checkpoint(student_dir):
         print(f"\n=== reusing the student in {student_dir} (delete it to distil again)")
     else:

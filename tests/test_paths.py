@@ -415,3 +415,130 @@ def test_the_prodmp_example_refuses_a_users_chunks_png_before_the_rollout(tmp_pa
         example.main(["--out", str(tmp_path)])
     assert "not a torchrl_frmd figure" in capsys.readouterr().err
     assert (tmp_path / "chunks.png").read_bytes() == b"mine"
+
+
+# ------------------------------------------------------------- every write site, round 3 (the write audit)
+def test_a_users_directory_named_like_a_partial_dataset_is_not_replaced(tmp_path, toy_dataset):
+    user = tmp_path / "backup.tmp-2024"  # ".tmp-" in the name, but no writer tag: not a partial of ours
+    (user / "data").mkdir(parents=True)
+    (user / "metadata.json").write_text('{"mine": true}')
+    (user / "data" / "thesis.txt").write_text("keep")
+    before = _tree(user)
+    with pytest.raises(FileExistsError, match="not a dataset written by torchrl_frmd"):
+        toy_dataset(user, overwrite=True)
+    assert _tree(user) == before
+    # a partial of a writer provably gone is still replaced
+    dead = tmp_path / f"data.tmp-{writer_tag(pid=DEAD_PID)}"
+    (dead / "data").mkdir(parents=True)
+    assert toy_dataset(dead, overwrite=True) == dead and (dead / "metadata.json").is_file()
+
+
+def test_an_output_inside_a_file_is_refused_before_the_work(tmp_path, capsys, toy_dataset):
+    from torchrl_frmd.files import check_writable
+
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    for contents in ("evaluation", "figure", "run"):
+        with pytest.raises(FileExistsError, match="notes.txt is a file of 4 bytes, not a directory"):
+            check_writable(notes / "sub" / "r.json", contents)
+    data = toy_dataset(tmp_path / "data")
+    assert _train(data, notes / "run") == 1
+    assert "not a directory" in capsys.readouterr().err and notes.read_text() == "mine"
+
+
+def test_a_users_empty_subdirectories_make_a_directory_not_new(tmp_path, capsys, toy_dataset):
+    data = toy_dataset(tmp_path / "data")
+    mywork = tmp_path / "mywork"
+    (mywork / "photos").mkdir(parents=True)
+    (mywork / "drafts").mkdir()
+    assert _train(data, mywork) == 1
+    assert "not a torchrl_frmd training run" in capsys.readouterr().err
+    assert sorted(p.name for p in mywork.iterdir()) == ["drafts", "photos"]
+
+
+def test_the_evaluation_history_is_never_left_torn(tmp_path, monkeypatch):
+    from torchrl_frmd import checkpoint
+    from torchrl_frmd.engine.history import EvalHistory, read_eval_history
+
+    h = EvalHistory(tmp_path)
+    h.append({"step": 2, "success_rate": 0.5})
+
+    def killed(*args):  # the process dies after writing the temporary, before it replaces the history
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint.os, "replace", killed)
+    with pytest.raises(KeyboardInterrupt):
+        h.append({"step": 4, "success_rate": 0.75})
+    monkeypatch.undo()
+    assert read_eval_history(tmp_path) == [{"step": 2, "success_rate": 0.5}]  # whole: a resume reads it
+    h.append({"step": 4, "success_rate": 0.75})
+    assert [r["step"] for r in read_eval_history(tmp_path)] == [2, 4]
+
+
+def test_the_suite_refuses_a_users_report_file_before_any_task(tmp_path, monkeypatch):
+    from torchrl_frmd import suite
+
+    out = tmp_path / "S"
+    out.mkdir()
+    monkeypatch.setattr(suite, "run_task", lambda *a, **k: pytest.fail("a task ran before the refusal"))
+    suite._check_out_dir(out, "micro", suite.SUITE_PRESETS["micro"])
+    (out / "report.md").write_text("my report")
+    with pytest.raises(suite.SuiteError, match="report.md: it is a file of 9 bytes, not a torchrl_frmd report"):
+        suite.run_suite(["metaworld/reach-v3"], out, "micro")
+    assert (out / "report.md").read_text() == "my report"
+
+
+def test_import_demos_refuses_its_out_before_reading_the_source(tmp_path):
+    from torchrl_frmd.data.importers import import_demos
+
+    (tmp_path / "userdir").mkdir()
+    (tmp_path / "userdir" / "notes.txt").write_text("keep")
+    with pytest.raises(FileExistsError, match="not empty and is not a dataset"):  # not: the source is missing
+        import_demos("maniskill", tmp_path / "missing.h5", tmp_path / "userdir")
+
+
+def test_the_metaworld_example_checks_every_output_before_collecting(tmp_path, capsys, monkeypatch):
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("distill_metaworld", Path(__file__).parents[1] / "examples" /
+                                                  "distill_metaworld.py")
+    example = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, spec.name, example)  # its dataclass looks its module up
+    spec.loader.exec_module(example)
+    work = tmp_path / "W"
+    (work / "teacher").mkdir(parents=True)
+    (work / "teacher" / "notes.txt").write_text("keep")
+    assert example.main(["--workdir", str(work), "--preset", "micro", "--num-demos", "1", "--episodes", "1"]) == 2
+    assert "teacher" in capsys.readouterr().err
+    assert sorted(p.name for p in work.iterdir()) == ["teacher"]  # no demos were collected
+
+
+@pytest.mark.parametrize("script", ["gpu_check.sh", "pickcube_levers.sh"])
+def test_the_benchmark_scripts_delete_nothing_of_the_users(tmp_path, script):
+    import subprocess
+
+    fake = tmp_path / "bin"  # python / frmd that do nothing: only the scripts' own file handling runs
+    fake.mkdir()
+    for name in ("python", "frmd"):
+        (fake / name).write_text("#!/bin/sh\nexit 1\n")
+        (fake / name).chmod(0o755)
+    env = {**os.environ, "PATH": f"{fake}:{os.environ['PATH']}", "PYTHON": str(fake / "python")}
+    root = Path(__file__).parents[1] / "benchmarks" / script
+    if script == "gpu_check.sh":
+        out = tmp_path / "gc"
+        out.mkdir()
+        (out / ".gpu_check").touch()  # the script's marker, beside a file of the user's
+        (out / "my_analysis.md").write_text("keep")
+        args, keep = [str(out)], out / "my_analysis.md"
+    else:
+        data = tmp_path / "PD"
+        (data / "maniskill_PickCube-v1").mkdir(parents=True)
+        (data / "maniskill_PickCube-v1" / "metadata.json").write_text("{}")
+        keep = data / "mp_PickCube_h5" / "PickCube-v1" / "motionplanning" / "mp.h5"  # no marker of the script
+        keep.parent.mkdir(parents=True)
+        keep.write_text("keep")
+        args = [str(data), str(tmp_path / "R")]
+    proc = subprocess.run(["bash", str(root), *args], env=env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "this script" in proc.stderr
+    assert keep.read_text() == "keep"

@@ -281,11 +281,12 @@ def _marked(obj: dict, contents: str) -> bool:
 
 
 def _only_temporaries(directory: Path) -> bool:
-    """Whether ``directory`` holds nothing but (sub-directories of) temporaries carrying a writer tag: empty, or
-    the remains of a write of this project killed before it wrote anything else."""
+    """Whether ``directory`` holds nothing but temporaries carrying a writer tag (and directories so named, holding
+    only such): empty, or the remains of a write of this project killed before it wrote anything else. A user's
+    empty sub-directory (``photos/``) is not a temporary: the directory is not new."""
     for entry in directory.iterdir():
         if entry.is_dir() and not entry.is_symlink():
-            if not _only_temporaries(entry):
+            if writer_of(entry.name) is None or not _only_temporaries(entry):
                 return False
         elif not (entry.name.startswith(".") and entry.name.endswith(".tmp") and writer_of(entry.name)):
             return False
@@ -335,6 +336,12 @@ def check_writable(path: str | os.PathLike, contents: str, *, hint: str = "") ->
     tail = f"; {hint}" if hint else ""
     if p.is_symlink():
         raise FileExistsError(f"{p} is a symbolic link; it is left untouched{tail}")
+    for parent in p.parents:  # the nearest existing ancestor must be a directory, or nothing can be made inside it
+        if parent.exists() or parent.is_symlink():
+            if not parent.is_dir():
+                raise FileExistsError(f"{p}: {parent} is {describe_path(parent)}, not a directory, so nothing can be "
+                                      f"written inside it; it is left untouched{tail}")
+            break
     if not p.exists():
         return p
     directory = contents in MARKER_FILE

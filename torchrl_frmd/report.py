@@ -34,7 +34,8 @@ from torchrl_frmd.tasks import task_slug
 __all__ = ["METHODS", "LABELS", "SMOOTHNESS_METRICS", "SMOOTHNESS_RATIOS", "aggregate_success", "seed_std",
            "report_methods", "success_table", "latency_table", "smoothness_stats", "smoothness_ratio",
            "task_smoothness", "load_task_evals", "smoothness_table", "write_report", "write_json",
-           "check_outputs", "write_report_json", "write_markdown", "compare_policies", "comparison_row",
+           "check_outputs", "REPORT_FILES", "REPORT_PLOTS", "report_outputs", "write_report_json", "write_markdown",
+           "compare_policies", "comparison_row",
            "comparison_table", "comparison_outputs", "write_comparison"]
 
 #: the evaluation rows of the built-in stages (teacher, frmd, dp); a suite run has one row per
@@ -54,7 +55,21 @@ def check_outputs(outputs: dict) -> None:
     this project did not write as that (:func:`torchrl_frmd.files.check_writable`: a ``FileExistsError`` naming
     it); a report overwrites only its own files."""
     for path, contents in outputs.items():
-        check_writable(path, contents, hint="give a new output directory (nothing was written)")
+        check_writable(path, contents, hint="move it out or give a new output directory; none of these files was "
+                                            "written")
+
+
+#: the files of a suite report (:func:`write_report`) beside the per-task plots of :data:`REPORT_PLOTS`
+REPORT_FILES = ("success_table.md", "latency_table.md", "smoothness_table.md", "results.json", "report.md")
+REPORT_PLOTS = ("learning_curves", "trajectories", "latency")
+
+
+def report_outputs(out: str | os.PathLike, tasks: Sequence[str]) -> dict:
+    """``{path: "report" | "figure"}``: what :func:`write_report` writes into the suite directory ``out`` for
+    ``tasks``, for :func:`check_outputs` before a suite run starts (``frmd bench suite`` checks at start-up)."""
+    out = pathlib.Path(out)
+    return {**{out / name: "report" for name in REPORT_FILES},
+            **{out / f"{kind}_{task_slug(t)}.png": "figure" for t in tasks for kind in REPORT_PLOTS}}
 
 
 def write_report_json(path: pathlib.Path, data: dict) -> str:
@@ -405,9 +420,7 @@ def write_report(out: str | os.PathLike) -> dict:
     files = {}
     tables = {"success_table.md": success_table(results), "latency_table.md": latency_table(results),
               "smoothness_table.md": smoothness_table(results)}
-    check_outputs({**{out / name: "report" for name in (*tables, "results.json", "report.md")},
-                   **{out / f"{kind}_{task_slug(r['task'])}.png": "figure" for r in results
-                      for kind in ("learning_curves", "trajectories", "latency")}})
+    check_outputs(report_outputs(out, [r["task"] for r in results]))
     for name, text in tables.items():
         files[name] = write_markdown(out / name, text)
     summary = {"tasks": [r["task"] for r in results],
@@ -430,7 +443,7 @@ def write_report(out: str | os.PathLike) -> dict:
             fig = plots.plot_latency(r["latency"], title=f"{r['task']}: latency per policy call",
                                      out=str(out / f"latency_{slug}.png"))
             plt.close(fig)
-        for kind in ("learning_curves", "trajectories", "latency"):
+        for kind in REPORT_PLOTS:
             p = out / f"{kind}_{slug}.png"
             if p.exists():
                 files[p.name] = str(p)

@@ -75,8 +75,8 @@ from torchrl_frmd.engine.history import learning_curve
 from torchrl_frmd.evaluation import EVAL_FORMAT_VERSION, EvalResult, evaluate, load_policy
 from torchrl_frmd.keys import env_setup
 from torchrl_frmd.registry import STAGE_TARGETS, get_stage, stage_names
-from torchrl_frmd.report import (METHODS, aggregate_success, latency_table, smoothness_table, success_table,
-                                 write_json, write_report)
+from torchrl_frmd.report import (METHODS, aggregate_success, check_outputs, latency_table, report_outputs,
+                                 smoothness_table, success_table, write_json, write_report)
 from torchrl_frmd.stages import run_stage
 from torchrl_frmd.tasks import DEMO_SEED_BASE, HELDOUT_SEED_BASE, SUITE, eval_seeds, get_task, task_slug
 
@@ -425,6 +425,11 @@ def run_suite(tasks: Sequence[str] | None, out: str | os.PathLike, preset: str |
     suite_stages(stages)  # and on an unknown stage
     out = pathlib.Path(out)
     _check_out_dir(out, preset_name, preset)
+    finished = [json.loads(p.read_text())["task"] for p in out.glob("*/task_result.json")]
+    try:  # the report written after each task replaces only its own files: refused now, before any task runs
+        check_outputs(report_outputs(out, [*tasks, *finished]))
+    except FileExistsError as e:
+        raise SuiteError(str(e)) from None
     failures = []
     for task in tasks:
         try:

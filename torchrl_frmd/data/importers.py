@@ -35,6 +35,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_frmd.data.dataset import DatasetError, DemoDataset
+from torchrl_frmd.data.store import check_out_dir
 
 __all__ = ["FORMATS", "read_maniskill", "read_minari", "read_lerobot", "read_robomimic", "import_demos", "cli"]
 
@@ -317,6 +318,8 @@ def import_demos(fmt: str, source: str | Path, out: str | Path | None = None, *,
     """
     if fmt not in _READERS:
         raise ValueError(f"unknown demo format {fmt!r}; expected one of {FORMATS}")
+    if out is not None:
+        check_out_dir(out, overwrite)  # before the source is read: FileExistsError naming what is there
     reader_kw = {"obs_keys": kwargs.pop("obs_keys")} if fmt == "robomimic" and "obs_keys" in kwargs else {}
     steps, derived_task, facts = _READERS[fmt](source, **reader_kw)
     facts.update(kwargs)

@@ -13,7 +13,8 @@ On-disk format (``format_version`` :data:`FORMAT_VERSION`), written atomically (
 
 What may be replaced (``overwrite=True`` / ``--overwrite``, the rule of :mod:`torchrl_frmd.files`): only a
 dataset this project wrote (its ``metadata.json`` carries the dataset marker ``"written_by": "torchrl_frmd",
-"contents": "dataset"``, or has the full layout of an older one) or a partial one (a ``*.tmp-*`` directory),
+"contents": "dataset"``, or has the full layout of an older one) or a partial one (a ``*.tmp-<writer tag>``
+directory whose writer is provably gone),
 holding nothing but ``data/`` and ``metadata.json``, and below ``data/`` nothing its checksum does not list.
 Anything else is refused, naming what is there (a training run directory: its own message). ``.`` is never an
 ``--out``, even empty (the dataset is renamed into place). Orphans of ``DIR`` (``DIR.tmp-*``/``DIR.old-*``) are removed.
@@ -188,7 +189,8 @@ def check_out_dir(out_dir: str | os.PathLike, overwrite: bool) -> None:
 
     Free: a missing or empty directory (not the current one: the dataset is renamed into place, which would pull
     the directory away from under the shell). With ``overwrite``: also a dataset this project wrote, or a partial
-    one (``*.tmp-*``), when it holds nothing its writer did not write (:func:`foreign_entries`). Never: a file, a
+    one (``*.tmp-<writer tag>`` of a writer provably gone), when it holds nothing its writer did not write
+    (:func:`foreign_entries`). Never: a file, a
     symbolic link, the current directory or one above it, a training run, or anything else -- the message names
     what is there and suggests nothing that would delete it.
     """
@@ -210,7 +212,9 @@ def check_out_dir(out_dir: str | os.PathLike, overwrite: bool) -> None:
     if is_run_dir(out_dir):
         raise FileExistsError(f"{out_dir} is a training run directory ({describe_entries(out_dir)}), not a dataset; "
                               f"it is never replaced: choose another --out directory")
-    ours = is_project_dataset(out_dir) or (".tmp-" in out_dir.name and entries <= DATASET_ENTRIES)
+    # a partial dataset: named <out>.tmp-<writer tag> by write_dataset, its writer provably gone, nothing else inside
+    ours = is_project_dataset(out_dir) or (".tmp-" in out_dir.name and is_orphan(out_dir.name)
+                                           and entries <= DATASET_ENTRIES)
     if not ours:
         raise FileExistsError(f"{out_dir} is not empty and is not a dataset written by torchrl_frmd (it holds: "
                               f"{describe_entries(out_dir)}); --overwrite only replaces such datasets, so it is left "

@@ -47,10 +47,12 @@ class EvalHistory:
         self.path = pathlib.Path(run_dir) / EVAL_HISTORY
 
     def append(self, record: dict) -> None:
-        """Add one evaluation ``{"step": int, <metric>: float, ...}`` (flushed at once)."""
+        """Add one evaluation ``{"step": int, <metric>: float, ...}``, atomically: the file is rewritten through a
+        temporary (``atomic_write_text``), so a process killed mid-write leaves the previous history whole, never
+        a torn last line that would stop a resume. A history holds one line per evaluation: tens of lines."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        with open(self.path, "a") as f:
-            f.write(json.dumps(record) + "\n")
+        before = self.path.read_text() if self.path.exists() else ""
+        atomic_write_text(self.path, before + json.dumps(record) + "\n")
 
     def truncate(self, step: int) -> None:
         """Drop the records of evaluations after ``step`` (``step < 0``: all of them)."""
