@@ -44,9 +44,9 @@ import uuid
 from pathlib import Path
 from typing import Callable
 
-__all__ = ["writer_tag", "writer_of", "pid_alive", "is_orphan", "remove_orphans", "describe_entries", "WRITTEN_BY",
-           "CONTENTS", "marker", "read_json_object", "project_contents", "describe_path", "check_writable",
-           "check_writable_arg", "marker_comment", "figure_metadata", "png_text"]
+__all__ = ["writer_tag", "writer_of", "pid_alive", "is_orphan", "is_mine", "remove_orphans", "describe_entries",
+           "WRITTEN_BY", "CONTENTS", "LAYOUT", "marker", "read_json_object", "project_contents", "describe_path",
+           "check_writable", "check_writable_arg", "marker_comment", "figure_metadata", "png_text"]
 
 #: the ``"written_by"`` entry of every JSON file that marks what this project wrote
 WRITTEN_BY = "torchrl_frmd"
@@ -59,6 +59,8 @@ _NAMES = {"dataset": "a torchrl_frmd dataset", "run": "a torchrl_frmd training r
           "evaluation": "a torchrl_frmd evaluation result", "report": "a torchrl_frmd report file",
           "figure": "a torchrl_frmd figure"}
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: the sub-directories a marked directory has (a run's ``checkpoints/``, ``checkpoint.CHECKPOINT_DIR``, and logs)
+LAYOUT = {"run": ("checkpoints", "logs")}
 
 _TAG = re.compile(r"(?<![0-9a-f])([0-9a-f]{6})-(\d+)-([0-9a-f]{6})(?![0-9a-f])")
 
@@ -103,6 +105,11 @@ def is_orphan(name: str) -> bool:
     """True when ``name`` carries a writer tag of this host whose process is gone (see the module docstring)."""
     writer = writer_of(name)
     return writer is not None and writer[0] == _host_id() and not pid_alive(writer[1])
+
+
+def is_mine(name: str) -> bool:
+    """True when ``name`` carries a writer tag of this very process (this host, this pid)."""
+    return writer_of(name) == (_host_id(), os.getpid())
 
 
 def remove_orphans(directory: str | os.PathLike, match: Callable[[str], bool] | None = None) -> list[Path]:
@@ -280,13 +287,14 @@ def _marked(obj: dict, contents: str) -> bool:
     return obj.get("written_by") == WRITTEN_BY and obj.get("contents") == contents
 
 
-def _only_temporaries(directory: Path) -> bool:
-    """Whether ``directory`` holds nothing but temporaries carrying a writer tag (and directories so named, holding
-    only such): empty, or the remains of a write of this project killed before it wrote anything else. A user's
-    empty sub-directory (``photos/``) is not a temporary: the directory is not new."""
+def _only_temporaries(directory: Path, layout: tuple = ()) -> bool:
+    """Whether ``directory`` holds nothing but temporaries carrying a writer tag, in directories so named or named
+    by ``layout`` (the sub-directories the contents has, :data:`LAYOUT`), holding only such: empty, or the remains
+    of a write of this project killed before it wrote anything else. A user's empty sub-directory (``photos/``) is
+    not a temporary: the directory is not new."""
     for entry in directory.iterdir():
         if entry.is_dir() and not entry.is_symlink():
-            if writer_of(entry.name) is None or not _only_temporaries(entry):
+            if (writer_of(entry.name) is None and entry.name not in layout) or not _only_temporaries(entry):
                 return False
         elif not (entry.name.startswith(".") and entry.name.endswith(".tmp") and writer_of(entry.name)):
             return False
@@ -351,7 +359,7 @@ def check_writable(path: str | os.PathLike, contents: str, *, hint: str = "") ->
     if not directory and p.is_dir():
         raise FileExistsError(f"{p}: it is a directory, not a file for {name}; give a file name inside it (e.g. "
                               f"{p / 'results.json'}){tail}")
-    if directory and _only_temporaries(p):
+    if directory and _only_temporaries(p, LAYOUT.get(contents, ())):
         return p
     found = project_contents(p)
     if found == contents:

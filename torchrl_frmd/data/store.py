@@ -34,8 +34,8 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_frmd.checkpoint import is_run_dir
-from torchrl_frmd.files import (describe_entries, is_orphan, marker, project_contents, read_json_object, writer_of,
-                                writer_tag)
+from torchrl_frmd.files import (describe_entries, is_mine, is_orphan, marker, project_contents, read_json_object,
+                                writer_of, writer_tag)
 from torchrl_frmd.normalize import Normalizer
 
 __all__ = ["FORMAT_VERSION", "DATASET_ENTRIES", "episodes_to_tensordict", "content_checksum", "file_checksums",
@@ -212,9 +212,10 @@ def check_out_dir(out_dir: str | os.PathLike, overwrite: bool) -> None:
     if is_run_dir(out_dir):
         raise FileExistsError(f"{out_dir} is a training run directory ({describe_entries(out_dir)}), not a dataset; "
                               f"it is never replaced: choose another --out directory")
-    # a partial dataset: named <out>.tmp-<writer tag> by write_dataset, its writer provably gone, nothing else inside
-    ours = is_project_dataset(out_dir) or (".tmp-" in out_dir.name and is_orphan(out_dir.name)
-                                           and entries <= DATASET_ENTRIES)
+    # a partial dataset: named <out>.tmp-<writer tag> by write_dataset, its writer provably gone (or this process),
+    # nothing else inside
+    partial = ".tmp-" in out_dir.name and (is_orphan(out_dir.name) or is_mine(out_dir.name))
+    ours = is_project_dataset(out_dir) or (partial and entries <= DATASET_ENTRIES)
     if not ours:
         raise FileExistsError(f"{out_dir} is not empty and is not a dataset written by torchrl_frmd (it holds: "
                               f"{describe_entries(out_dir)}); --overwrite only replaces such datasets, so it is left "
