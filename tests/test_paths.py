@@ -542,3 +542,57 @@ def test_the_benchmark_scripts_delete_nothing_of_the_users(tmp_path, script):
     proc = subprocess.run(["bash", str(root), *args], env=env, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "this script" in proc.stderr
     assert keep.read_text() == "keep"
+
+
+# ------------------------------------------------------------- bad input, round 3 (the input audit)
+@pytest.mark.parametrize("flags, message", [
+    (["--episodes", "0"], "episodes must be >= 1"),
+    (["--teacher-steps", "0"], "steps"),
+    (["--frmd-steps", "-2"], "steps"),
+    (["--teacher-run", "metaworld/reach-v3=nonexistent"], "--teacher-run metaworld/reach-v3=nonexistent"),
+])
+def test_the_suite_refuses_bad_settings_before_any_work(tmp_path, capsys, monkeypatch, flags, message):
+    from torchrl_frmd import suite
+
+    monkeypatch.setattr(suite, "run_task", lambda *a, **k: pytest.fail("a task ran before the refusal"))
+    rc = suite.cli(["suite", "--preset", "micro", "--tasks", "metaworld/reach-v3", "--out", str(tmp_path / "S"),
+                    "--no-progress", *flags])
+    assert rc != 0 and message in capsys.readouterr().err
+
+
+def test_evaluate_and_collect_refuse_nonsense_numbers_by_name(tmp_path, capsys):
+    with pytest.raises(SystemExit):  # a usage error, before the checkpoint is read
+        evaluate_cli(["nowhere", "--threads", "0"])
+    assert "--threads must be >= 1" in capsys.readouterr().err
+    for flag, value in (("--max-attempts", "-5"), ("--max-steps", "0"), ("--extra-steps", "-3"),
+                        ("--seed-base", "-1")):
+        assert C.cli(["--task", "metaworld/reach-v3", "--num-demos", "1", "--out", str(tmp_path / "d"), flag,
+                      value]) == 2
+        assert f"{flag[2:].replace('-', '_')} must be an integer" in capsys.readouterr().err
+    assert not (tmp_path / "d").exists()
+
+
+def test_a_checkpoint_with_nan_weights_is_refused_as_corrupt_when_loaded(tmp_path, toy_dataset):
+    from torchrl_frmd.checkpoint import CheckpointError
+
+    data = toy_dataset(tmp_path / "data")
+    assert _train(data, tmp_path / "run") == 0
+    last = tmp_path / "run" / "checkpoints" / "last.pt"
+    ckpt = torch.load(last, weights_only=True)
+    name = next(k for k, v in ckpt["model"].items() if v.is_floating_point())
+    ckpt["model"][name] = ckpt["model"][name].clone().fill_(float("nan"))
+    torch.save(ckpt, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match=f"NaN or inf values in model/{name}: it is corrupt"):
+        load_checkpoint(tmp_path / "bad.pt")
+
+
+def test_a_normaliser_that_does_not_fit_the_data_is_refused_naming_the_metadata(tmp_path, toy_dataset):
+    data = toy_dataset(tmp_path / "data")
+    meta = json.loads((data / "metadata.json").read_text())
+    norm = meta["normalizer"]
+    _edit_metadata(data, normalizer={**norm, "obs_loc": norm["obs_loc"][:2], "obs_scale": norm["obs_scale"][:2]})
+    with pytest.raises(DatasetError, match="normaliser does not fit the data \\(obs_dim 2 against 5"):
+        DemoDataset(data, verify=False)
+    _edit_metadata(data, normalizer={**norm, "obs_loc": [float("nan")] * len(norm["obs_loc"])})
+    with pytest.raises(DatasetError, match="'normalizer' cannot be used .*NaN or inf"):
+        DemoDataset(data, verify=False)

@@ -262,8 +262,25 @@ def load_checkpoint(path: str | os.PathLike, expected_kind: str | None = None, *
                               f"version of torchrl_frmd reads {FORMAT_VERSION}")
     if expected_kind is not None and data["kind"] != expected_kind:
         raise CheckpointError(f"checkpoint {str(file)!r} holds a {data['kind']!r}, expected a {expected_kind!r}")
+    bad = _nonfinite_entry(data)
+    if bad is not None:  # the engine never saves a NaN step: this file was corrupted after it was written
+        raise CheckpointError(f"checkpoint {str(file)!r} holds NaN or inf values in {bad}: it is corrupt (load an "
+                              f"older step_N.pt of the run)")
     data["path"] = str(file)
     return data
+
+
+def _nonfinite_entry(data: dict) -> str | None:
+    """The first ``"<section>/<name>"`` of the weights and normaliser of a checkpoint payload holding a NaN/inf,
+    or ``None``: what a policy built from it would compute with."""
+    for section in ("model", "ema", "normalizer"):
+        state = data.get(section)
+        if not isinstance(state, Mapping):
+            continue
+        for name, value in state.items():
+            if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+                return f"{section}/{name}"
+    return None
 
 
 def _refusal_detail(err: Exception) -> str:

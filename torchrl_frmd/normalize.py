@@ -41,6 +41,14 @@ class Normalizer(nn.Module):
     def __init__(self, obs_loc: torch.Tensor, obs_scale: torch.Tensor, action_min: torch.Tensor,
                  action_max: torch.Tensor):
         super().__init__()
+        stats = {"obs_loc": obs_loc, "obs_scale": obs_scale, "action_min": action_min, "action_max": action_max}
+        bad = [name for name, t in stats.items() if not bool(torch.isfinite(torch.as_tensor(t)).all())]
+        if bad:
+            raise ValueError(f"the normaliser statistics {bad} hold NaN or inf values")
+        if obs_loc.shape != obs_scale.shape or action_min.shape != action_max.shape:
+            raise ValueError(f"obs_loc / obs_scale have shapes {tuple(obs_loc.shape)} / {tuple(obs_scale.shape)} and "
+                             f"action_min / action_max {tuple(action_min.shape)} / {tuple(action_max.shape)}: each "
+                             "pair must have one entry per dimension")
         if (obs_scale <= 0).any():
             raise ValueError("obs_scale must be strictly positive")
         if (action_max < action_min).any():

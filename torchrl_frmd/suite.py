@@ -69,7 +69,7 @@ from typing import Callable, Sequence
 import torch
 
 from torchrl_frmd import bench, interrupt
-from torchrl_frmd.checkpoint import FORMAT_VERSION, load_checkpoint, resolve_checkpoint
+from torchrl_frmd.checkpoint import FORMAT_VERSION, CheckpointError, load_checkpoint, resolve_checkpoint
 from torchrl_frmd.data.collect import collect_demos
 from torchrl_frmd.engine.history import learning_curve
 from torchrl_frmd.evaluation import EVAL_FORMAT_VERSION, EvalResult, evaluate, load_policy
@@ -404,6 +404,27 @@ def measure_latency(specs: dict, preset: SuitePreset, *, log=_log, task: str | N
     return bench.time_interleaved(pols, example, threads=threads, **kw)
 
 
+def _check_settings(preset: SuitePreset, trained: Sequence, extra: dict | None, teacher_runs: dict | None) -> None:
+    """Refuse, before any task runs, what would fail only later: a preset's episode and thread counts, every stage
+    config of every seed (its ``__post_init__`` names the bad field: ``--teacher-steps 0``, ``--frmd-steps -2``, a
+    negative ``--eval-every``), and every reused run (missing, of another kind, unfinished)."""
+    if int(preset.episodes) < 1:
+        raise ValueError(f"episodes must be >= 1 (the test episodes per cell), got {preset.episodes}")
+    if int(preset.num_demos) < 1:
+        raise ValueError(f"num_demos must be >= 1, got {preset.num_demos}")
+    if int(preset.threads) < 0:
+        raise ValueError(f"threads must be >= 0 (0: torch's default), got {preset.threads}")
+    for stage in trained:
+        for seed in preset.seeds:
+            cfg = _stage_config(stage, preset, seed, extra)
+        for task, run in (teacher_runs or {}).items():
+            if stage.name == "teacher" and run is not None:
+                try:
+                    _external_run(run, stage, cfg.steps)
+                except CheckpointError as e:
+                    raise SuiteError(f"--teacher-run {task}={run}: {e}") from None
+
+
 def run_suite(tasks: Sequence[str] | None, out: str | os.PathLike, preset: str | SuitePreset = "cpu-small", *,
               data_root: str | None = None, extra_overrides: dict | None = None, progress: bool = True,
               preset_name: str | None = None, log: Callable[[str], None] = _log,
@@ -422,7 +443,8 @@ def run_suite(tasks: Sequence[str] | None, out: str | os.PathLike, preset: str |
     tasks = list(tasks) if tasks else list(SUITE)
     for t in tasks:
         get_task(t)  # fail fast on a typo, before anything runs
-    suite_stages(stages)  # and on an unknown stage
+    trained = suite_stages(stages)  # and on an unknown stage
+    _check_settings(preset, trained, extra_overrides, teacher_runs)
     out = pathlib.Path(out)
     _check_out_dir(out, preset_name, preset)
     finished = [json.loads(p.read_text())["task"] for p in out.glob("*/task_result.json")]

@@ -201,16 +201,22 @@ def collect_demos(task: str | TaskSpec, num_demos: int, out_dir: str | Path, *, 
         raise ValueError(f"num_demos must be >= 1, got {num_demos}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    for name, value, low in (("max_attempts", max_attempts, 1), ("max_steps", max_steps, 1),
+                             ("extra_steps", extra_steps, 0), ("seed_base", seed_base, 0)):
+        if value is not None and (isinstance(value, bool) or int(value) != value or value < low):
+            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if "pixels" in obs and not 16 <= int(image_size) <= 512:
+        raise ValueError(f"image_size must be in [16, 512] pixels, got {image_size!r}")
     out_dir = Path(os.path.abspath(out_dir))
     check_out_dir(out_dir, overwrite)
     remove_dataset_orphans(out_dir)
     record_obs = obs
     if spec.simulator == "metaworld" and obs == "pixels":
         record_obs = "state+pixels"  # the scripted expert reads the state; keep it (it is tiny)
-    max_attempts = int(max_attempts or 3 * num_demos + 20)
-    max_steps = int(max_steps or spec.max_steps)
+    max_attempts = int(3 * num_demos + 20 if max_attempts is None else max_attempts)
+    max_steps = int(spec.max_steps if max_steps is None else max_steps)
     seeds = list(range(seed_base, seed_base + max_attempts))
-    if seed_base < 0 or seeds[-1] >= EVAL_SEED_BASE:
+    if seeds[-1] >= EVAL_SEED_BASE:
         raise ValueError(f"demo seeds [{seed_base}, {seed_base + max_attempts}) would reach the evaluation seeds "
                          f"(>= {EVAL_SEED_BASE})")
     jobs = [(spec, s, record_obs, max_steps, extra_steps, image_size, camera) for s in seeds]

@@ -369,8 +369,19 @@ class DemoDataset(BaseDatasetExperienceReplay):
         self._raw, self._meta = raw, meta
         self.horizon, self.frame_stack = horizon, frame_stack
         self.dt = float(meta["dt"])
+        where = "the metadata of the steps" if self.root is None else self.root / "metadata.json"
         if normalizer is None:
-            normalizer = Normalizer.from_state_dict(meta["normalizer"])
+            try:
+                normalizer = Normalizer.from_state_dict(meta["normalizer"])
+            except (ValueError, TypeError, RuntimeError) as e:
+                raise DatasetError(f"{where}: its 'normalizer' cannot be used ({e}): the metadata was edited or is "
+                                   "corrupt; re-collect the dataset") from None
+        pairs = (("obs", normalizer.obs_dim, "observation"), ("action", normalizer.action_dim, "action"))
+        sizes = [(name, size, raw[key].shape[-1]) for name, size, key in pairs if key in raw.keys()]
+        bad = [f"{name}_dim {size} against {have} in the data" for name, size, have in sizes if size != have]
+        if bad:
+            raise DatasetError(f"{where}: the normaliser does not fit the data ({'; '.join(bad)}): the metadata was "
+                               "edited or belongs to another dataset")
         self._normalizer = normalizer
         has_state = "observation" in raw.keys()
         has_pixels = "pixels" in raw.keys()

@@ -57,6 +57,8 @@ def cli(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="write the full results as JSON here")
     p.add_argument("--no-progress", action="store_true")
     a = p.parse_args(argv)
+    if a.threads < 1:
+        p.error(f"--threads must be >= 1, got {a.threads}")
     torch.set_num_threads(a.threads)
     try:
         if a.out:  # before the evaluation: never a user's file, a checkpoint or a directory (results not lost)

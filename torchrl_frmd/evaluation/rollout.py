@@ -286,7 +286,7 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
         :class:`EvalResult` (episodes in the order of ``seeds`` per worker; see ``EvalResult.seeds``).
 
     Raises:
-        ValueError: zero episodes, ``n_exec`` longer than the policy's chunk, a policy whose
+        ValueError: zero episodes, ``max_steps`` < 1, ``n_exec`` longer than the policy's chunk, a policy whose
             observation/action sizes differ from the task's, or an observation mode, camera or image size other
             than the policy was trained on.
     """
@@ -316,6 +316,8 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
                          f"stale actions; execute at most {chunk}")
     if int(num_envs) < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    if max_steps is not None and (isinstance(max_steps, bool) or int(max_steps) != max_steps or max_steps < 1):
+        raise ValueError(f"max_steps (the episode limit) must be an integer >= 1, got {max_steps!r}")
     spec = None
     if env_factory is None or max_steps is None or dt is None:
         try:
