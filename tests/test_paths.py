@@ -596,3 +596,21 @@ def test_a_normaliser_that_does_not_fit_the_data_is_refused_naming_the_metadata(
     _edit_metadata(data, normalizer={**norm, "obs_loc": [float("nan")] * len(norm["obs_loc"])})
     with pytest.raises(DatasetError, match="'normalizer' cannot be used .*NaN or inf"):
         DemoDataset(data, verify=False)
+
+
+def test_a_distillation_resumes_only_from_the_teacher_it_started_from(tmp_path, capsys, toy_dataset):
+    from torchrl_frmd.stages.cli import cli_distill
+
+    data = toy_dataset(tmp_path / "data")
+    assert _train(data, tmp_path / "t0") == 0
+    assert _train(data, tmp_path / "t1", "--seed", "1") == 0  # another teacher of the same data
+    run = tmp_path / "student"
+    args = ["--data", str(data), "--out", str(run), "--preset", "micro", "--steps", "4", "--ckpt-every", "2",
+            "--eval-episodes", "0"]
+    assert cli_distill([*args, "--teacher", str(tmp_path / "t0")]) == 0
+    capsys.readouterr()
+    before = _tree(run)
+    assert cli_distill([*args, "--teacher", str(tmp_path / "t1"), "--resume"]) == 1
+    assert "trained from other inputs (teacher: weights sha256" in capsys.readouterr().err
+    assert _tree(run) == before
+    assert cli_distill([*args, "--teacher", str(tmp_path / "t0"), "--resume"]) == 0  # the same teacher goes on

@@ -60,6 +60,7 @@ Examples:
 
 from __future__ import annotations
 
+import hashlib
 import os
 import pathlib
 import pickle
@@ -72,7 +73,8 @@ import torch
 from torchrl_frmd.files import project_contents, remove_orphans, writer_tag
 
 __all__ = ["FORMAT_VERSION", "CheckpointError", "save_checkpoint", "load_checkpoint", "resolve_checkpoint",
-           "atomic_torch_save", "atomic_write_text", "to_plain", "CHECKPOINT_DIR", "is_run_dir"]
+           "atomic_torch_save", "atomic_write_text", "to_plain", "CHECKPOINT_DIR", "is_run_dir",
+           "weights_fingerprint"]
 
 #: bumped whenever the payload layout changes incompatibly
 FORMAT_VERSION = 1
@@ -268,6 +270,19 @@ def load_checkpoint(path: str | os.PathLike, expected_kind: str | None = None, *
                               f"older step_N.pt of the run)")
     data["path"] = str(file)
     return data
+
+
+def weights_fingerprint(state: Mapping) -> str:
+    """The sha256 of a state dict's tensors (names, dtypes, shapes and bytes, in name order): what identifies the
+    weights a run was built from wherever their file lies (a distillation's teacher, for ``--resume``)."""
+    h = hashlib.sha256()
+    for name in sorted(state):
+        value = state[name]
+        if isinstance(value, torch.Tensor):
+            t = value.detach().cpu().contiguous()
+            h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
 
 
 def _nonfinite_entry(data: dict) -> str | None:

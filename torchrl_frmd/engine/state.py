@@ -212,11 +212,16 @@ def check_fresh(ckpt_dir: pathlib.Path) -> None:
                           f"choose another run directory")
 
 
+def _short(inputs: dict | None) -> str:
+    return "none" if not inputs else ", ".join(f"{k} {str(v)[:12]}" for k, v in sorted(inputs.items()))
+
+
 def resume(engine) -> int:
     """Restore ``engine`` from ``RUN_DIR/checkpoints/last.pt`` (checks first); returns the resumed step.
 
-    Refused (:class:`ResumeError`): no checkpoint, another kind, config class, training config, world size, or
-    another dataset (:func:`dataset_fingerprint`: a run continues only on the data it started on). The step of
+    Refused (:class:`ResumeError`): no checkpoint, another kind, config class, training config, world size,
+    another dataset (:func:`dataset_fingerprint`: a run continues only on the data it started on), or other input
+    weights (the ``"inputs"`` of the stage's checkpoint extra: a distillation's teacher). The step of
     an evaluation the checkpoint is still missing is in ``engine.pending_eval`` (the loop runs it first).
     """
     path = resume_file(engine.ckpt_dir)
@@ -227,6 +232,12 @@ def resume(engine) -> int:
             return "no dataset" if fp is None else f"task {fp['task']!r}, data sha256 {str(fp['checksum'])[:12]}"
         raise ResumeError(f"cannot resume from {path}: it was trained on another dataset ({name(was)}); this run's "
                           f"--data has {name(now)}. Pass the dataset the run started on, or start a new run directory")
+    was_in, now_in = (ckpt.get("extra") or {}).get("inputs"), engine.checkpoint_extra.get("inputs")
+    if was_in != now_in:  # e.g. a distillation resumed with another --teacher
+        changed = sorted(set(was_in or {}) | set(now_in or {}))
+        raise ResumeError(f"cannot resume from {path}: it was trained from other inputs ({', '.join(changed)}: "
+                          f"weights sha256 {_short(was_in)} then, {_short(now_in)} now). Pass the inputs the run "
+                          "started from, or start a new run directory")
     if ckpt.get("config_class") not in (None, type(engine.cfg).__name__):
         raise ResumeError(f"cannot resume: {path} was written with a {ckpt['config_class']}, this run uses "
                           f"a {type(engine.cfg).__name__}")

@@ -7,7 +7,7 @@ from torch import nn
 from torchrl.objectives import SoftUpdate
 
 from torchrl_frmd.actor import FRMDActor
-from torchrl_frmd.checkpoint import load_checkpoint
+from torchrl_frmd.checkpoint import load_checkpoint, weights_fingerprint
 from torchrl_frmd.data.info import DatasetInfo
 from torchrl_frmd.losses import ConsistencyDistillationLoss
 from torchrl_frmd.networks import ConsistencyModel, MPDDenoiser
@@ -74,7 +74,9 @@ def build(dataset, cfg: DistillConfig, *, teacher) -> TrainingSetup:
                          use_state=bool(net.uses_state))
 
     extra = {"teacher": str(teacher_ckpt.get("path", "")), "teacher_step": int(teacher_ckpt.get("step", 0) or 0),
-             "teacher_ema": bool(cfg.teacher_ema)}
+             "teacher_ema": bool(cfg.teacher_ema),
+             # what --resume checks (engine.state.resume): the run goes on only from the weights it started from
+             "inputs": {"teacher": weights_fingerprint(net.state_dict())}}
     return TrainingSetup(loss, student, updater, extra, policy_factory)
 
 
