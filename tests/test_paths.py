@@ -614,3 +614,11 @@ def test_a_distillation_resumes_only_from_the_teacher_it_started_from(tmp_path, 
     assert "trained from other inputs (teacher: weights sha256" in capsys.readouterr().err
     assert _tree(run) == before
     assert cli_distill([*args, "--teacher", str(tmp_path / "t0"), "--resume"]) == 0  # the same teacher goes on
+
+
+@pytest.mark.parametrize("d_model", [-4, 0, 2, 7])
+def test_a_transformer_width_that_cannot_be_built_is_refused_as_config(tmp_path, capsys, toy_dataset, d_model):
+    data = toy_dataset(tmp_path / "data")
+    assert _train(data, tmp_path / "run", "--d-model", str(d_model), "--n-heads", "1") == 2
+    assert f"d_model must be an even width >= 4, got {d_model}" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

@@ -224,6 +224,8 @@ class _ModelFields:
 
     def _check_model(self):
         _check(self.n_layers >= 1, "n_layers", f"must be >= 1, got {self.n_layers}")
+        _check(self.d_model >= 4 and self.d_model % 2 == 0, "d_model",  # the sigma embedding is sin/cos pairs
+               f"must be an even width >= 4, got {self.d_model}")
         _check(self.n_heads >= 1 and self.d_model % self.n_heads == 0, "n_heads",
                f"must be >= 1 and divide d_model={self.d_model}, got {self.n_heads}")
         _check(0 <= self.dropout_attn < 1, "dropout_attn", f"must be in [0, 1), got {self.dropout_attn}")
