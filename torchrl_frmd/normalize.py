@@ -42,7 +42,7 @@ class Normalizer(nn.Module):
                  action_max: torch.Tensor):
         super().__init__()
         stats = {"obs_loc": obs_loc, "obs_scale": obs_scale, "action_min": action_min, "action_max": action_max}
-        bad = [name for name, t in stats.items() if not bool(torch.isfinite(torch.as_tensor(t)).all())]
+        bad = [name for name, t in stats.items() if not bool(torch.isfinite(t).all())]
         if bad:
             raise ValueError(f"the normaliser statistics {bad} hold NaN or inf values")
         if obs_loc.shape != obs_scale.shape or action_min.shape != action_max.shape:

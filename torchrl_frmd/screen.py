@@ -256,9 +256,8 @@ def chunk_report(chunk, obs, batch, known_bad=None, prev=None) -> tuple[torch.Te
         rows = rows & ~known_bad
     if not rows.any():
         return None, []
-    flat = [(t.reshape(rows.shape[0], -1)[rows], name) for t, name in ((obs, "observation"), (prev, "previous action"))
-            if t is not None and t.numel()]
-    sizes = [(t.abs().max().item(), name) for t, name in flat if t.numel()]
+    sizes = [(t.reshape(rows.shape[0], -1)[rows].abs().max().item(), name)
+             for t, name in ((obs, "observation"), (prev, "previous action")) if t is not None and t.numel()]
     big = ", ".join(f"its largest |{name}| is {v:.3g}" for v, name in sorted(sizes, key=lambda x: -x[0]))
     return rows, [f"the chunk it computed from finite inputs is NaN or inf at batch elements {where(rows, batch)} "
                   f"(an input far outside the training data{': ' + big if big else ''})"]

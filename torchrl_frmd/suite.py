@@ -414,15 +414,14 @@ def _check_settings(preset: SuitePreset, trained: Sequence, extra: dict | None, 
         raise ValueError(f"num_demos must be >= 1, got {preset.num_demos}")
     if int(preset.threads) < 0:
         raise ValueError(f"threads must be >= 0 (0: torch's default), got {preset.threads}")
-    for stage in trained:
-        for seed in preset.seeds:
-            cfg = _stage_config(stage, preset, seed, extra)
-        for task, run in (teacher_runs or {}).items():
-            if stage.name == "teacher" and run is not None:
-                try:
-                    _external_run(run, stage, cfg.steps)
-                except CheckpointError as e:
-                    raise SuiteError(f"--teacher-run {task}={run}: {e}") from None
+    configs = {stage.name: [_stage_config(stage, preset, seed, extra) for seed in preset.seeds] for stage in trained}
+    teacher = next((stage for stage in trained if stage.name == "teacher"), None)
+    for task, run in (teacher_runs or {}).items():
+        if teacher is not None and run is not None:  # reused for the first seed, as run_task does
+            try:
+                _external_run(run, teacher, configs["teacher"][0].steps)
+            except CheckpointError as e:
+                raise SuiteError(f"--teacher-run {task}={run}: {e}") from None
 
 
 def run_suite(tasks: Sequence[str] | None, out: str | os.PathLike, preset: str | SuitePreset = "cpu-small", *,

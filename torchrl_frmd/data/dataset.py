@@ -37,8 +37,7 @@ from torchrl_frmd import keys as K
 from torchrl_frmd.checkpoint import CHECKPOINT_DIR, is_run_dir
 from torchrl_frmd.data.store import FORMAT_VERSION, content_checksum, file_checksums, table_metadata, write_dataset
 from torchrl_frmd.data.info import DatasetInfo
-from torchrl_frmd.data.steps import steps_metadata, steps_to_table
-from torchrl_frmd.keys import is_proprio
+from torchrl_frmd.data.steps import steps_metadata, steps_to_table, task_mismatches
 from torchrl_frmd.files import describe_entries, describe_path, project_contents
 from torchrl_frmd.normalize import Normalizer, init_conditions
 from torchrl_frmd.prodmp import ProDMPDecoder
@@ -478,14 +477,12 @@ class DemoDataset(BaseDatasetExperienceReplay):
             raise DatasetError(f"{meta_file}: 'task' = {task!r} is not a task this torchrl_frmd can roll out ({e})"
                                f"{tail}") from None
         raw = self._raw
-        privileged = "observation" in raw.keys() and not is_proprio(self._meta.get("obs_mode"))
-        have = {"obs_dim": raw["observation"].shape[-1] if privileged else None,  # the task's size is the state's
-                "action_dim": raw["action"].shape[-1]}
-        bad = [f"{n}: the task has {getattr(spec, n)}, the data {have[n]}" for n in have
-               if getattr(spec, n) is not None and have[n] is not None and int(getattr(spec, n)) != int(have[n])]
+        diff = task_mismatches(spec, obs_dim=raw["observation"].shape[-1] if "observation" in raw.keys() else None,
+                               action_dim=raw["action"].shape[-1], dt=self.dt, obs_mode=self._meta.get("obs_mode"))
+        bad = [f"{n}: the task has {diff[n][0]}, the data {diff[n][1]}" for n in ("obs_dim", "action_dim") if n in diff]
         bad += [f"{n}: the task has {getattr(spec, n)!r}, the metadata {self._meta[n]!r}" for n in ("simulator", "name")
                 if self._meta.get(n) is not None and self._meta[n] != getattr(spec, n)]
-        if abs(self.dt - float(spec.dt)) > 1e-9:
+        if "dt" in diff:
             bad.append(f"dt: the task has {spec.dt}, the metadata {self.dt}")
         if bad:
             raise DatasetError(f"{meta_file}: 'task' = {task!r} does not fit the data ({'; '.join(bad)}): the metadata "

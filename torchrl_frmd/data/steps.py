@@ -27,7 +27,7 @@ from torchrl_frmd.data.store import package_versions
 from torchrl_frmd.keys import is_proprio, parse_obs_mode
 from torchrl_frmd.tasks import EVAL_SEED_BASE, get_task
 
-__all__ = ["steps_to_table", "steps_metadata", "DERIVED_FACTS"]
+__all__ = ["steps_to_table", "steps_metadata", "task_mismatches", "DERIVED_FACTS"]
 
 #: column order of the table (that of ``store.episodes_to_tensordict``, so the memmap files are the same)
 _COLUMNS = ("action", "ee_pos", "episode", "step", "episode_seed", "is_init", ("next", "ee_pos"),
@@ -164,6 +164,19 @@ def _check_widths(cols: dict, where: str) -> None:
                              "end-effector position (x, y, z) the smoothness metrics read")
 
 
+def task_mismatches(spec, *, obs_dim: int | None, action_dim: int | None, dt: float, obs_mode: str | None) -> dict:
+    """``{field: (the task's, the data's)}`` for each of ``obs_dim``, ``action_dim`` and ``dt`` in which data of
+    ``obs_mode`` differ from the registered task ``spec``. The observation size is compared only for privileged
+    state (not proprioception, whose size is not the task's); a size the task or the data leaves ``None`` is not
+    compared. The one comparison behind :func:`steps_metadata` and ``DemoDataset.task_spec``."""
+    have = {"obs_dim": None if is_proprio(obs_mode) else obs_dim, "action_dim": action_dim}
+    out = {n: (getattr(spec, n), v) for n, v in have.items()
+           if getattr(spec, n) is not None and v is not None and int(getattr(spec, n)) != int(v)}
+    if abs(float(dt) - float(spec.dt)) > 1e-9:
+        out["dt"] = (spec.dt, dt)
+    return out
+
+
 def _check_task_fit(meta: dict, spec, task: str) -> None:
     """The steps fit the task: a finite, positive ``dt`` (the task's own for a registered task) and, for a
     registered task, its action size and (privileged-state observations) its observation size."""
@@ -172,13 +185,12 @@ def _check_task_fit(meta: dict, spec, task: str) -> None:
         raise ValueError(f"dt={dt!r}: the control period must be a finite number of seconds > 0")
     if spec is None:
         return
-    bad = []
-    if abs(float(dt) - float(spec.dt)) > 1e-9:
-        bad.append(f"dt: the task's is {spec.dt}, given {dt}")
-    if spec.action_dim is not None and meta["action_dim"] != int(spec.action_dim):
+    diff = task_mismatches(spec, obs_dim=meta.get("obs_dim"), action_dim=meta["action_dim"], dt=dt,
+                           obs_mode=meta.get("obs_mode"))
+    bad = [f"dt: the task's is {spec.dt}, given {dt}"] if "dt" in diff else []
+    if "action_dim" in diff:
         bad.append(f"action: the task's has {spec.action_dim} dims, the steps' {meta['action_dim']}")
-    privileged = meta.get("obs_dim") is not None and not is_proprio(meta.get("obs_mode"))
-    if privileged and spec.obs_dim is not None and meta["obs_dim"] != int(spec.obs_dim):
+    if "obs_dim" in diff:
         bad.append(f"observation: the task's state has {spec.obs_dim} dims, the steps' {meta['obs_dim']} (for "
                    "proprioception only, give obs_mode='proprio')")
     if bad:
