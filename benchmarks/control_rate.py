@@ -9,10 +9,18 @@ Smoothness is measured on the end-effector path: the robust non-smooth count and
 (``docs/protocol.md`` §Smoothness) at the rate the env ran, and again on the path sampled every k-th step
 (the training rate), so that the two rows are also compared at one sampling rate.
 
+``--init-velocity period`` tests the closed-loop candidate of ``docs/results.md`` (§where the roughness comes
+from): an upsampled policy's ProDMP initial velocity is by default the difference of its last two executed actions,
+``dt / k`` apart (the end velocity of the fine path), while every training window took it over ``dt`` (a backward
+average over one training period). With ``period`` the velocity is taken over the last ``dt`` of executed actions,
+``(a_(t-1) - a_(t-1-k)) / dt``, from the policy's own previous chunk (:func:`velocity_over_period`); at k = 1 the two
+are the same.
+
 Usage::
 
     python benchmarks/control_rate.py RUN_DIR --task maniskill/PushCube-v1 --factors 1 5 --episodes 40 \\
         --out results/control_rate.json
+    python benchmarks/control_rate.py RUN_DIR --factors 5 --init-velocity period    # the closed-loop check
 """
 
 from __future__ import annotations
@@ -49,7 +57,39 @@ def _smoothness(paths, dt: float, stride: int = 1) -> dict:
     return {"nonsmooth_robust": mean(rob), "ldlj": mean(ld)}
 
 
-def run(checkpoint: str, task: str, factors, episodes: int, split: str, exploration: str) -> list[dict]:
+def velocity_over_period(policy):
+    """Make an upsampled ``policy`` (upsample k, run in one env, whole chunks executed) take its initial velocity
+    over the last training period ``dt`` instead of the last fine step ``dt / k``.
+
+    The policy computes ``init_vel = (a_(t-1) - a_(t-2)) / (dt / k)`` from ``("mp", "prev_action")``
+    (:func:`~torchrl_frmd.normalize.init_conditions`). This replaces ``a_(t-2)`` by
+    ``a_(t-1) - (a_(t-1) - a_(t-1-k)) / k``, so the same formula gives ``(a_(t-1) - a_(t-1-k)) / dt``, with
+    ``a_(t-1-k)`` read from the chunk the policy emitted last (the env executed all of it). The initial position,
+    ``a_(t-1)``, is unchanged, and so is every call at an episode start (fewer than two previous actions) or after a
+    reset. Returns the policy, patched in place (a benchmark device, not a package option).
+    """
+    k, original = int(policy.upsample), policy.chunk_from_raw
+    last = {}
+
+    def chunk_from_raw(obs, pix, prev, num_prev, is_init=None):
+        before = last.get("chunk")
+        if k > 1 and before is not None and before.shape[0] == prev.shape[0]:
+            fresh = num_prev.reshape(-1) < 2
+            if is_init is not None:
+                fresh = fresh | is_init.reshape(-1).bool()
+            now = prev[:, -1]
+            over_period = torch.stack([now - (now - before[:, -1 - k]) / k, now], dim=1)
+            prev = torch.where(fresh[:, None, None], prev, over_period)
+        chunk, params, obs_n = original(obs, pix, prev, num_prev, is_init)
+        last["chunk"] = chunk
+        return chunk, params, obs_n
+
+    policy.chunk_from_raw = chunk_from_raw
+    return policy
+
+
+def run(checkpoint: str, task: str, factors, episodes: int, split: str, exploration: str,
+        init_velocity: str = "step") -> list[dict]:
     spec = get_task(task)
     seeds = (validation_seeds if split == "validation" else eval_seeds)(episodes)
     mode = ExplorationType.RANDOM if exploration == "random" else ExplorationType.DETERMINISTIC
@@ -57,6 +97,8 @@ def run(checkpoint: str, task: str, factors, episodes: int, split: str, explorat
     for k in factors:
         policy, _ = load_policy(checkpoint)
         policy.set_upsample(k)
+        if init_velocity == "period":
+            velocity_over_period(policy)
         t0 = time.perf_counter()
         # evaluate builds the k-times-faster env itself (its limit k times the task's, the same seconds), and
         # executes the whole upsampled chunk per call
@@ -68,7 +110,7 @@ def run(checkpoint: str, task: str, factors, episodes: int, split: str, explorat
                "success_rate": s / n, "ci95": [lo, hi], "mean_length_s": sum(res.lengths) / n * spec.dt / k,
                "native": _smoothness(res.paths, spec.dt / k),
                "at_training_rate": _smoothness(res.paths, spec.dt / k, k),
-               "policy": type(policy).__name__, "wall_s": wall}
+               "policy": type(policy).__name__, "init_velocity": init_velocity, "wall_s": wall}
         rows.append(row)
         print(f"k={k} ({row['control_hz']} Hz): success {s}/{n} [{lo:.2f}, {hi:.2f}], "
               f"non-smooth {row['native']['nonsmooth_robust']:.2f} (at {round(1 / spec.dt)} Hz sampling "
@@ -85,13 +127,16 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=40)
     p.add_argument("--split", choices=["test", "validation"], default="test")
     p.add_argument("--exploration", choices=["deterministic", "random"], default="deterministic")
+    p.add_argument("--init-velocity", choices=["step", "period"], default="step",
+                   help="the upsampled policy's initial velocity over the last fine step (the policy's own) or "
+                        "over the last training period dt (velocity_over_period)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     a = p.parse_args(argv)
     if a.out:
         check_writable_arg(p, a.out, "evaluation", hint="give a new file name for --out")  # before the rollouts
     torch.set_num_threads(a.threads)
-    rows = run(a.checkpoint, a.task, a.factors, a.episodes, a.split, a.exploration)
+    rows = run(a.checkpoint, a.task, a.factors, a.episodes, a.split, a.exploration, a.init_velocity)
     hz = round(1 / get_task(a.task).dt)
     print(f"\n| control rate | success (95 % CI) | non-smooth (robust) | LDLJ | non-smooth at {hz} Hz sampling | "
           f"LDLJ at {hz} Hz sampling |\n|---|---|---|---|---|---|")

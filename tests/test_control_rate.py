@@ -48,3 +48,31 @@ def test_control_rate_runs_each_factor_at_its_own_rate(monkeypatch):
         assert r["episodes"] == 1 and 0 <= r["success_rate"] <= 1
         # the same seconds at either rate: the episode limit scales with the factor
         assert 0 < r["mean_length_s"] <= limit * get_task(TASK).dt + 1e-9
+
+
+def test_velocity_over_period_takes_the_velocity_over_one_training_period():
+    actor = _untrained_actor().set_upsample(3)
+    seen = []
+    original = actor.chunk_from_raw
+
+    def recording(obs, pix, prev, num_prev, is_init=None):
+        seen.append(prev.clone())
+        return original(obs, pix, prev, num_prev, is_init)
+
+    actor.chunk_from_raw = recording
+    cr.velocity_over_period(actor)
+    task = get_task(TASK)
+    obs = torch.zeros(1, actor.obs_frames, task.obs_dim)
+    prev = torch.rand(1, 2, task.action_dim)
+    two, zero = torch.tensor([[2]]), torch.tensor([[0]])
+    first, _, _ = actor.chunk_from_raw(obs, None, prev, zero)  # episode start: nothing replaced
+    assert torch.equal(seen[-1], prev)
+    now = first[:, -1]  # the env executed the whole chunk: its last action is the next previous one
+    actor.chunk_from_raw(obs, None, torch.stack([first[:, -2], now], 1), two)
+    # the policy's formula (a_(t-1) - a_(t-2)) / (dt / k) now gives the backward average over dt
+    vel = (seen[-1][:, 1] - seen[-1][:, 0]) / (task.dt / 3)
+    assert torch.allclose(seen[-1][:, 1], now)
+    assert torch.allclose(vel, (now - first[:, -4]) / task.dt, atol=1e-5)
+    assert not torch.allclose(vel, (now - first[:, -2]) / (task.dt / 3), atol=1e-5)  # not the fine-step one
+    actor.chunk_from_raw(obs, None, prev, two, torch.tensor([[True]]))  # a reset: the env's actions again
+    assert torch.equal(seen[-1], prev)
