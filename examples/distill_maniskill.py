@@ -6,8 +6,8 @@
 
 The steps of ``examples/distill_metaworld.py`` (which explains each), on a ManiSkill task: ``pd_joint_pos``
 control, 8-D joint-position actions, dt = 0.05 s. ManiSkill runs on its CPU backend (``torchrl_frmd.envs``
-wraps it for TorchRL; rendering is not needed for state observations). Every stage is skipped when its output
-already exists in ``--workdir``.
+wraps it for TorchRL; rendering is not needed for state observations). A finished stage in ``--workdir`` is
+reused and an interrupted one resumed.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from torchrl_frmd.engine.state import check_run_dir
 from torchrl_frmd.presets import DistillConfig, TeacherConfig
 from torchrl_frmd.report import (check_outputs, compare_policies, comparison_outputs, comparison_table,
                                  write_comparison)
-from torchrl_frmd.stages import run_stage
+from torchrl_frmd.stages import finish_stage
 from torchrl_frmd.teacher import MPDTeacher
 
 # Training budgets per preset: (teacher steps, distillation steps, in-training eval episodes).
@@ -70,13 +70,12 @@ def main(argv=None) -> int:
     if not (data_dir / "metadata.json").is_file():  # 1. demos of the motion-planning expert
         print(f"\n=== collecting {a.num_demos} expert demos of {a.task} into {data_dir}", flush=True)
         collect_demos(a.task, a.num_demos, data_dir, progress=False)
-    if not (teacher_dir / "checkpoints" / "last.pt").is_file():  # 2. the MPD teacher
-        print(f"\n=== teacher training: {teacher_steps} steps into {teacher_dir}", flush=True)
-        run_stage("teacher", data_dir, teacher_dir, TeacherConfig.preset(a.preset, steps=teacher_steps, **common))
-    if not (student_dir / "checkpoints" / "last.pt").is_file():  # 3. consistency distillation
-        print(f"\n=== consistency distillation: {distill_steps} steps into {student_dir}", flush=True)
-        run_stage("frmd", data_dir, student_dir, DistillConfig.preset(a.preset, steps=distill_steps, **common),
-                  teacher=teacher_dir)
+    # 2. the MPD teacher, 3. consistency distillation: each trains, resumes an interrupted run, or is reused
+    print(f"\n=== teacher: {teacher_steps} steps in {teacher_dir}", flush=True)
+    finish_stage("teacher", data_dir, teacher_dir, TeacherConfig.preset(a.preset, steps=teacher_steps, **common))
+    print(f"\n=== consistency distillation: {distill_steps} steps in {student_dir}", flush=True)
+    finish_stage("frmd", data_dir, student_dir, DistillConfig.preset(a.preset, steps=distill_steps, **common),
+                 teacher=teacher_dir)
 
     policies = {"FRMD (1 step)": FRMDActor.from_checkpoint(student_dir),  # 4. evaluation, side by side
                 f"MPD teacher ({a.teacher_eval_steps} steps)": MPDTeacher.from_checkpoint(

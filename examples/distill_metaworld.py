@@ -6,12 +6,13 @@
     python examples/distill_metaworld.py --preset paper                # the paper's 30k-step schedules (hours)
     python examples/distill_metaworld.py --preset micro --episodes 2   # smoke test (seconds, meaningless numbers)
 
-What it does, top to bottom (every stage is skipped when its output already exists in ``--workdir``):
+What it does, top to bottom (a finished stage in ``--workdir`` is reused, an interrupted one resumed, so the same
+command continues after Ctrl-C):
 
 1. **demos**: ``--num-demos`` scripted-expert episodes (``torchrl_frmd.data.collect.collect_demos``).
-2. **teacher**: the MPD teacher, trained by the project's engine (``run_stage("teacher", ...)``, what
-   ``frmd train-teacher`` runs).
-3. **student**: consistency distillation (Algorithm 1 of FRMD) by the same engine (``run_stage("frmd", ...,
+2. **teacher**: the MPD teacher, trained by the project's engine (``finish_stage("teacher", ...)``, what
+   ``frmd train-teacher`` runs, resumed from ``last.pt`` when it stopped short).
+3. **student**: consistency distillation (Algorithm 1 of FRMD) by the same engine (``finish_stage("frmd", ...,
    teacher=...)``, i.e. ``frmd distill``); the engine keeps the checkpoint with the best rollout success.
 4. **evaluation** on ``--episodes`` held-out seeds (``torchrl_frmd.tasks.eval_seeds``, disjoint from the demo
    seeds): FRMD (1 network evaluation per chunk), the teacher at ``--teacher-eval-steps`` (10) steps, and the
@@ -44,7 +45,7 @@ from torchrl_frmd.engine.state import check_run_dir
 from torchrl_frmd.presets import DistillConfig, TeacherConfig
 from torchrl_frmd.report import (check_outputs, compare_policies, comparison_outputs, comparison_table,
                                  write_comparison)
-from torchrl_frmd.stages import run_stage
+from torchrl_frmd.stages import finish_stage
 from torchrl_frmd.teacher import MPDTeacher
 
 
@@ -91,10 +92,6 @@ def parse_args(argv=None) -> Config:
     return Config(**vars(p.parse_args(argv)))
 
 
-def has_checkpoint(run_dir: pathlib.Path) -> bool:
-    return (run_dir / "checkpoints" / "last.pt").is_file()
-
-
 def main(argv=None) -> int:
     cfg = parse_args(argv)
     torch.set_num_threads(cfg.threads)
@@ -128,22 +125,19 @@ def main(argv=None) -> int:
         print(f"\n=== reusing demos in {data_dir}")
 
     # -- 2. teacher (MPD) ----------------------------------------------------------------------------
-    if cfg.teacher or has_checkpoint(teacher_dir):
+    if cfg.teacher:
         print(f"\n=== reusing the teacher in {teacher_dir}")
-    else:
-        print(f"\n=== teacher training: {teacher_steps} steps into {teacher_dir}", flush=True)
+    else:  # trains, resumes an interrupted run, or leaves a finished one as it is
+        print(f"\n=== teacher: {teacher_steps} steps in {teacher_dir}", flush=True)
         teacher_cfg = TeacherConfig.preset(cfg.preset, steps=teacher_steps, eval_every=max(teacher_steps // 3, 1),
                                            **common)
-        run_stage("teacher", data_dir, teacher_dir, teacher_cfg)
+        finish_stage("teacher", data_dir, teacher_dir, teacher_cfg)
 
     # -- 3. student (FRMD consistency distillation) --------------------------------------------------
-    if has_checkpoint(student_dir):
-        print(f"\n=== reusing the student in {student_dir} (delete it to distil again)")
-    else:
-        print(f"\n=== consistency distillation: {distill_steps} steps into {student_dir}", flush=True)
-        student_cfg = DistillConfig.preset(cfg.preset, steps=distill_steps, eval_every=max(distill_steps // 3, 1),
-                                           **common)
-        run_stage("frmd", data_dir, student_dir, student_cfg, teacher=teacher_dir)
+    print(f"\n=== consistency distillation: {distill_steps} steps in {student_dir}", flush=True)
+    student_cfg = DistillConfig.preset(cfg.preset, steps=distill_steps, eval_every=max(distill_steps // 3, 1),
+                                       **common)
+    finish_stage("frmd", data_dir, student_dir, student_cfg, teacher=teacher_dir)
 
     # -- 4. evaluation: FRMD (1 NFE) vs the teacher at K steps and at 1 step ----------------------------
     policies = {

@@ -40,10 +40,12 @@ def test_distill_metaworld_micro(tmp_path):
                str(work), "--latency-iters", "5", "--max-steps", "30")
     _check_report(out, work, episodes=2)
     assert (work / "plots" / "success_latency.png").is_file() and (work / "plots" / "ee_paths.png").is_file()
-    # a second run reuses every stage instead of retraining
+    # a second run reuses every finished stage instead of retraining (finish_stage)
+    written = {p: p.stat().st_mtime_ns for r in ("teacher", "student") for p in (work / r / "checkpoints").glob("*.pt")}
     again = _run("distill_metaworld.py", "--preset", "micro", "--episodes", "1", "--workdir", str(work),
                  "--latency-iters", "3", "--max-steps", "12", "--no-plots")
-    assert "reusing the teacher" in again and "reusing the student" in again and "teacher training" not in again
+    assert "reusing demos" in again and written
+    assert {p: p.stat().st_mtime_ns for p in written} == written
 
 
 def test_distill_maniskill_micro(tmp_path):

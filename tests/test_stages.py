@@ -23,7 +23,8 @@ from torchrl_frmd.policy import ChunkPolicy
 from torchrl_frmd.presets import TrainConfig
 from torchrl_frmd.registry import get_stage, register_stage, stage_names, unregister_stage
 from torchrl_frmd.restore import policy_class
-from torchrl_frmd.stages import Stage, TrainingSetup, run_stage
+from torchrl_frmd.checkpoint import load_checkpoint
+from torchrl_frmd.stages import Stage, TrainingSetup, finish_stage, run_stage
 
 pytest.importorskip("metaworld")
 
@@ -158,6 +159,28 @@ def test_suite_trains_evaluates_and_reports_the_plugin(suite_dir):
     assert steps == [20] and len(values) == 1
     assert (suite_dir / SLUG / "toy_s0" / "eval_history.jsonl").exists()
     assert "toy BC" in (suite_dir / "success_table.md").read_text()
+
+
+def test_finish_stage_trains_resumes_an_interrupted_run_and_leaves_a_finished_one(suite_dir, tmp_path):
+    data = suite_dir / SLUG / "data"
+    cfg = get_stage("toy").preset("micro", steps=6, ckpt_every=3, eval_episodes=0)
+    whole = finish_stage("toy", data, tmp_path / "whole", cfg)  # a new run trains
+    assert whole == tmp_path / "whole" / "checkpoints" / "last.pt"  # no evaluation ran: no best.pt
+    done = load_checkpoint(whole, STAGE.kind)
+    assert done["step"] == 6
+    # an interrupted run: its last.pt is the state at step 3 (what a Ctrl-C there leaves)
+    cut = tmp_path / "cut" / "checkpoints"
+    finish_stage("toy", data, tmp_path / "cut", cfg)
+    (cut / "last.pt").write_bytes((cut / "step_0000003.pt").read_bytes())
+    assert load_checkpoint(cut / "last.pt", STAGE.kind)["step"] == 3
+    finish_stage("toy", data, tmp_path / "cut", cfg)
+    resumed = load_checkpoint(cut / "last.pt", STAGE.kind)
+    assert resumed["step"] == 6
+    for k, v in done["model"].items():  # the exact resume: as if never interrupted
+        assert torch.equal(v, resumed["model"][k]), k
+    before = (cut / "last.pt").stat().st_mtime_ns
+    assert finish_stage("toy", data, tmp_path / "cut", cfg) == cut / "last.pt"  # finished: nothing trains
+    assert (cut / "last.pt").stat().st_mtime_ns == before
 
 
 def test_run_stage_trains_the_plugin_and_frmd_evaluate_loads_it(suite_dir, tmp_path, capsys):

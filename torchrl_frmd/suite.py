@@ -77,7 +77,7 @@ from torchrl_frmd.keys import env_setup
 from torchrl_frmd.registry import STAGE_TARGETS, get_stage, stage_names
 from torchrl_frmd.report import (METHODS, aggregate_success, check_outputs, latency_table, report_outputs,
                                  smoothness_table, success_table, write_json, write_report)
-from torchrl_frmd.stages import run_stage
+from torchrl_frmd.stages import finish_stage
 from torchrl_frmd.tasks import DEMO_SEED_BASE, HELDOUT_SEED_BASE, SUITE, eval_seeds, get_task, task_slug
 
 __all__ = ["SuitePreset", "SUITE_PRESETS", "METHODS", "SuiteError", "run_suite", "run_task", "write_report",
@@ -239,25 +239,6 @@ def _stage_config(stage, preset: SuitePreset, seed: int, extra: dict | None, hel
     return stage.preset(preset.stage_preset, **over)
 
 
-def _train_stage(stage, data_dir: pathlib.Path, run_dir: pathlib.Path, cfg, inputs: dict) -> pathlib.Path:
-    """Train one stage with :func:`~torchrl_frmd.stages.run_stage` (skip when ``last.pt`` is complete, else
-    resume); returns the run's selected checkpoint (:func:`_selected`)."""
-    last = run_dir / "checkpoints" / "last.pt"
-    resume = last.exists()
-    if resume and int(load_checkpoint(last, stage.kind)["step"]) >= cfg.steps:
-        return _selected(last)
-    run_stage(stage, data_dir, run_dir, cfg, resume=resume, **inputs)
-    if not last.exists():
-        raise SuiteError(f"training {stage.name} in {run_dir} finished without writing {last}")
-    return _selected(last)
-
-
-def _selected(last: pathlib.Path) -> pathlib.Path:
-    """``best.pt`` beside ``last.pt`` (chosen on validation seeds), or ``last.pt`` when no evaluation ran."""
-    best = last.parent / "best.pt"
-    return best if best.exists() else last
-
-
 def _policy_specs(rows: dict, ckpts: dict) -> dict:
     """``{row: {"path", "kind", **overrides}}``: what :func:`torchrl_frmd.evaluation.load_policy` rebuilds per row."""
     out = {}
@@ -273,7 +254,7 @@ def _external_run(run: str, stage, min_steps: int) -> pathlib.Path:
     step = int(load_checkpoint(last, stage.kind)["step"])
     if step < min_steps:
         raise SuiteError(f"{stage.name} run {run} is not finished ({step}/{min_steps} steps); resume the suite later")
-    return _selected(last)
+    return resolve_checkpoint(last.parent, "best")
 
 
 def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_root: str | None = None,
@@ -317,8 +298,8 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
             else:
                 log(f"{task}: {stage.method} seed {seed} ({cfg.steps} steps)")
                 t0 = time.time()
-                ckpts[stage.name] = _train_stage(stage, data_dir, run_dir, cfg,
-                                                 {i: ckpts[i] for i in stage.inputs})
+                ckpts[stage.name] = finish_stage(stage, data_dir, run_dir, cfg,
+                                                 **{i: ckpts[i] for i in stage.inputs})
                 log(f"{task}: {stage.method} seed {seed} ready ({time.time() - t0:.0f} s)")
             curves[stage.method][str(seed)] = learning_curve(run_dir)
         ckpts_s0 = ckpts_s0 or ckpts

@@ -24,7 +24,7 @@ Examples:
 
 from torchrl_frmd.registry import get_stage, register_stage, stage_names, unregister_stage
 from torchrl_frmd.stages.base import Stage, TrainingSetup
-from torchrl_frmd.stages.run import build_stage, checkpoint_metadata, run_stage
+from torchrl_frmd.stages.run import build_stage, checkpoint_metadata, finish_stage, run_stage
 
-__all__ = ["Stage", "TrainingSetup", "run_stage", "build_stage", "checkpoint_metadata",
+__all__ = ["Stage", "TrainingSetup", "run_stage", "finish_stage", "build_stage", "checkpoint_metadata",
            "get_stage", "register_stage", "unregister_stage", "stage_names"]

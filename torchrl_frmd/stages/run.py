@@ -16,9 +16,11 @@ suite and the examples all train through it, so the sequence is written once::
 from __future__ import annotations
 
 import os
+import pathlib
 
 import torch
 
+from torchrl_frmd.checkpoint import load_checkpoint, resolve_checkpoint
 from torchrl_frmd.data.augment import RandomShift
 from torchrl_frmd.data.dataset import DemoDataset
 from torchrl_frmd.data.info import DatasetInfo
@@ -32,7 +34,7 @@ from torchrl_frmd.registry import get_stage
 from torchrl_frmd.tasks import HELDOUT_SEED_BASE
 from torchrl_frmd.stages.base import Stage, TrainingSetup
 
-__all__ = ["run_stage", "build_engine", "BatchTooLargeError", "checkpoint_metadata",
+__all__ = ["run_stage", "finish_stage", "build_engine", "BatchTooLargeError", "checkpoint_metadata",
            "build_stage", "heldout_evaluator"]
 
 
@@ -197,3 +199,29 @@ def run_stage(stage: Stage | str, data: str | os.PathLike, out: str | os.PathLik
     """
     engine = build_engine(stage, data, out, cfg, allow_large_batch=allow_large_batch, **inputs)
     return engine.run(resume=resume)
+
+
+def finish_stage(stage: Stage | str, data: str | os.PathLike, out: str | os.PathLike,
+                 cfg: TrainConfig | str | None = None, **inputs) -> pathlib.Path:
+    """Bring the run ``out`` to ``cfg.steps`` optimiser steps and return its selected checkpoint.
+
+    A new ``out`` trains from scratch; a run whose ``last.pt`` stopped short of ``cfg.steps`` (Ctrl-C, a lost
+    job) resumes from it exactly (:func:`run_stage` with ``resume=True``: the config must match); a finished run
+    is left as it is. This is how the suite and the examples can be stopped at any moment and started again.
+
+    Returns:
+        ``out/checkpoints/best.pt`` (chosen on the validation seeds), or ``last.pt`` when no evaluation ran.
+
+    Raises:
+        RuntimeError: training returned without writing ``last.pt``.
+    """
+    stage = _resolve(stage)
+    if cfg is None or isinstance(cfg, str):
+        cfg = stage.preset(cfg or "cpu-small")
+    last = pathlib.Path(out) / "checkpoints" / "last.pt"
+    resume = last.exists()
+    if not resume or int(load_checkpoint(last, stage.kind)["step"]) < cfg.steps:
+        run_stage(stage, data, out, cfg, resume=resume, **inputs)
+        if not last.exists():
+            raise RuntimeError(f"training {stage.name} in {out} finished without writing {last}")
+    return resolve_checkpoint(out, "best")
