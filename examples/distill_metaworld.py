@@ -42,6 +42,7 @@ from torchrl_frmd.actor import FRMDActor
 from torchrl_frmd.data.collect import collect_demos
 from torchrl_frmd.data.store import check_out_dir
 from torchrl_frmd.engine.state import check_run_dir
+from torchrl_frmd.interrupt import exit_code
 from torchrl_frmd.presets import DistillConfig, TeacherConfig
 from torchrl_frmd.report import (check_outputs, compare_policies, comparison_outputs, comparison_table,
                                  write_comparison)
@@ -160,4 +161,9 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except KeyboardInterrupt as stop:  # Ctrl-C or SIGTERM; a training stage saved its last.pt first
+        print(f"distill_metaworld: stopped ({stop or 'interrupted'}); run the same command again to continue",
+              file=sys.stderr)
+        sys.exit(exit_code())

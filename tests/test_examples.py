@@ -9,13 +9,19 @@ import sys
 
 import pytest
 
+from torchrl_frmd.checkpoint import load_checkpoint
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
-def _run(script: str, *args: str, timeout: float = 240) -> str:
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", RL_WARNINGS="0")
-    proc = subprocess.run([sys.executable, str(ROOT / "examples" / script), *args], cwd=ROOT, env=env,
+def _start(script: str, *args: str, timeout: float = 240, **env) -> subprocess.CompletedProcess:
+    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", RL_WARNINGS="0", **env)
+    return subprocess.run([sys.executable, str(ROOT / "examples" / script), *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout)
+
+
+def _run(script: str, *args: str, timeout: float = 240) -> str:
+    proc = _start(script, *args, timeout=timeout)
     assert proc.returncode == 0, f"{script} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
     return proc.stdout
 
@@ -46,6 +52,21 @@ def test_distill_metaworld_micro(tmp_path):
                  "--latency-iters", "3", "--max-steps", "12", "--no-plots")
     assert "reusing demos" in again and written
     assert {p: p.stat().st_mtime_ns for p in written} == written
+
+
+def test_distill_metaworld_stopped_mid_teacher_resumes_it(tmp_path):
+    """SIGTERM at the teacher's 12th step: one line and exit 143, last.pt at step 12; the same command then
+    resumes that run to its 20 steps (finish_stage) instead of distilling from the unfinished teacher."""
+    work = tmp_path / "mw"
+    args = ("--preset", "micro", "--episodes", "1", "--num-demos", "2", "--workdir", str(work), "--latency-iters",
+            "3", "--max-steps", "12", "--no-plots")
+    stopped = _start("distill_metaworld.py", *args, FRMD_TEST_SIGNAL="at=train-step@12 sig=SIGTERM")
+    assert stopped.returncode == 143, stopped.stderr[-2000:]
+    assert "Traceback" not in stopped.stderr and "run the same command again" in stopped.stderr
+    last = work / "teacher" / "checkpoints" / "last.pt"
+    assert load_checkpoint(last, "teacher")["step"] == 12 and not (work / "student").exists()
+    _run("distill_metaworld.py", *args)
+    assert load_checkpoint(last, "teacher")["step"] == 20  # the example's micro teacher budget (BUDGETS)
 
 
 def test_distill_maniskill_micro(tmp_path):
