@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import random
 import re
 import shutil
@@ -37,7 +36,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_frmd.checkpoint import atomic_write_text
-from torchrl_frmd.files import check_writable_arg, marker
+from torchrl_frmd.files import check_writable_arg, json_text, marker
 
 
 def import_renamed(tree: str, name: str = "torchrl_frmd_before"):
@@ -173,7 +172,7 @@ def main(argv=None) -> int:
         print(f"| frmd_1, composed sequential() (after) | - | {q['p50_ms']:.3f} / {q['p10_ms']:.3f} | "
               f"{q['ratio_median']:.3f} [{q['ratio_q25']:.3f}, {q['ratio_q75']:.3f}] |")
         if a.json:
-            atomic_write_text(a.json, json.dumps({**marker("evaluation"), "arch": arch, "iters": a.iters,
+            atomic_write_text(a.json, json_text({**marker("evaluation"), "arch": arch, "iters": a.iters,
                                                   "rows": rows}, indent=1))
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -319,7 +319,7 @@ def main(argv=None) -> int:
         print(json.dumps(worker(json.loads(a.worker))))
         return 0
     from torchrl_frmd.checkpoint import atomic_write_text  # here, not at the top: a worker sets its threads first
-    from torchrl_frmd.files import check_writable_arg
+    from torchrl_frmd.files import check_writable_arg, json_text
 
     if a.json:  # a new file (its list of results carries no marker to prove an older one is ours)
         check_writable_arg(p, a.json, "evaluation", hint="give a new file name for --json")
@@ -344,7 +344,7 @@ def main(argv=None) -> int:
         results.append(json.loads([ln for ln in proc.stdout.splitlines() if ln.startswith("{")][-1]))
         print(table(results[-1:], a.n_exec), flush=True)
     if a.json:
-        atomic_write_text(a.json, json.dumps(results, indent=1))
+        atomic_write_text(a.json, json_text(results, indent=1))
     return 0
 
 

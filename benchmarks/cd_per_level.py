@@ -18,7 +18,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 import sys
 
@@ -28,7 +27,7 @@ from torchrl_frmd import edm
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.data.dataset import DemoDataset
 from torchrl_frmd.evaluation import load_policy
-from torchrl_frmd.files import check_writable_arg, marker
+from torchrl_frmd.files import check_writable_arg, json_text, marker
 from torchrl_frmd.losses import consistency_grid
 from torchrl_frmd.networks import conditioned_denoiser
 
@@ -78,7 +77,7 @@ def main(argv=None) -> int:
                   flush=True)
     if a.out:
         table = {**marker("evaluation"), "teacher": a.teacher, "data": a.data, "windows": a.windows, "rows": rows}
-        atomic_write_text(a.out, json.dumps(table, indent=1))
+        atomic_write_text(a.out, json_text(table, indent=1))
     return 0
 
 

@@ -26,7 +26,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
@@ -38,7 +37,7 @@ from torchrl.envs.utils import ExplorationType
 from torchrl_frmd import metrics as M
 from torchrl_frmd.evaluation import evaluate, load_policy, wilson_interval
 from torchrl_frmd.checkpoint import atomic_write_text
-from torchrl_frmd.files import check_writable_arg, marker
+from torchrl_frmd.files import check_writable_arg, json_text, marker
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
 
@@ -147,7 +146,7 @@ def main(argv=None) -> int:
               f"{r['at_training_rate']['nonsmooth_robust']:.2f} | {r['at_training_rate']['ldlj']:.2f} |")
     if a.out:
         os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
-        atomic_write_text(a.out, json.dumps({**marker("evaluation"), "checkpoint": a.checkpoint, "task": a.task,
+        atomic_write_text(a.out, json_text({**marker("evaluation"), "checkpoint": a.checkpoint, "task": a.task,
                                              "rows": rows}, indent=1))
         print(f"wrote {a.out}")
     return 0

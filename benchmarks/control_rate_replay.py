@@ -31,7 +31,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -43,7 +42,7 @@ from torchrl_frmd import metrics as M
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.data.dataset import load_demos
 from torchrl_frmd.envs import make_env
-from torchrl_frmd.files import check_writable_arg, marker
+from torchrl_frmd.files import check_writable_arg, json_text, marker
 from torchrl_frmd.prodmp import ProDMPDecoder
 
 VARIANTS = ("20hz", "hold", "linear", "prodmp", "prodmp+vel")
@@ -148,7 +147,7 @@ def main(argv=None) -> int:
               f"{mean([r['ldlj_native'] for r in rs]):.2f} | {mean([r['nonsmooth_20hz'] for r in rs]):.2f} | "
               f"{mean([r['ldlj_20hz'] for r in rs]):.2f} |")
     if a.json:
-        atomic_write_text(a.json, json.dumps({**marker("evaluation"), "data": a.data, "task": task, "factor": k,
+        atomic_write_text(a.json, json_text({**marker("evaluation"), "data": a.data, "task": task, "factor": k,
                                               "rows": rows}, indent=1))
         print(f"wrote {a.json}")
     return 0

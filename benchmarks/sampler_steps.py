@@ -12,7 +12,6 @@ Usage::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import torch
@@ -20,7 +19,7 @@ from torchrl.envs.utils import ExplorationType
 
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.evaluation import evaluate, load_policy, wilson_interval
-from torchrl_frmd.files import check_writable_arg, marker
+from torchrl_frmd.files import check_writable_arg, json_text, marker
 from torchrl_frmd.tasks import validation_seeds
 
 SETTINGS = [("dpmpp_2m", 1), ("dpmpp_2m", 3), ("dpmpp_2m", 10), ("euler", 10), ("heun", 10)]
@@ -51,7 +50,7 @@ def main(argv=None) -> int:
             out[key] = [s, lo, hi]
             print(f"{key}: {s}/{len(seeds)} [{lo:.2f}, {hi:.2f}]", flush=True)
     if a.out:
-        atomic_write_text(a.out, json.dumps({**marker("evaluation"), **out}, indent=1))
+        atomic_write_text(a.out, json_text({**marker("evaluation"), **out}, indent=1))
     return 0
 
 

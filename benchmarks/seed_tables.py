@@ -29,7 +29,7 @@ import sys
 
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.evaluation import EvalResult, wilson_interval
-from torchrl_frmd.files import check_writable, marker, read_json_object
+from torchrl_frmd.files import check_writable, json_text, marker, read_json_object
 from torchrl_frmd.report import (SMOOTHNESS_RATIOS, smoothness_ratio, smoothness_stats, smoothness_table,
                                  success_table)
 from torchrl_frmd.tasks import task_slug
@@ -46,7 +46,7 @@ def summarize(results: list[pathlib.Path], out: pathlib.Path) -> list[pathlib.Pa
         check_writable(path, "report")
     out.mkdir(parents=True, exist_ok=True)
     for path, data in todo:
-        atomic_write_text(path, json.dumps(data, indent=1) + "\n")
+        atomic_write_text(path, json_text(data, indent=1) + "\n")
     return [p for p, _ in todo]
 
 

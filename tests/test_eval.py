@@ -11,9 +11,11 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
 
+from torchrl_frmd.engine.history import EvalHistory, read_eval_history
 from torchrl_frmd.evaluation import EvalResult, evaluate, wilson_interval
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.policy import ChunkPolicy
+from torchrl_frmd.report import write_json
 
 
 class ToyReach(EnvBase):
@@ -282,3 +284,26 @@ def test_loading_a_checkpoint_imports_no_training_stage(tmp_path):
     names, stage_modules = out.stdout.strip().splitlines()[-2:]
     assert names == "['MPDTeacher', 'FRMDActor', 'DiffusionPolicy']"
     assert stage_modules == "[]"
+
+
+def _refuse_bare_tokens(token):
+    raise AssertionError(f"a bare {token} token: not JSON (RFC 8259)")
+
+
+def test_result_files_are_strict_json_with_undefined_values_as_null(tmp_path):
+    """The LDLJ of a too-short path and the call-time quantiles of no call are NaN in memory; every JSON file the
+    project writes has ``null`` there, which any JSON reader parses, and reading it back keeps them undefined."""
+    ev = EvalResult("t", seeds=[0, 1], success=[True, False], lengths=[2, 9], first_success=[1, -1], paths=None,
+                    actions=[], call_times=[], n_exec=12, dt=0.1,
+                    metrics={"ldlj": [float("nan"), -3.0], "nonsmooth_robust": [1.0, float("inf")]})
+    path = ev.to_json(str(tmp_path / "eval.json"))
+    on_disk = json.loads(open(path).read(), parse_constant=_refuse_bare_tokens)
+    assert on_disk["metrics"]["ldlj"] == [None, -3.0] and on_disk["summary"]["call_ms"]["p50"] is None
+    back = EvalResult.from_json(path)
+    assert back.metric_summary()["ldlj/all"] == -3.0 and back.metric_summary()["nonsmooth_robust/all"] == 1.0
+    write_json(tmp_path / "report.json", {"p50": np.float32("nan"), "n": np.int64(3), "x": torch.tensor(0.5)})
+    assert json.loads((tmp_path / "report.json").read_text(), parse_constant=_refuse_bare_tokens) == {
+        "p50": None, "n": 3, "x": 0.5}
+    EvalHistory(tmp_path / "run").append({"step": 10, "success_rate": 0.5, "heldout_loss": float("nan")})
+    json.loads((tmp_path / "run" / "eval_history.jsonl").read_text(), parse_constant=_refuse_bare_tokens)
+    assert read_eval_history(tmp_path / "run")[0]["heldout_loss"] is None

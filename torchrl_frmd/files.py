@@ -36,6 +36,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
+import numbers
 import os
 import re
 import shutil
@@ -46,7 +48,7 @@ from typing import Callable
 
 __all__ = ["writer_tag", "writer_of", "pid_alive", "is_orphan", "is_mine", "remove_orphans", "describe_entries",
            "WRITTEN_BY", "CONTENTS", "LAYOUT", "marker", "read_json_object", "project_contents", "describe_path",
-           "check_writable", "check_writable_arg", "marker_comment", "figure_metadata", "png_text"]
+           "check_writable", "check_writable_arg", "marker_comment", "figure_metadata", "png_text", "json_text"]
 
 #: the ``"written_by"`` entry of every JSON file that marks what this project wrote
 WRITTEN_BY = "torchrl_frmd"
@@ -156,6 +158,39 @@ def describe_entries(path: str | os.PathLike, limit: int = 6) -> str:
 
 
 # ----------------------------------------------------------------------------------------- what we wrote
+def json_text(obj, **kwargs) -> str:
+    """``obj`` as strict JSON text (``json.dumps`` keywords pass through): every non-finite float becomes ``null``.
+
+    Python's ``json`` writes NaN and infinities as the bare tokens ``NaN`` / ``Infinity``, which RFC 8259 does not
+    have and other JSON readers (``jq``, browsers, most languages) refuse. An undefined value -- the LDLJ of a path
+    under five samples, the quantiles of no policy call -- is written ``null``, which every reader of this project
+    already takes as missing. Scalars of numpy or torch are written as the numbers they hold.
+
+    Examples:
+        >>> json_text({"ldlj": [float("nan"), -3.5], "p50": float("inf"), "n": 2})
+        '{"ldlj": [null, -3.5], "p50": null, "n": 2}'
+    """
+    return json.dumps(_finite_or_null(obj), allow_nan=False, **kwargs)
+
+
+def _finite_or_null(x):
+    if x is None or isinstance(x, (bool, int, str)):
+        return x
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite_or_null(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite_or_null(v) for v in x]
+    if isinstance(x, numbers.Integral):
+        return int(x)
+    if callable(getattr(x, "item", None)) and getattr(x, "shape", None) == ():  # a numpy or torch scalar
+        return _finite_or_null(x.item())
+    if isinstance(x, numbers.Real):
+        return _finite_or_null(float(x))
+    return x  # json.dumps names what it cannot write
+
+
 def marker(contents: str) -> dict:
     """The entries that mark a JSON file (or the directory it describes) as written by this project.
 

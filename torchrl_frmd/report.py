@@ -26,7 +26,7 @@ from torchrl_frmd import metrics as M
 from torchrl_frmd import plots
 from torchrl_frmd.bench import example_input, time_policy
 from torchrl_frmd.checkpoint import atomic_write_text
-from torchrl_frmd.files import check_writable, describe_entries, marker, marker_comment
+from torchrl_frmd.files import check_writable, describe_entries, json_text, marker, marker_comment
 from torchrl_frmd.evaluation import evaluate
 from torchrl_frmd.evaluation.results import EvalResult, wilson_interval
 from torchrl_frmd.tasks import task_slug
@@ -46,8 +46,8 @@ LABELS = {"teacher": "MPD teacher", "teacher-1": "teacher, 1 step", "frmd": "FRM
 
 
 def write_json(path: pathlib.Path, data) -> None:
-    """``data`` as indented JSON at ``path``, atomically."""
-    atomic_write_text(str(path), json.dumps(data, indent=1, default=float))
+    """``data`` as indented strict JSON at ``path`` (:func:`~torchrl_frmd.files.json_text`), atomically."""
+    atomic_write_text(str(path), json_text(data, indent=1))
 
 
 def check_outputs(outputs: dict) -> None:
@@ -257,7 +257,7 @@ def latency_table(results: Sequence[dict]) -> str:
             tr = lat.get("teacher", {}).get("p50_ms", float("nan")) / s["p50_ms"]
             dr = lat.get("dp", {}).get("p50_ms", float("nan")) / s["p50_ms"]
             inloop = [v["call_ms"]["p50"] for v in r["methods"].get(m, {}).values()]
-            il = f"{inloop[0]:.2f}" if inloop else "n/a"
+            il = f"{inloop[0]:.2f}" if inloop and inloop[0] is not None else "n/a"  # null: no call was timed
             lines.append(f"| {r['task']} | {_label(results, m)} | {s.get('nfe')} | {flops} | {s['p50_ms']:.2f} | "
                          f"{s['p90_ms']:.2f} | {s['p99_ms']:.2f} | {s['per_step_ms']['p50']:.3f} | {tr:.1f}× | "
                          f"{dr:.1f}× | {il} |")

@@ -23,7 +23,6 @@ Anything else is refused, naming what is there (a training run directory: its ow
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 import shutil
 import sys
@@ -34,8 +33,8 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_frmd.checkpoint import is_run_dir
-from torchrl_frmd.files import (describe_entries, is_mine, is_orphan, marker, project_contents, read_json_object,
-                                writer_of, writer_tag)
+from torchrl_frmd.files import (describe_entries, is_mine, is_orphan, json_text, marker, project_contents,
+                                read_json_object, writer_of, writer_tag)
 from torchrl_frmd.normalize import Normalizer
 
 __all__ = ["FORMAT_VERSION", "DATASET_ENTRIES", "episodes_to_tensordict", "content_checksum", "file_checksums",
@@ -144,7 +143,7 @@ def write_dataset(out_dir: str | Path, data: TensorDict, metadata: dict, *, over
         meta["checksum"] = {"algorithm": "sha256", "data": content_checksum(tmp / "data"),
                             "files": file_checksums(tmp / "data")}
         with open(tmp / "metadata.json", "w") as f:
-            json.dump(meta, f, indent=1)
+            f.write(json_text(meta, indent=1))
             f.flush()
             os.fsync(f.fileno())
         check_out_dir(out_dir, overwrite)  # again: a collection takes long, the directory may have changed

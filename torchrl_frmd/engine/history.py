@@ -30,6 +30,7 @@ import pathlib
 from typing import Any
 
 from torchrl_frmd.checkpoint import atomic_write_text
+from torchrl_frmd.files import json_text
 
 __all__ = ["EVAL_HISTORY", "LOG_MARK", "EvalHistory", "read_eval_history", "learning_curve", "ScalarLog",
            "make_logger"]
@@ -52,14 +53,14 @@ class EvalHistory:
         a torn last line that would stop a resume. A history holds one line per evaluation: tens of lines."""
         self.path.parent.mkdir(parents=True, exist_ok=True)
         before = self.path.read_text() if self.path.exists() else ""
-        atomic_write_text(self.path, before + json.dumps(record) + "\n")
+        atomic_write_text(self.path, before + json_text(record) + "\n")
 
     def truncate(self, step: int) -> None:
         """Drop the records of evaluations after ``step`` (``step < 0``: all of them)."""
         if not self.path.exists():
             return
         keep = [r for r in read_eval_history(self.path.parent) if int(r["step"]) <= step]
-        atomic_write_text(self.path, "".join(json.dumps(r) + "\n" for r in keep))
+        atomic_write_text(self.path, "".join(json_text(r) + "\n" for r in keep))
 
 
 def read_eval_history(run_dir: str | os.PathLike) -> list[dict]:
@@ -106,7 +107,7 @@ class ScalarLog:
             self.logger.log_scalar(name, float(value), step=int(step))
         self.marks[group] = int(step)
         if self.path is not None:
-            atomic_write_text(self.path, json.dumps(self.marks))
+            atomic_write_text(self.path, json_text(self.marks))
 
 
 def make_logger(cfg, run_dir: pathlib.Path, *, log_hparams: bool):

@@ -75,7 +75,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import os
 import pathlib
 import random
@@ -95,7 +94,7 @@ from torchrl_frmd.engine.distributed import (allreduce_grads, broadcast_from_ran
                                              resolve_device)
 from torchrl_frmd.engine.history import EvalHistory, ScalarLog, make_logger
 from torchrl_frmd.engine.optim import make_ema, optimizer_groups, update_ema, warmup_cosine_schedule
-from torchrl_frmd.files import marker, remove_orphans, writer_of
+from torchrl_frmd.files import json_text, marker, remove_orphans, writer_of
 from torchrl_frmd.interrupt import signal_point, sigint_guard
 from torchrl_frmd.losses import optimised_loss
 from torchrl_frmd.presets import TrainConfig, check_finite_config
@@ -277,7 +276,7 @@ class Engine:
         if self.dist.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             self._remove_orphans()
-            atomic_write_text(self.run_dir / "config.json", json.dumps(
+            atomic_write_text(self.run_dir / "config.json", json_text(
                 {**marker("run"), "kind": self.kind, "config_class": type(cfg).__name__, **dataclasses.asdict(cfg)},
                 indent=2))
             self.history.truncate(self.step if resume else -1)  # evaluations after the checkpoint run again

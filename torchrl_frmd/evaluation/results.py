@@ -14,7 +14,7 @@ from tensordict import TensorDict
 
 from torchrl_frmd import metrics as M
 from torchrl_frmd.checkpoint import atomic_write_text
-from torchrl_frmd.files import check_writable, marker
+from torchrl_frmd.files import check_writable, json_text, marker
 
 __all__ = ["EvalResult", "wilson_interval", "EVAL_FORMAT_VERSION"]
 
@@ -182,7 +182,7 @@ class EvalResult:
         """Write :meth:`to_dict` as JSON atomically (temp file + ``os.replace``); returns ``path``. A
         ``FileExistsError`` when ``path`` holds anything else than an evaluation result (``files.check_writable``)."""
         check_writable(path, "evaluation")
-        atomic_write_text(path, json.dumps(self.to_dict()))
+        atomic_write_text(path, json_text(self.to_dict()))
         return path
 
     @classmethod
