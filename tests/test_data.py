@@ -203,6 +203,16 @@ def test_corrupt_checksum_names_file(mw_dir, tmp_path):
         DemoDataset(bad)
 
 
+def test_a_dataset_without_its_checksum_is_named_so_not_called_corrupt(mw_dir, tmp_path):
+    bare = _copy(mw_dir, tmp_path / "bare")
+    meta = json.loads((bare / "metadata.json").read_text())
+    del meta["checksum"]
+    (bare / "metadata.json").write_text(json.dumps(meta))
+    with pytest.raises(DatasetError, match=r"metadata.json has no content checksum.*verify=False"):
+        DemoDataset(bare)
+    assert len(DemoDataset(bare, verify=False)) > 0  # the escape hatch the message names
+
+
 def test_wrong_format_version(mw_dir, tmp_path):
     bad = _copy(mw_dir, tmp_path / "old")
     meta = json.loads((bad / "metadata.json").read_text())

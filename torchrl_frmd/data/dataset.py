@@ -103,6 +103,10 @@ def load_demos(path: str | Path, *, verify: bool = True) -> tuple[TensorDict, di
         raise DatasetError(f"{data_dir} is missing (partial dataset)")
     if verify:
         expected = meta.get("checksum") if isinstance(meta.get("checksum"), dict) else {}
+        if not isinstance(expected.get("data"), str):  # nothing to verify against: say so, not "mismatch"
+            raise DatasetError(f"{meta_file} has no content checksum ('checksum': {{'data': ...}}), so the files "
+                               "cannot be verified: re-collect the dataset (`frmd collect`), or load it with "
+                               "DemoDataset(..., verify=False) if you trust its files")
         if content_checksum(data_dir) != expected.get("data"):
             files = file_checksums(data_dir)
             known = expected.get("files", {})
