@@ -74,4 +74,4 @@ row h6        "$P" --horizon 6 --num-basis 6   # 6-step chunks, all executed: re
 row mp_ee     "$EE"                            # the same demos in pd_ee_pose (7-D absolute poses)
 row d256      "$P" --d-model 256               # width: 256 (4.26 M parameters against 1.08 M, 2.4x the s/step)
 
-python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/lr1e-4 "$RUNS"/batch256 "$RUNS"/h6 "$RUNS"/mp_ee "$RUNS"/d256
+python "$(dirname "$0")/summarize_runs.py" "$RUNS"/base "$RUNS"/lr1e-4 "$RUNS"/batch256 "$RUNS"/h6 "$RUNS"/mp_ee "$RUNS"/d256

@@ -46,5 +46,5 @@ row steps6k   64 --steps 6000           # budget: twice the steps (the cosine sc
 row noaug     64 --crop-pad 0           # augmentation: no random shifts
 row base_s1   64 --seed 1               # the baseline's second training seed
 
-python benchmarks/summarize_runs.py "$RUNS"/base "$RUNS"/px84 "$RUNS"/width32 "$RUNS"/steps6k "$RUNS"/noaug \
+python "$(dirname "$0")/summarize_runs.py" "$RUNS"/base "$RUNS"/px84 "$RUNS"/width32 "$RUNS"/steps6k "$RUNS"/noaug \
   "$RUNS"/base_s1

@@ -34,6 +34,6 @@ row D_tail10   tail10_dial-turn                                # demos recorded 
 row P_enc      $P
 row P_mpd01    $P --backbone transformer --dropout-attn 0.1
 
-python benchmarks/summarize_runs.py "$RUNS"/D_* "$RUNS"/P_*
+python "$(dirname "$0")/summarize_runs.py" "$RUNS"/D_* "$RUNS"/P_*
 # evaluation-only rows (sampler steps, zero vs sampled initial latent) on the baseline's best.pt:
 #   frmd evaluate RUNS/D_enc/checkpoints/best.pt --split validation --episodes 40 [--num-steps 1] [--exploration random]
