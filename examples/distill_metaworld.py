@@ -42,7 +42,7 @@ from torchrl_frmd.actor import FRMDActor
 from torchrl_frmd.data.collect import collect_demos
 from torchrl_frmd.data.store import check_out_dir
 from torchrl_frmd.engine.state import check_run_dir
-from torchrl_frmd.interrupt import exit_code
+from torchrl_frmd.interrupt import run_script
 from torchrl_frmd.presets import DistillConfig, TeacherConfig
 from torchrl_frmd.report import (check_outputs, compare_policies, comparison_outputs, comparison_table,
                                  write_comparison)
@@ -160,10 +160,5 @@ def main(argv=None) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except KeyboardInterrupt as stop:  # Ctrl-C or SIGTERM; a training stage saved its last.pt first
-        print(f"distill_metaworld: stopped ({stop or 'interrupted'}); run the same command again to continue",
-              file=sys.stderr)
-        sys.exit(exit_code())
+if __name__ == "__main__":  # Ctrl-C / SIGTERM: one line, 130 / 143; the same command then continues
+    sys.exit(run_script(main, "distill_metaworld"))

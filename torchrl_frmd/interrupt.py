@@ -67,10 +67,10 @@ import os
 import signal
 import sys
 import threading
-from typing import Iterator
+from typing import Callable, Iterator
 
 __all__ = ["SIGNALS", "InterruptGuard", "sigint_guard", "command_guard", "requested", "exit_code", "signal_name",
-           "children_ignore_sigint", "signal_point"]
+           "children_ignore_sigint", "signal_point", "run_script"]
 
 #: the signals a guard handles
 SIGNALS = (signal.SIGINT, signal.SIGTERM)
@@ -217,6 +217,20 @@ def requested() -> bool:
 def exit_code() -> int:
     """130 or 143: the exit code for the last signal any guard of this process received (130 when none came)."""
     return 128 + int(_LAST_SIGNAL or signal.SIGINT)
+
+
+def run_script(main: Callable[[], int], prog: str) -> int:
+    """``main()``'s exit code; after Ctrl-C or SIGTERM instead one line on stderr and 130 / 143, no traceback.
+
+    For scripts (the examples) whose training stages save ``last.pt`` when a signal stops them
+    (:class:`~torchrl_frmd.engine.TrainingInterrupted`) and resume it when started again, so the line says to run
+    the same command again.
+    """
+    try:
+        return main()
+    except KeyboardInterrupt as stop:
+        print(f"{prog}: stopped ({stop or 'interrupted'}); run the same command again to continue", file=sys.stderr)
+        return exit_code()
 
 
 def signal_name() -> str:
