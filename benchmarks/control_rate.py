@@ -7,7 +7,8 @@ one checkpoint out at each factor on the same test seeds and prints success and 
 
 Smoothness is measured on the end-effector path: the robust non-smooth count and the LDLJ
 (``docs/protocol.md`` §Smoothness) at the rate the env ran, and again on the path sampled every k-th step
-(the training rate), so that the two rows are also compared at one sampling rate.
+(the training rate), so that the two rows are also compared at one sampling rate; each over all episodes and over
+the successful ones alone.
 
 ``--init-velocity period`` tests the closed-loop candidate of ``docs/results.md`` (§where the roughness comes
 from): an upsampled policy's ProDMP initial velocity is by default the difference of its last two executed actions,
@@ -104,17 +105,25 @@ def run(checkpoint: str, task: str, factors, episodes: int, split: str, explorat
         res = evaluate(policy, task, seeds=seeds, control_upsample=k, exploration_type=mode, progress=False)
         wall = time.perf_counter() - t0
         n, s = res.num_episodes, sum(bool(x) for x in res.success)
+        won = [p for p, ok in zip(res.paths, res.success) if ok]
         lo, hi = wilson_interval(s, n)
         row = {"factor": k, "control_hz": round(k / spec.dt), "episodes": n, "successes": s,
                "success_rate": s / n, "ci95": [lo, hi], "mean_length_s": sum(res.lengths) / n * spec.dt / k,
                "native": _smoothness(res.paths, spec.dt / k),
                "at_training_rate": _smoothness(res.paths, spec.dt / k, k),
+               # the same on the successful episodes alone: a failed episode jitters in place, whatever the rate
+               "native_success": _smoothness(won, spec.dt / k),
+               "at_training_rate_success": _smoothness(won, spec.dt / k, k),
                "policy": type(policy).__name__, "init_velocity": init_velocity, "wall_s": wall}
         rows.append(row)
+        won_n, won_k = row["native_success"], row["at_training_rate_success"]
         print(f"k={k} ({row['control_hz']} Hz): success {s}/{n} [{lo:.2f}, {hi:.2f}], "
               f"non-smooth {row['native']['nonsmooth_robust']:.2f} (at {round(1 / spec.dt)} Hz sampling "
               f"{row['at_training_rate']['nonsmooth_robust']:.2f}), LDLJ {row['native']['ldlj']:.2f} "
-              f"({row['at_training_rate']['ldlj']:.2f}), {wall:.0f} s", flush=True)
+              f"({row['at_training_rate']['ldlj']:.2f}); successful episodes: non-smooth "
+              f"{won_n['nonsmooth_robust']:.2f} ({won_k['nonsmooth_robust']:.2f}), LDLJ {won_n['ldlj']:.2f} "
+              f"({won_k['ldlj']:.2f}), {wall:.0f} s",
+              flush=True)
     return rows
 
 

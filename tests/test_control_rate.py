@@ -48,6 +48,8 @@ def test_control_rate_runs_each_factor_at_its_own_rate(monkeypatch):
         assert r["episodes"] == 1 and 0 <= r["success_rate"] <= 1
         # the same seconds at either rate: the episode limit scales with the factor
         assert 0 < r["mean_length_s"] <= limit * get_task(TASK).dt + 1e-9
+        # smoothness over all episodes and over the successful ones (NaN when none succeeded)
+        assert set(r["native_success"]) == set(r["native"]) == {"nonsmooth_robust", "ldlj"}
 
 
 def test_velocity_over_period_takes_the_velocity_over_one_training_period():
