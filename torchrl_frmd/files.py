@@ -186,9 +186,10 @@ def _finite_or_null(x):
         return int(x)
     if callable(getattr(x, "item", None)) and getattr(x, "shape", None) == ():  # a numpy or torch scalar
         return _finite_or_null(x.item())
-    if isinstance(x, numbers.Real):
+    try:  # anything else that converts to a float (a one-element array, a Fraction), as default=float did
         return _finite_or_null(float(x))
-    return x  # json.dumps names what it cannot write
+    except (TypeError, ValueError):
+        return x  # json.dumps names what it cannot write
 
 
 def marker(contents: str) -> dict:

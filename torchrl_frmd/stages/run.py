@@ -20,7 +20,7 @@ import pathlib
 
 import torch
 
-from torchrl_frmd.checkpoint import load_checkpoint, resolve_checkpoint
+from torchrl_frmd.checkpoint import CHECKPOINT_DIR, load_checkpoint, resolve_checkpoint
 from torchrl_frmd.data.augment import RandomShift
 from torchrl_frmd.data.dataset import DemoDataset
 from torchrl_frmd.data.info import DatasetInfo
@@ -102,6 +102,11 @@ def _resolve(stage: Stage | str) -> Stage:
     return stage if isinstance(stage, Stage) else get_stage(stage)
 
 
+def _resolve_config(stage: Stage, cfg: TrainConfig | str | None) -> TrainConfig:
+    """The stage's config: ``cfg`` itself, or the preset it names (default ``"cpu-small"``)."""
+    return stage.preset(cfg or "cpu-small") if cfg is None or isinstance(cfg, str) else cfg
+
+
 def _check_inputs(stage: Stage, cfg: TrainConfig, inputs: dict) -> None:
     if not isinstance(cfg, stage.config):
         raise TypeError(f"stage {stage.name!r} trains from a {stage.config.__name__}, got a {type(cfg).__name__}")
@@ -136,8 +141,7 @@ def build_engine(stage: Stage | str, data: str | os.PathLike, out: str | os.Path
         BatchTooLargeError: ``allow_large_batch=False`` and ``cfg.batch_size`` exceeds this rank's windows.
     """
     stage = _resolve(stage)
-    if cfg is None or isinstance(cfg, str):
-        cfg = stage.preset(cfg or "cpu-small")
+    cfg = _resolve_config(stage, cfg)
     check_finite_config(cfg)
     _check_inputs(stage, cfg, inputs)
     check_run_dir(out, data)  # before any work: a new directory or a run this project wrote, never the dataset
@@ -216,9 +220,8 @@ def finish_stage(stage: Stage | str, data: str | os.PathLike, out: str | os.Path
         RuntimeError: training returned without writing ``last.pt``.
     """
     stage = _resolve(stage)
-    if cfg is None or isinstance(cfg, str):
-        cfg = stage.preset(cfg or "cpu-small")
-    last = pathlib.Path(out) / "checkpoints" / "last.pt"
+    cfg = _resolve_config(stage, cfg)
+    last = pathlib.Path(out) / CHECKPOINT_DIR / "last.pt"
     resume = last.exists()
     if not resume or int(load_checkpoint(last, stage.kind)["step"]) < cfg.steps:
         run_stage(stage, data, out, cfg, resume=resume, **inputs)
