@@ -146,6 +146,14 @@ def test_from_tensordict_refuses_bad_facts(tmp_path):
     assert DemoDataset.from_tensordict(proprio, task="metaworld/reach-v3", obs_mode="proprio").num_episodes == 2
     with pytest.raises(TypeError, match="fact source=.*cannot be stored in metadata.json"):
         DemoDataset.from_tensordict(steps, task="toy/line", dt=0.1, source=object())
+    # a typo is refused before anything is read or written, named with its closest match, not kept as a fact
+    with pytest.raises(TypeError, match=r"\['bacth_size'\] \(did you mean 'batch_size'"):
+        DemoDataset.from_tensordict(steps, task="toy/line", dt=0.1, bacth_size=4, out=tmp_path / "typo")
+    with pytest.raises(TypeError, match=r"\['contol_mode'\] \(did you mean 'control_mode'"):
+        DemoDataset.from_tensordict(mw, task="metaworld/reach-v3", contol_mode="pd_ee_pose")
+    assert not (tmp_path / "typo").exists()
+    own = DemoDataset.from_tensordict(steps, task="toy/line", dt=0.1, source={"lab": "mine", "operator": 3})
+    assert own.metadata["source"] == {"lab": "mine", "operator": 3}
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep")
     with pytest.raises(FileExistsError, match="not a dataset written by torchrl_frmd"):

@@ -37,7 +37,7 @@ from torchrl_frmd import keys as K
 from torchrl_frmd.checkpoint import CHECKPOINT_DIR, is_run_dir
 from torchrl_frmd.data.store import FORMAT_VERSION, content_checksum, file_checksums, table_metadata, write_dataset
 from torchrl_frmd.data.info import DatasetInfo
-from torchrl_frmd.data.steps import steps_metadata, steps_to_table, task_mismatches
+from torchrl_frmd.data.steps import check_fact_names, steps_metadata, steps_to_table, task_mismatches
 from torchrl_frmd.files import describe_entries, describe_path, project_contents
 from torchrl_frmd.normalize import Normalizer, init_conditions
 from torchrl_frmd.prodmp import ProDMPDecoder
@@ -337,11 +337,12 @@ class DemoDataset(BaseDatasetExperienceReplay):
             task: task id; a registered one gives dt and the task facts, any other needs ``dt=``.
             out: dataset directory to write, or ``None`` (in memory).
             kwargs: the window and sampler arguments of :class:`DemoDataset` (``batch_size``, ``horizon``,
-                ``frame_stack``, ``seed``, ...); every other keyword is a metadata fact (``dt=``, ``source=``,
-                ``expert=``, ...; :func:`~torchrl_frmd.data.steps.steps_metadata`).
+                ``frame_stack``, ``seed``, ...) or metadata facts (``dt=``, ``source=``, ``expert=``, ...;
+                :data:`~torchrl_frmd.data.steps.GIVEN_FACTS`); any other name is a ``TypeError``.
 
         Raises:
             ValueError: steps or facts that cannot make a dataset (the message names the key).
+            TypeError: a keyword that is neither (a typo: named, with its closest match).
             FileExistsError: ``out`` cannot receive a dataset (``frmd collect``'s rules).
 
         Examples:
@@ -351,6 +352,7 @@ class DemoDataset(BaseDatasetExperienceReplay):
             >>> ds.sample()["action_chunk"].shape, ds.num_episodes, ds.root
             (torch.Size([4, 12, 2]), 2, None)
         """
+        check_fact_names(kwargs, also=_WINDOW_ARGS, where="DemoDataset.from_tensordict")  # a typo is no fact
         window_kw = {k: kwargs.pop(k) for k in _WINDOW_ARGS & set(kwargs)}
         table, ignored = steps_to_table(steps)
         meta = table_metadata(table, steps_metadata(table, task, kwargs, ignored=ignored))

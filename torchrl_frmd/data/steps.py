@@ -17,6 +17,7 @@ else (rewards, TorchRL's own ``"done"``/``"step_count"``, ...) is left out and l
 from __future__ import annotations
 
 import datetime
+import difflib
 import json
 import math
 
@@ -27,7 +28,8 @@ from torchrl_frmd.data.store import package_versions
 from torchrl_frmd.keys import is_proprio, parse_obs_mode
 from torchrl_frmd.tasks import EVAL_SEED_BASE, get_task
 
-__all__ = ["steps_to_table", "steps_metadata", "task_mismatches", "DERIVED_FACTS"]
+__all__ = ["steps_to_table", "steps_metadata", "task_mismatches", "DERIVED_FACTS", "GIVEN_FACTS",
+           "check_fact_names"]
 
 #: column order of the table (that of ``store.episodes_to_tensordict``, so the memmap files are the same)
 _COLUMNS = ("action", "ee_pos", "episode", "step", "episode_seed", "is_init", ("next", "ee_pos"),
@@ -39,6 +41,29 @@ _EPISODE_KEYS = ("episode", ("collector", "traj_ids"))
 #: metadata entries the table fixes; a fact may not override them
 DERIVED_FACTS = ("action_dim", "checksum", "contents", "episode_lengths", "format_version", "normalizer",
                  "num_episodes", "num_steps", "obs_dim", "obs_keys", "shapes", "written_by")
+#: the facts a caller may give :func:`steps_metadata` (those of ``frmd collect`` the steps cannot tell, and
+#: ``source``, a JSON object of the caller's own facts); any other name is refused, so that a typo
+#: (``contol_mode=``) is an error rather than a fact nobody reads
+GIVEN_FACTS = ("camera", "collection", "complete", "control_mode", "dt", "expert", "expert_success_rate",
+               "extra_steps", "image_size", "interrupted", "max_steps", "name", "num_requested", "obs_mode",
+               "recorded_obs", "seeds", "simulator", "source", "task", "tier", "versions")
+
+
+def check_fact_names(names, *, also=(), where: str = "steps_metadata") -> None:
+    """Refuse names outside :data:`GIVEN_FACTS`, :data:`DERIVED_FACTS` and ``also`` (a caller's own keywords).
+
+    Raises:
+        TypeError: naming each unknown name, with its closest match among the names taken.
+    """
+    taken = [*GIVEN_FACTS, *also]
+    unknown = sorted(set(names) - set(taken) - set(DERIVED_FACTS))
+    if not unknown:
+        return
+    near = {n: difflib.get_close_matches(n, taken, n=1) for n in unknown}
+    hint = "".join(f" (did you mean {m[0]!r} for {n!r}?)" for n, m in near.items() if m)
+    own = f"the keywords {sorted(also)} and " if also else ""
+    raise TypeError(f"{where}: unknown keyword(s) {unknown}{hint}; it takes {own}the metadata facts "
+                    f"{list(GIVEN_FACTS)} (facts of your own go in source={{...}})")
 
 
 def _name(key) -> str:
@@ -212,17 +237,20 @@ def steps_metadata(table: TensorDict, task: str, facts: dict, *, ignored: list[s
     A registered task (``metaworld/...``, ``maniskill/...``) gives simulator, name, tier, dt, max_steps and
     control mode; any other id (``"minari/door-human"``) needs ``dt``. The collection facts the steps cannot tell
     (expert, seeds tried, wall time, ...) are ``None`` unless given. ``facts`` override every entry except
-    :data:`DERIVED_FACTS`; ``source`` (where the data came from) and any other fact are added as given.
+    :data:`DERIVED_FACTS`; ``source`` (where the data came from, any JSON object) is added as given. The names
+    a caller may give are :data:`GIVEN_FACTS`.
 
     Raises:
         ValueError: a fact in :data:`DERIVED_FACTS`, an unregistered task without ``dt``, a ``dt`` that is not a
             finite number > 0, a bad ``obs_mode``, or steps whose sizes (or ``dt``) are not the registered task's.
-        TypeError: a fact that JSON cannot store.
+        TypeError: a fact that JSON cannot store, or a name outside :data:`GIVEN_FACTS` and
+            :data:`DERIVED_FACTS` (a typo, named with its closest match).
     """
-    facts = {k: _json_fact(k, v) for k, v in facts.items()}
     fixed = sorted(set(DERIVED_FACTS) & set(facts))
     if fixed:
         raise ValueError(f"facts {fixed} are determined by the steps themselves and cannot be given")
+    check_fact_names(facts)
+    facts = {k: _json_fact(k, v) for k, v in facts.items()}
     namespace = task.split("/", 1)[0].lower() if "/" in task else None
     spec = None
     if namespace in (None, "metaworld", "maniskill"):
