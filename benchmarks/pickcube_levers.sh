@@ -42,14 +42,17 @@ converted() {  # controller -> dataset of ManiSkill's motion-planning demos repl
         rm -rf "${mp:?}/PickCube-v1"  # the motion planner's own output tree, nothing else in the directory
       fi
       mkdir -p "$mp" && touch "$mp/.pickcube_levers"
+      # (a command before && is exempt from set -e: each failure is stopped here by name)
       python -m mani_skill.examples.motionplanning.panda.run -e PickCube-v1 -n 100 --only-count-success -b cpu \
-        --record-dir "$mp" --traj-name mp >&2 && touch "$mp/DONE"
+        --record-dir "$mp" --traj-name mp >&2 || { echo "pickcube_levers: the motion planner failed" >&2; exit 1; }
+      touch "$mp/DONE"
     fi
     h5=$mp/PickCube-v1/motionplanning/mp.h5
     # the replay writes its .h5 as it starts: only a finished replay (its marker) is imported
     if [[ ! -f $mp/$mode.DONE ]]; then
       python -m mani_skill.trajectory.replay_trajectory --traj-path "$h5" -o state -c "$mode" --save-traj \
-        -b physx_cpu >&2 && touch "$mp/$mode.DONE"
+        -b physx_cpu >&2 || { echo "pickcube_levers: replay_trajectory -c $mode failed" >&2; exit 1; }
+      touch "$mp/$mode.DONE"
     fi
     frmd import-demos maniskill "${h5%.h5}.state.$mode.physx_cpu.h5" --out "$dir" >&2
   fi

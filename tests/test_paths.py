@@ -544,6 +544,24 @@ def test_the_benchmark_scripts_delete_nothing_of_the_users(tmp_path, script):
     assert keep.read_text() == "keep"
 
 
+def test_pickcube_levers_stops_at_a_failed_motion_planner_by_name(tmp_path):
+    import subprocess
+
+    fake = tmp_path / "bin"  # a python that fails: the planner's failure must stop the script, not the import after it
+    fake.mkdir()
+    for name in ("python", "frmd"):
+        (fake / name).write_text("#!/bin/sh\nexit 1\n")
+        (fake / name).chmod(0o755)
+    data = tmp_path / "PD"
+    (data / "maniskill_PickCube-v1").mkdir(parents=True)
+    (data / "maniskill_PickCube-v1" / "metadata.json").write_text("{}")
+    root = Path(__file__).parents[1] / "benchmarks" / "pickcube_levers.sh"
+    proc = subprocess.run(["bash", str(root), str(data), str(tmp_path / "R")], capture_output=True, text=True,
+                          env={**os.environ, "PATH": f"{fake}:{os.environ['PATH']}"}, timeout=60)
+    assert proc.returncode == 1 and "the motion planner failed" in proc.stderr
+    assert not (data / "mp_PickCube_h5" / "DONE").exists()  # a rerun generates the demos again
+
+
 # ------------------------------------------------------------- bad input, round 3 (the input audit)
 @pytest.mark.parametrize("flags, message", [
     (["--episodes", "0"], "episodes must be >= 1"),
