@@ -17,11 +17,21 @@ average over one training period). With ``period`` the velocity is taken over th
 ``(a_(t-1) - a_(t-1-k)) / dt``, from the policy's own previous chunk (:func:`velocity_over_period`); at k = 1 the two
 are the same.
 
+``--last-interval hold`` tests the next candidate (the tracking lag at a replan): at 20 Hz the controller holds
+each target for k physics substeps, so when the policy reads the arm's joint positions the arm has settled toward
+its last target; at k times the rate the target moves every substep and the arm is still chasing it. With
+``hold`` the last k fine targets of each upsampled chunk are set to the chunk's final target
+(:func:`hold_last_interval`), which recreates the 20 Hz condition at the replan and changes nothing else (the same
+number of steps per chunk). Every row also reports the tracking lag the policy replans from,
+``||a_(t-1) - q_t||`` over the arm's joints (:func:`record_tracking_lag`), to compare with the demos'
+(``--demos DIR``: the same quantity at every demo step).
+
 Usage::
 
     python benchmarks/control_rate.py RUN_DIR --task maniskill/PushCube-v1 --factors 1 5 --episodes 40 \\
         --out results/control_rate.json
     python benchmarks/control_rate.py RUN_DIR --factors 5 --init-velocity period    # the closed-loop check
+    python benchmarks/control_rate.py RUN_DIR --factors 1 5 --last-interval hold --demos DATA_DIR   # the lag check
 """
 
 from __future__ import annotations
@@ -38,6 +48,7 @@ from torchrl.envs.utils import ExplorationType
 from torchrl_frmd import metrics as M
 from torchrl_frmd.evaluation import evaluate, load_policy, wilson_interval
 from torchrl_frmd.checkpoint import atomic_write_text
+from torchrl_frmd.data.dataset import DemoDataset
 from torchrl_frmd.files import check_writable_arg, json_text, marker
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
@@ -88,8 +99,62 @@ def velocity_over_period(policy):
     return policy
 
 
+def hold_last_interval(policy):
+    """Make an upsampled ``policy`` (upsample k) command the last training interval of each chunk as a hold.
+
+    The last k fine positions of the chunk (the path from the 11th to the 12th training-rate target) become the
+    chunk's final target, so that, as at the training rate, the arm follows a held target for k substeps before
+    the next observation. At k = 1 nothing changes. Returns the policy, patched in place (a benchmark device).
+    """
+    k, original = int(policy.upsample), policy.chunk_from_raw
+
+    def chunk_from_raw(obs, pix, prev, num_prev, is_init=None):
+        chunk, params, obs_n = original(obs, pix, prev, num_prev, is_init)
+        if k > 1:
+            chunk = torch.cat([chunk[:, :-k], chunk[:, -1:].expand(-1, k, -1)], dim=1)
+        return chunk, params, obs_n
+
+    policy.chunk_from_raw = chunk_from_raw
+    return policy
+
+
+def record_tracking_lag(policy, dims: int) -> list[float]:
+    """Record, at every call of ``policy`` inside an episode, ``||a_(t-1) - q_t||`` over the first ``dims`` entries.
+
+    ``a_(t-1)`` is the last executed action (``pd_joint_pos``: the arm's joint targets) and ``q_t`` the first
+    ``dims`` entries of the newest raw observation (ManiSkill's state observation starts with the joint
+    positions). Returns the list the values are appended to; the policy is patched in place.
+    """
+    lags, original = [], policy.chunk_from_raw
+
+    def chunk_from_raw(obs, pix, prev, num_prev, is_init=None):
+        inside = num_prev.reshape(-1) >= 1
+        if is_init is not None:
+            inside = inside & ~is_init.reshape(-1).bool()
+        q = obs[:, -1, :dims] if obs.dim() == 3 else obs[:, :dims]
+        lags.extend((prev[:, -1, :dims] - q).norm(dim=-1)[inside].tolist())
+        return original(obs, pix, prev, num_prev, is_init)
+
+    policy.chunk_from_raw = chunk_from_raw
+    return lags
+
+
+def demo_lag(data_dir: str, dims: int) -> dict:
+    """The same ``||a_(t-1) - q_t||`` at every step of the demos of ``data_dir`` (the training condition)."""
+    raw = DemoDataset(data_dir, batch_size=1).raw
+    same = raw["episode"][1:] == raw["episode"][:-1]
+    lag = (raw["action"][:-1, :dims] - raw["observation"][1:, :dims])[same].norm(dim=-1)
+    return {"mean": float(lag.mean()), "median": float(lag.median()), "steps": int(lag.numel())}
+
+
+def _stats(xs: list[float]) -> dict:
+    t = torch.tensor(xs, dtype=torch.float64)
+    return {"mean": float(t.mean()) if xs else float("nan"), "median": float(t.median()) if xs else float("nan"),
+            "calls": len(xs)}
+
+
 def run(checkpoint: str, task: str, factors, episodes: int, split: str, exploration: str,
-        init_velocity: str = "step") -> list[dict]:
+        init_velocity: str = "step", last_interval: str = "fine", lag_dims: int = 7) -> list[dict]:
     spec = get_task(task)
     seeds = (validation_seeds if split == "validation" else eval_seeds)(episodes)
     mode = ExplorationType.RANDOM if exploration == "random" else ExplorationType.DETERMINISTIC
@@ -99,6 +164,9 @@ def run(checkpoint: str, task: str, factors, episodes: int, split: str, explorat
         policy.set_upsample(k)
         if init_velocity == "period":
             velocity_over_period(policy)
+        if last_interval == "hold":
+            hold_last_interval(policy)
+        lags = record_tracking_lag(policy, lag_dims)
         t0 = time.perf_counter()
         # evaluate builds the k-times-faster env itself (its limit k times the task's, the same seconds), and
         # executes the whole upsampled chunk per call
@@ -114,7 +182,8 @@ def run(checkpoint: str, task: str, factors, episodes: int, split: str, explorat
                # the same on the successful episodes alone: a failed episode jitters in place, whatever the rate
                "native_success": _smoothness(won, spec.dt / k),
                "at_training_rate_success": _smoothness(won, spec.dt / k, k),
-               "policy": type(policy).__name__, "init_velocity": init_velocity, "wall_s": wall}
+               "policy": type(policy).__name__, "init_velocity": init_velocity, "last_interval": last_interval,
+               "tracking_lag": _stats(lags), "wall_s": wall}
         rows.append(row)
         won_n, won_k = row["native_success"], row["at_training_rate_success"]
         print(f"k={k} ({row['control_hz']} Hz): success {s}/{n} [{lo:.2f}, {hi:.2f}], "
@@ -122,7 +191,8 @@ def run(checkpoint: str, task: str, factors, episodes: int, split: str, explorat
               f"{row['at_training_rate']['nonsmooth_robust']:.2f}), LDLJ {row['native']['ldlj']:.2f} "
               f"({row['at_training_rate']['ldlj']:.2f}); successful episodes: non-smooth "
               f"{won_n['nonsmooth_robust']:.2f} ({won_k['nonsmooth_robust']:.2f}), LDLJ {won_n['ldlj']:.2f} "
-              f"({won_k['ldlj']:.2f}), {wall:.0f} s",
+              f"({won_k['ldlj']:.2f}); tracking lag at the replans {row['tracking_lag']['mean']:.4f} "
+              f"(median {row['tracking_lag']['median']:.4f}), {wall:.0f} s",
               flush=True)
     return rows
 
@@ -138,13 +208,23 @@ def main(argv=None) -> int:
     p.add_argument("--init-velocity", choices=["step", "period"], default="step",
                    help="the upsampled policy's initial velocity over the last fine step (the policy's own) or "
                         "over the last training period dt (velocity_over_period)")
+    p.add_argument("--last-interval", choices=["fine", "hold"], default="fine",
+                   help="the upsampled chunk's last training interval as the policy emits it, or held at its final "
+                        "target as the training-rate controller does (hold_last_interval)")
+    p.add_argument("--lag-dims", type=int, default=7, help="joints of the tracking lag (the Panda arm's 7)")
+    p.add_argument("--demos", default=None, help="dataset directory: print its tracking lag beside the rows'")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default=None, help="write the rows as JSON here")
     a = p.parse_args(argv)
     if a.out:
         check_writable_arg(p, a.out, "evaluation", hint="give a new file name for --out")  # before the rollouts
     torch.set_num_threads(a.threads)
-    rows = run(a.checkpoint, a.task, a.factors, a.episodes, a.split, a.exploration, a.init_velocity)
+    rows = run(a.checkpoint, a.task, a.factors, a.episodes, a.split, a.exploration, a.init_velocity,
+               a.last_interval, a.lag_dims)
+    demos = demo_lag(a.demos, a.lag_dims) if a.demos else None
+    if demos:
+        print(f"tracking lag in the demos of {a.demos}: mean {demos['mean']:.4f}, median {demos['median']:.4f} "
+              f"({demos['steps']} steps)")
     hz = round(1 / get_task(a.task).dt)
     print(f"\n| control rate | success (95 % CI) | non-smooth (robust) | LDLJ | non-smooth at {hz} Hz sampling | "
           f"LDLJ at {hz} Hz sampling |\n|---|---|---|---|---|---|")
@@ -156,7 +236,7 @@ def main(argv=None) -> int:
     if a.out:
         os.makedirs(os.path.dirname(os.path.abspath(a.out)), exist_ok=True)
         atomic_write_text(a.out, json_text({**marker("evaluation"), "checkpoint": a.checkpoint, "task": a.task,
-                                             "rows": rows}, indent=1))
+                                             "rows": rows, "demo_lag": demos}, indent=1))
         print(f"wrote {a.out}")
     return 0
 

@@ -78,3 +78,42 @@ def test_velocity_over_period_takes_the_velocity_over_one_training_period():
     assert not torch.allclose(vel, (now - first[:, -2]) / (task.dt / 3), atol=1e-5)  # not the fine-step one
     actor.chunk_from_raw(obs, None, prev, two, torch.tensor([[True]]))  # a reset: the env's actions again
     assert torch.equal(seen[-1], prev)
+
+
+def test_hold_last_interval_holds_only_the_last_training_interval():
+    task = get_task(TASK)
+    obs, prev = torch.zeros(1, 3, task.obs_dim), torch.rand(1, 2, task.action_dim)
+    two = torch.tensor([[2]])
+    emitted, _, _ = _untrained_actor().set_upsample(3).chunk_from_raw(obs, None, prev, two)
+    held, _, _ = cr.hold_last_interval(_untrained_actor().set_upsample(3)).chunk_from_raw(obs, None, prev, two)
+    assert held.shape == emitted.shape
+    assert torch.equal(held[:, :-3], emitted[:, :-3])  # everything before the last interval as emitted
+    assert torch.equal(held[:, -3:], emitted[:, -1:].expand(-1, 3, -1))  # then the final target, held
+    assert not torch.equal(held[:, -3:-1], emitted[:, -3:-1])
+    once, _, _ = cr.hold_last_interval(_untrained_actor()).chunk_from_raw(obs, None, prev, two)
+    assert torch.equal(once, _untrained_actor().chunk_from_raw(obs, None, prev, two)[0])  # k = 1: unchanged
+
+
+def test_record_tracking_lag_measures_target_minus_joints_inside_episodes(tmp_path):
+    task = get_task(TASK)
+    actor = _untrained_actor()
+    lags = cr.record_tracking_lag(actor, 7)
+    obs = torch.zeros(2, 3, task.obs_dim)
+    obs[:, -1, :7] = 1.0  # the newest frame's joints; older frames must not count
+    prev = torch.zeros(2, 2, task.action_dim)
+    prev[0, -1, :7] = 3.0
+    prev[1, -1, :7] = 1.0
+    actor.chunk_from_raw(obs, None, prev, torch.tensor([[2], [0]]))  # the second element starts an episode
+    assert lags == [torch.tensor(2.0 * 7 ** 0.5).item()]
+    actor.chunk_from_raw(obs, None, prev, torch.tensor([[2], [2]]), torch.tensor([[False], [False]]))
+    assert len(lags) == 3 and abs(lags[-1]) < 1e-6
+    # the demos' lag is the same quantity at every step inside an episode, never across two
+    from tensordict import TensorDict
+    from torchrl_frmd.data.dataset import DemoDataset
+
+    q = torch.arange(8.0)[:, None].expand(8, task.obs_dim).clone()
+    a = (torch.arange(8.0)[:, None] + 0.5).expand(8, task.action_dim).clone()  # a_t = q_t + 0.5: lag |0.5| per joint
+    steps = TensorDict({"observation": q, "action": a, "episode": torch.tensor([0, 0, 0, 0, 1, 1, 1, 1])}, [8])
+    DemoDataset.from_tensordict(steps, task="mydata/lag", dt=0.05, out=tmp_path / "d", horizon=2, frame_stack=1)
+    lag = cr.demo_lag(str(tmp_path / "d"), 7)
+    assert lag["steps"] == 6 and abs(lag["mean"] - 0.5 * 7 ** 0.5) < 1e-5  # a_(t-1) - q_t = -0.5 per joint
