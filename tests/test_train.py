@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import os
+import warnings
 
 import numpy as np
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -102,6 +104,14 @@ def test_loss_falls_through_engine(tmp_path):
     assert last < 0.1 * first, (first, last)
     # the final step always writes a checkpoint, even with ckpt_every=0
     assert load_checkpoint(tmp_path, "toy", which="last")["step"] == 150
+
+
+def test_a_warmup_as_long_as_the_run_is_named_once_at_the_config():
+    with pytest.warns(UserWarning, match="warmup_steps 500 >= steps 300: the learning rate rises"):
+        TrainConfig(steps=300, warmup_steps=500)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a warm-up shorter than the run says nothing
+        TrainConfig(steps=3000, warmup_steps=500)
 
 
 def test_lr_schedule_warmup_then_cosine(tmp_path):

@@ -59,6 +59,7 @@ import argparse
 import dataclasses
 import math
 import typing
+import warnings
 from dataclasses import dataclass, field, fields
 from typing import Any, ClassVar
 
@@ -174,6 +175,10 @@ class TrainConfig:
                f"must be two values in [0, 1), got {self.betas}")
         _check(self.adam_eps > 0, "adam_eps", "must be > 0")
         _check(self.warmup_steps >= 0, "warmup_steps", f"must be >= 0, got {self.warmup_steps}")
+        if self.warmup_steps >= self.steps > 1:  # legal, but rarely meant: say so once, at the config
+            warnings.warn(f"warmup_steps {self.warmup_steps} >= steps {self.steps}: the learning rate rises for "
+                          f"the whole run and never reaches lr={self.lr} (the cosine decay never starts); give "
+                          f"--warmup-steps below --steps", UserWarning, stacklevel=3)
         _check(self.grad_clip >= 0, "grad_clip", f"must be >= 0 (0 disables), got {self.grad_clip}")
         _check(0 <= self.ema_decay < 1, "ema_decay", f"must be in [0, 1), got {self.ema_decay}")
         _check(self.ema_power >= 0, "ema_power", f"must be >= 0, got {self.ema_power}")
