@@ -9,8 +9,10 @@ import importlib.util
 from pathlib import Path
 
 import torch
+from tensordict import TensorDict
 
 from torchrl_frmd.actor import ConsistencyModel, FRMDActor
+from torchrl_frmd.data.dataset import DemoDataset
 from torchrl_frmd.networks import MPDDenoiser
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.tasks import get_task
@@ -108,9 +110,6 @@ def test_record_tracking_lag_measures_target_minus_joints_inside_episodes(tmp_pa
     actor.chunk_from_raw(obs, None, prev, torch.tensor([[2], [2]]), torch.tensor([[False], [False]]))
     assert len(lags) == 3 and abs(lags[-1]) < 1e-6
     # the demos' lag is the same quantity at every step inside an episode, never across two
-    from tensordict import TensorDict
-    from torchrl_frmd.data.dataset import DemoDataset
-
     q = torch.arange(8.0)[:, None].expand(8, task.obs_dim).clone()
     a = (torch.arange(8.0)[:, None] + 0.5).expand(8, task.action_dim).clone()  # a_t = q_t + 0.5: lag |0.5| per joint
     steps = TensorDict({"observation": q, "action": a, "episode": torch.tensor([0, 0, 0, 0, 1, 1, 1, 1])}, [8])
