@@ -17,6 +17,19 @@ it replays each expert demo's recorded 20 Hz joint targets from the demo's own e
 ``prodmp+vel``  as ``prodmp`` with ManiSkill's ``pd_joint_pos_vel`` controller, the ProDMP velocities as the drive's
                 velocity targets (a feed-forward; with ``pd_joint_pos`` the drive's velocity target is zero).
 
+``--policy RUN_DIR`` replays a learned policy's own actions instead of the demos': the policy runs closed-loop
+at its training rate on the test seeds (DETERMINISTIC), and each episode's executed 20 Hz actions are replayed in
+the variants above and in one more,
+
+``own``         100 Hz, the policy's own upsampled chunks: for each call the same ProDMP parameters and initial
+                conditions decoded at ``dt / 5`` (what ``set_upsample(5)`` emits for that chunk; every 5th target is
+                the executed 20 Hz action), open-loop.
+
+A policy run closed-loop at 100 Hz is rougher than at 20 Hz even sampled at 20 Hz (``docs/results.md``). If ``own``
+is as smooth as ``20hz`` at 20 Hz sampling, the policy's curves between the 20 Hz targets are not the cause and the
+roughness comes from the closed loop (what the policy emits from the states a 100 Hz run reaches); if ``own`` is
+rougher, the curves are.
+
 For each it reports the success rate (at any step; the episodes are not cut at success, so every variant runs the
 same demo to its end) and the end-effector path's robust non-smooth count and LDLJ (``docs/protocol.md``
 §Smoothness), both at the rate the env ran and on the path sampled every 5th step (20 Hz), so all rows compare at
@@ -26,6 +39,7 @@ Usage::
 
     frmd collect --task maniskill/PushCube-v1 --num-demos 20 --out DATA_ROOT/pushcube20
     python benchmarks/control_rate_replay.py DATA_ROOT/pushcube20 --episodes 20 --json results/replay.json
+    python benchmarks/control_rate_replay.py --policy RUNS/.../frmd_s0 --episodes 40 --variants 20hz hold prodmp own
 """
 
 from __future__ import annotations
@@ -42,10 +56,12 @@ from torchrl_frmd import metrics as M
 from torchrl_frmd.checkpoint import atomic_write_text
 from torchrl_frmd.data.dataset import load_demos
 from torchrl_frmd.envs import make_env
+from torchrl_frmd.evaluation import evaluate, load_policy
 from torchrl_frmd.files import check_writable_arg, json_text, marker
 from torchrl_frmd.prodmp import ProDMPDecoder
+from torchrl_frmd.tasks import eval_seeds, get_task
 
-VARIANTS = ("20hz", "hold", "linear", "prodmp", "prodmp+vel")
+VARIANTS = ("20hz", "hold", "linear", "prodmp", "prodmp+vel", "own")
 
 
 def fine_targets(actions: torch.Tensor, variant: str, k: int, dt: float, horizon: int = 12):
@@ -74,11 +90,60 @@ def fine_targets(actions: torch.Tensor, variant: str, k: int, dt: float, horizon
     return torch.cat(pos).float(), (torch.cat(vel).float() if variant == "prodmp+vel" else None)
 
 
-def replay(task: str, seed: int, actions: torch.Tensor, variant: str, k: int, dt: float) -> dict:
-    """One open-loop replay; returns the end-effector path (N+1, 3) and whether it succeeded at any step."""
+def policy_episodes(checkpoint: str, task: str, episodes: int, k: int) -> list[dict]:
+    """The policy's closed-loop test episodes at its training rate, with its own upsampled chunks.
+
+    Returns per episode its seed, the executed actions (T, D), the fine targets (T * k, D) (each call's ProDMP
+    parameters and initial conditions decoded at ``dt / k``, clamped as the policy clamps its chunks), the success
+    and the end-effector path of the closed-loop run.
+    """
+    policy, _ = load_policy(checkpoint)
+    if policy.prodmp_decoder() is None:
+        raise SystemExit(f"{checkpoint}: not a ProDMP policy (no chunk to upsample)")
+    original, calls = policy.chunk_from_raw, []
+
+    def chunk_from_raw(obs, pix, prev, num_prev, is_init=None):
+        chunk, params, obs_n = original(obs, pix, prev, num_prev, is_init)
+        _, _, init_pos, init_vel = policy._normalize(obs, pix, prev, num_prev, is_init)
+        fine_n, _ = policy.prodmp_decoder().decode_upsampled(params, init_pos, init_vel, k, velocities=False)
+        fine = policy.normalizer.unnormalize_action(fine_n)
+        if policy.clip:
+            _, low, high = policy._chunk_space(fine.shape[-2])
+            fine = torch.clamp(fine, low, high)
+        start = bool(num_prev.reshape(-1)[0] < 1) or (is_init is not None and bool(is_init.reshape(-1)[0]))
+        calls.append((start, fine[0]))
+        return chunk, params, obs_n
+
+    policy.chunk_from_raw = chunk_from_raw
+    res = evaluate(policy, task, seeds=eval_seeds(episodes), num_envs=1, progress=False)  # one env: calls in order
+    runs = []
+    for start, fine in calls:
+        if start:
+            runs.append([])
+        runs[-1].append(fine)
+    out = []
+    for i, (seed, actions) in enumerate(zip(res.seeds, res.actions)):
+        fine = torch.cat(runs[i])[:actions.shape[0] * k]
+        gap = float((fine[k - 1::k] - actions).abs().max())  # every k-th fine target is the executed action
+        if gap > 1e-4:
+            raise SystemExit(f"episode {i}: the upsampled chunks miss the executed actions by {gap:.2e}")
+        out.append({"seed": int(seed), "actions": actions.clone(), "fine": fine, "success": bool(res.success[i]),
+                    "path": res.paths[i]})
+    return out
+
+
+def replay(task: str, seed: int, actions: torch.Tensor, variant: str, k: int, dt: float,
+           own: torch.Tensor | None = None) -> dict:
+    """One open-loop replay; returns the end-effector path (N+1, 3) and whether it succeeded at any step.
+
+    ``own``: the fine targets of the ``own`` variant (:func:`policy_episodes`).
+    """
     fine = variant != "20hz"
     mode = "pd_joint_pos_vel" if variant == "prodmp+vel" else "pd_joint_pos"
-    targets, vels = fine_targets(actions, variant, k, dt) if fine else (actions, None)
+    if variant == "own":
+        targets, vels = own, None
+    else:
+        targets, vels = fine_targets(actions, variant, k, dt) if fine else (actions, None)
     if vels is not None:  # (arm pos 7, arm vel 7, gripper 1); the gripper keeps its position target
         targets = torch.cat([targets[:, :-1], vels[:, :-1], targets[:, -1:]], dim=-1)
     env = make_env(task, seed=seed, frame_stack=1, control_upsample=k if fine else 1, control_mode=mode,
@@ -103,7 +168,11 @@ def smoothness(path: torch.Tensor, dt: float, stride: int) -> tuple[float, float
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("data", help="a ManiSkill demo dataset (frmd collect) with an absolute joint controller")
+    p.add_argument("data", nargs="?", help="a ManiSkill demo dataset (frmd collect) with an absolute joint "
+                   "controller")
+    p.add_argument("--policy", default=None, help="instead of demos: a ProDMP policy's run directory or .pt, "
+                   "rolled out closed-loop at its training rate and its own actions replayed")
+    p.add_argument("--task", default="maniskill/PushCube-v1", help="the task of --policy")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--factor", type=int, default=5, help="controller rate multiple of the task's")
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
@@ -111,20 +180,36 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     if a.json:
         check_writable_arg(p, a.json, "evaluation", hint="give a new file name for --json")  # before the replays
+    if (a.data is None) == (a.policy is None):
+        p.error("give a demo dataset or --policy RUN_DIR (one of the two)")
+    if "own" in a.variants and a.policy is None:
+        p.error("the 'own' variant replays a policy's own upsampled chunks: it needs --policy")
     torch.set_num_threads(1)
-    raw, meta = load_demos(a.data)
-    if meta.get("simulator") != "maniskill" or meta.get("control_mode") != "pd_joint_pos":
-        p.error(f"{a.data}: needs a ManiSkill pd_joint_pos dataset, got {meta.get('task')} / "
-                f"{meta.get('control_mode')}")
-    task, dt, k = meta["task"], float(meta["dt"]), a.factor
-    episodes = min(a.episodes, int(meta["num_episodes"]))
-    rows = {v: [] for v in a.variants}
+    k = a.factor
     t0 = time.perf_counter()
-    for e in range(episodes):
-        steps = raw[raw["episode"] == e]
-        seed, actions = int(steps["episode_seed"][0]), steps["action"].clone()
+    if a.policy is None:
+        raw, meta = load_demos(a.data)
+        if meta.get("simulator") != "maniskill" or meta.get("control_mode") != "pd_joint_pos":
+            p.error(f"{a.data}: needs a ManiSkill pd_joint_pos dataset, got {meta.get('task')} / "
+                    f"{meta.get('control_mode')}")
+        task, dt = meta["task"], float(meta["dt"])
+        sources = []
+        for e in range(min(a.episodes, int(meta["num_episodes"]))):
+            steps = raw[raw["episode"] == e]
+            sources.append({"seed": int(steps["episode_seed"][0]), "actions": steps["action"].clone(), "fine": None})
+    else:
+        task, dt = a.task, get_task(a.task).dt
+        sources = policy_episodes(a.policy, task, a.episodes, k)
+        closed = [smoothness(e["path"], dt, 1) for e in sources]
+        print(f"closed loop at {round(1 / dt)} Hz: {sum(e['success'] for e in sources)}/{len(sources)} successes, "
+              f"non-smooth {sum(c[0] for c in closed) / len(closed):.2f}, LDLJ "
+              f"{sum(c[1] for c in closed if math.isfinite(c[1])) / len(closed):.2f}")
+    episodes = len(sources)
+    rows = {v: [] for v in a.variants}
+    for e, src in enumerate(sources):
+        seed, actions = src["seed"], src["actions"]
         for v in a.variants:
-            r = replay(task, seed, actions, v, k, dt)
+            r = replay(task, seed, actions, v, k, dt, own=src["fine"])
             stride = 1 if v == "20hz" else k
             native = smoothness(r["path"], dt if v == "20hz" else dt / k, 1)
             coarse = smoothness(r["path"], dt if v == "20hz" else dt / k, stride)
@@ -136,7 +221,8 @@ def main(argv=None) -> int:
         xs = [x for x in xs if math.isfinite(x)]
         return sum(xs) / len(xs) if xs else float("nan")
 
-    print(f"{task}: {episodes} demos replayed open-loop, controller x{k} for the fine variants, {wall:.0f} s\n")
+    what = f"episodes of {a.policy}" if a.policy else "demos"
+    print(f"{task}: {episodes} {what} replayed open-loop, controller x{k} for the fine variants, {wall:.0f} s\n")
     print("| variant | controller | success | non-smooth (native) | LDLJ (native) | non-smooth (20 Hz sampling) | "
           "LDLJ (20 Hz sampling) |\n|---|---|---|---|---|---|---|")
     for v, rs in rows.items():
@@ -147,8 +233,8 @@ def main(argv=None) -> int:
               f"{mean([r['ldlj_native'] for r in rs]):.2f} | {mean([r['nonsmooth_20hz'] for r in rs]):.2f} | "
               f"{mean([r['ldlj_20hz'] for r in rs]):.2f} |")
     if a.json:
-        atomic_write_text(a.json, json_text({**marker("evaluation"), "data": a.data, "task": task, "factor": k,
-                                              "rows": rows}, indent=1))
+        atomic_write_text(a.json, json_text({**marker("evaluation"), "data": a.data, "policy": a.policy, "task": task,
+                                              "factor": k, "rows": rows}, indent=1))
         print(f"wrote {a.json}")
     return 0
 

@@ -13,6 +13,7 @@ from tensordict import TensorDict
 
 from torchrl_frmd.actor import ConsistencyModel, FRMDActor
 from torchrl_frmd.data.dataset import DemoDataset
+from torchrl_frmd.envs import make_env
 from torchrl_frmd.networks import MPDDenoiser
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.tasks import get_task
@@ -24,13 +25,14 @@ spec.loader.exec_module(cr)
 TASK = "maniskill/PushCube-v1"
 
 
-def _untrained_actor():
+def _untrained_actor(action_min=None, action_max=None):
     task = get_task(TASK)
     torch.manual_seed(0)
     net = MPDDenoiser(task.obs_dim, task.action_dim, dt=task.dt, backbone="encoder", n_layers=1, d_model=16,
                       n_heads=2, dropout_attn=0.0)
-    norm = Normalizer(torch.zeros(task.obs_dim), torch.ones(task.obs_dim), -torch.ones(task.action_dim),
-                      torch.ones(task.action_dim))
+    lo = -torch.ones(task.action_dim) if action_min is None else action_min
+    hi = torch.ones(task.action_dim) if action_max is None else action_max
+    norm = Normalizer(torch.zeros(task.obs_dim), torch.ones(task.obs_dim), lo, hi)
     return FRMDActor(ConsistencyModel(net), norm, task.dt).eval()
 
 
@@ -116,3 +118,27 @@ def test_record_tracking_lag_measures_target_minus_joints_inside_episodes(tmp_pa
     DemoDataset.from_tensordict(steps, task="mydata/lag", dt=0.05, out=tmp_path / "d", horizon=2, frame_stack=1)
     lag = cr.demo_lag(str(tmp_path / "d"), 7)
     assert lag["steps"] == 6 and abs(lag["mean"] - 0.5 * 7 ** 0.5) < 1e-5  # a_(t-1) - q_t = -0.5 per joint
+
+
+_REPLAY = Path(__file__).resolve().parents[1] / "benchmarks" / "control_rate_replay.py"
+rspec = importlib.util.spec_from_file_location("_control_rate_replay", _REPLAY)
+crr = importlib.util.module_from_spec(rspec)
+rspec.loader.exec_module(crr)
+
+
+def test_a_policys_own_actions_replay_its_closed_loop_run_and_its_own_fine_chunks(monkeypatch):
+    task = get_task(TASK)
+    env = make_env(TASK)
+    low, high = env.action_spec.space.low, env.action_spec.space.high
+    env.close()
+    mid = (low + high) / 2  # actions inside the controller's box: the replay clamps to it, ManiSkill does not
+    actor = _untrained_actor(mid - 0.05, mid + 0.05)
+    monkeypatch.setattr(crr, "load_policy", lambda checkpoint: (actor, {}))
+    (ep,) = crr.policy_episodes("CKPT", TASK, 1, 5)
+    assert ep["fine"].shape == (5 * ep["actions"].shape[0], task.action_dim)
+    assert torch.allclose(ep["fine"][4::5], ep["actions"], atol=1e-4)  # every 5th fine target was executed
+    # the executed actions, replayed open-loop from the episode's seed, are the closed-loop run itself
+    again = crr.replay(TASK, ep["seed"], ep["actions"], "20hz", 5, task.dt)
+    assert torch.allclose(again["path"], ep["path"], atol=1e-5)
+    own = crr.replay(TASK, ep["seed"], ep["actions"], "own", 5, task.dt, own=ep["fine"])
+    assert own["path"].shape[0] == ep["fine"].shape[0] + 1  # the fine targets at 100 Hz, one step each
