@@ -22,7 +22,8 @@ PKG = pathlib.Path(__file__).resolve().parents[1] / "torchrl_frmd"
 FLOORS = [
     ("foundations", ["keys", "prodmp", "edm", "normalize", "metrics", "tasks", "files", "interrupt", "screen",
                      "checkpoint", "restore", "presets"]),
-    ("models", ["encoders", "networks", "fastpath", "policy", "modules", "teacher", "actor", "baselines"]),
+    ("models", ["encoders", "networks", "fastpath", "policy", "modules", "sequential", "teacher", "actor",
+                "baselines"]),
     ("losses", ["losses"]),
     ("envs", ["envs"]),
     ("data", ["data"]),

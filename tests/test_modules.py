@@ -21,6 +21,7 @@ from torchrl_frmd.modules import (ChunkOutput, ConsistencyHead, InitialLatent, O
                                   PolicyInputs, ProDMPDecoderModule, upsample_factor)
 from torchrl_frmd.networks import MPDDenoiser
 from torchrl_frmd.normalize import Normalizer
+from torchrl_frmd.policy import hold_first_target
 from torchrl_frmd.prodmp import ProDMPDecoder, integrate_dmp
 from torchrl_frmd.teacher import MPDTeacher
 
@@ -217,6 +218,32 @@ def test_policy_upsample_keeps_the_chunk_and_refuses_without_prodmp():
     torch.testing.assert_close(dy0_fine, 5 * dy0_base)
     with pytest.raises(ValueError, match="integer"):
         base.set_upsample(0)
+
+
+def test_an_upsampled_chunk_holds_its_first_target_from_an_episode_start():
+    """At an episode start the ProDMP curve begins at MPD's convention init_pos = 0, not at the arm: upsampled, the
+    k - 1 positions before the first training-rate one hold it (as the training-rate controller holds it), in the
+    single module, its compiled path and the sequential alike; every k-th position is still the chunk."""
+    net, norm = _net(), _normalizer()
+    base = FRMDActor(ConsistencyModel(net), norm, DT).eval()
+    fine = FRMDActor(ConsistencyModel(net), norm, DT, upsample=5).eval()
+    td = _env_td()
+    td["mp", "num_prev"] = torch.tensor([[0], [1], [2], [1]])  # row 2: a reset; no velocity anywhere
+    td["is_init"] = torch.tensor([[False], [False], [True], [False]])  # a reset: whatever the count says
+    start = torch.tensor([True, False, True, False])
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        a, b = base(td.clone())["action_chunk"], fine(td.clone())["action_chunk"]
+        seq = fine.sequential(velocities=True)(td.clone())
+        fast = fine.compile(backend="jit")(td.clone())["action_chunk"]
+    assert torch.equal(b[:, 4::5], a)
+    assert torch.equal(b[start, :4], b[start, 4:5].expand(-1, 4, -1))  # held from the start
+    assert not torch.allclose(b[~start, :4], b[~start, 4:5].expand(-1, 4, -1))  # elsewhere the DMP in between
+    torch.testing.assert_close(seq["action_chunk"], b, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(fast, b, atol=1e-5, rtol=1e-5)
+    vel = seq["mp", "chunk_velocity"]
+    assert torch.equal(vel[start, :4], torch.zeros_like(vel[start, :4])) and vel[~start, :4].abs().sum() > 0
+    positions, velocities = hold_first_target(torch.randn(2, 3, 10, D), 1, torch.zeros(2, 3, 1, dtype=torch.long))
+    assert velocities is None and positions.shape == (2, 3, 10, D)  # k = 1: nothing to hold, any batch shape
 
 
 def test_chunk_output_and_latent():

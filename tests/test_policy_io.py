@@ -21,7 +21,8 @@ from torchrl.modules import MultiStepActorWrapper
 from torchrl_frmd import keys as K
 from torchrl_frmd.actor import ConsistencyModel, FRMDActor
 from torchrl_frmd.baselines.diffusion_policy import DiffusionPolicy, DiffusionUnet
-from torchrl_frmd.modules import PolicySequential, ProDMPDecoderModule
+from torchrl_frmd.modules import ProDMPDecoderModule
+from torchrl_frmd.sequential import PolicySequential
 from torchrl_frmd.networks import MPDDenoiser
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.prodmp import ProDMPDecoder

@@ -34,7 +34,8 @@ import torch
 from torch import nn
 from tensordict.nn import InteractionType, TensorDictSequential
 
-from torchrl_frmd.modules import ConsistencyHead, policy_sequential
+from torchrl_frmd.modules import ConsistencyHead
+from torchrl_frmd.sequential import policy_sequential
 from torchrl_frmd.networks import ConsistencyModel, conditioned_denoiser
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.policy import ChunkPolicy

@@ -2,7 +2,8 @@
 
 :class:`~torchrl_frmd.actor.FRMDActor` and :class:`~torchrl_frmd.teacher.MPDTeacher` are single modules with a
 compiled fast path. Their :meth:`sequential` returns the same policy, sharing its weights, as a
-``TensorDictSequential`` of the modules below (FRMD Sec. III, Eq. 6 and Eq. 11)::
+``TensorDictSequential`` (:class:`~torchrl_frmd.sequential.PolicySequential`) of the modules below (FRMD
+Sec. III, Eq. 6 and Eq. 11)::
 
     observation, ("mp","prev_action"), ("mp","num_prev"), is_init (optional: InitTracker's)
       PolicyInputs            -> ("mp","observation") (normalised), ("mp","init_pos"), ("mp","init_vel")
@@ -10,7 +11,8 @@ compiled fast path. Their :meth:`sequential` returns the same policy, sharing it
       InitialLatent           -> ("mp","latent") (B, H, D), ("mp","sigma") (B, 1, 1)
       ConsistencyHead         -> ("mp","params") (B, D, N+1)      (the teacher: DenoisingSampler)
       ProDMPDecoderModule     -> ("mp","positions") (B, k*H, D)   (k = upsample; velocities on request)
-      ChunkOutput             -> "action_chunk" (B, k*H, D), env scale, clipped
+      ChunkOutput             -> "action_chunk" (B, k*H, D), env scale, clipped (upsampled: the first
+                                 training-rate target held from an episode's start)
 
 Each module reads and writes keys that :meth:`set_keys` renames (TorchRL's convention for losses, applied
 here to modules), and works on any leading batch shape. The ProDMP decoder module is the part most useful on
@@ -25,21 +27,20 @@ from typing import Callable, Sequence
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import InteractionType, TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import InteractionType, TensorDictModuleBase
 from torch import nn
-from tensordict.utils import unravel_key_list
 from torchrl.data import Bounded, Composite, Unbounded
 
 from torchrl_frmd import edm
 from torchrl_frmd import keys as K
 from torchrl_frmd.normalize import Normalizer
-from torchrl_frmd.policy import initial_noise, normalize_inputs
+from torchrl_frmd.policy import hold_first_target, initial_noise, normalize_inputs
 from torchrl_frmd.prodmp import ProDMPDecoder, check_factor
 from torchrl_frmd.screen import (FAR_OBSERVATION, POLICY_KEYS, cached_chunk_space, chunk_report, input_report,
                                  read_inputs, refusal, screen_passes, screen_values)
 
 __all__ = ["PolicyInputs", "ObservationEncoderModule", "InitialLatent", "ConsistencyHead", "DenoisingSampler",
-           "ProDMPDecoderModule", "ChunkOutput", "PolicySequential", "policy_sequential", "upsample_factor"]
+           "ProDMPDecoderModule", "ChunkOutput", "upsample_factor"]
 
 EMBEDDING = ("mp", "embedding")
 LATENT = ("mp", "latent")
@@ -442,6 +443,8 @@ class ChunkOutput(_KeyedModule):
         horizon: the chunk length (k·H when upsampled).
         clip: project the chunk onto the spec.
         velocities: also write the env-scale velocities.
+        upsample: k; above 1 it also reads ``("mp","num_prev")`` and ``is_init`` (if present) and holds the
+            first training-rate position where an episode starts (:func:`~torchrl_frmd.policy.hold_first_target`).
 
     Examples:
         >>> import torch
@@ -456,13 +459,16 @@ class ChunkOutput(_KeyedModule):
 
     default_keys = {"positions": POSITIONS, "velocities": VELOCITIES, "action_chunk": POLICY_KEYS["action_chunk"],
                     "chunk_velocity": CHUNK_VELOCITY, "observation": POLICY_KEYS["observation"],
-                    "prev_action": POLICY_KEYS["prev_action"]}
+                    "prev_action": POLICY_KEYS["prev_action"], "num_prev": POLICY_KEYS["num_prev"],
+                    "is_init": POLICY_KEYS["is_init"]}
     output_names = ("action_chunk", "chunk_velocity")
 
-    def __init__(self, normalizer: Normalizer, *, horizon: int, clip: bool = True, velocities: bool = False):
-        names = ["positions"] + (["velocities"] if velocities else []) + ["action_chunk"] + (
-            ["chunk_velocity"] if velocities else [])
-        super().__init__(names)  # "observation", "prev_action": read only to explain a refused chunk, not inputs
+    def __init__(self, normalizer: Normalizer, *, horizon: int, clip: bool = True, velocities: bool = False,
+                 upsample: int = 1):
+        self.upsample = check_factor(upsample)
+        names = ["positions"] + (["velocities"] if velocities else []) + (["num_prev"] if self.upsample > 1 else [])
+        super().__init__(names + ["action_chunk"] + (["chunk_velocity"] if velocities else []))
+        # "observation", "prev_action" are read only to explain a refused chunk, "is_init" where present
         self.normalizer, self.horizon = normalizer, int(horizon)
         self.clip, self.velocities = bool(clip), bool(velocities)
 
@@ -478,6 +484,10 @@ class ChunkOutput(_KeyedModule):
         if tuple(positions.shape[-2:]) != expected:
             raise ValueError(f"{self._keys['positions']!r} has shape {tuple(positions.shape)}, expected (*B, "
                              f"{expected[0]}, {expected[1]}): the chunk this output was built for")
+        velocities = self._get(tensordict, "velocities") if self.velocities else None
+        if self.upsample > 1:
+            positions, velocities = hold_first_target(positions, self.upsample, self._get(tensordict, "num_prev"),
+                                                      tensordict.get(self._keys["is_init"], None), velocities)
         chunk = self.normalizer.unnormalize_action(positions)
         if self.clip:  # Bounded.project of the spec (a clamp to the demo range)
             _, low, high = cached_chunk_space(self, self._keys["action_chunk"], self.horizon, self.normalizer)
@@ -490,110 +500,5 @@ class ChunkOutput(_KeyedModule):
                 raise ValueError(refusal(parts))
         tensordict.set(self._keys["action_chunk"], chunk)
         if self.velocities:  # env units per second, not clipped
-            tensordict.set(self._keys["chunk_velocity"],
-                           self.normalizer.unnormalize_action_rate(self._get(tensordict, "velocities")))
+            tensordict.set(self._keys["chunk_velocity"], self.normalizer.unnormalize_action_rate(velocities))
         return tensordict
-
-
-class PolicySequential(TensorDictSequential):
-    """A chunk policy's parts (:func:`policy_sequential`) whose ``in_keys`` / ``out_keys`` always follow the parts.
-
-    A part renamed after construction (``seq[-1].set_keys(action_chunk="my_chunk")``) is seen at once, and
-    :meth:`set_keys` renames a policy entry in every part that reads or writes it, with the names of
-    :meth:`~torchrl_frmd.policy.ChunkPolicy.set_keys`. :attr:`spec` is the chunk's (the last part's).
-
-    Examples:
-        >>> import torch
-        >>> from torchrl_frmd.networks import MPDDenoiser
-        >>> from torchrl_frmd.teacher import MPDTeacher
-        >>> t = MPDTeacher(MPDDenoiser(5, 2, dt=0.1, n_layers=1, d_model=32), Normalizer.identity(5, 2), dt=0.1)
-        >>> seq = t.sequential()
-        >>> seq[-1].set_keys(action_chunk="my_chunk") is seq[-1], "my_chunk" in seq.out_keys
-        (True, True)
-        >>> seq.set_keys(observation="obs").in_keys[0], list(seq.spec.keys())
-        ('obs', ['my_chunk'])
-    """
-
-    #: policy entry -> the parts (by type) whose entry of that name it is
-    ROUTES = {"observation": (PolicyInputs, ChunkOutput), "pixels": (ObservationEncoderModule,),
-              "prev_action": (PolicyInputs, ChunkOutput), "num_prev": (PolicyInputs,), "is_init": (PolicyInputs,),
-              "action_chunk": (ChunkOutput,), "params": (ConsistencyHead, DenoisingSampler, ProDMPDecoderModule)}
-
-    @property
-    def in_keys(self):  # before "module" exists: during TensorDictSequential.__init__
-        keys = self._compute_in_and_out_keys(list(self._module_iter()))[0] if "module" in self._modules else None
-        return self.__dict__.get("_in_keys", []) if keys is None else keys
-
-    @in_keys.setter
-    def in_keys(self, value) -> None:
-        self.__dict__["_in_keys"] = list(value)  # TensorDictSequential.__init__; the parts' keys win afterwards
-
-    @property
-    def out_keys(self):
-        if "module" not in self._modules:
-            return self.__dict__.get("_out_keys_init", [])
-        keys = self._compute_in_and_out_keys(list(self._module_iter()))[1]
-        selected = self.__dict__.get("_selected")
-        return keys if selected is None else [k for k in selected if k in keys]
-
-    @out_keys.setter
-    def out_keys(self, value) -> None:
-        self.__dict__["_out_keys_init"] = list(value)
-
-    def select_out_keys(self, *keys) -> "PolicySequential":
-        """Keep only ``keys`` in the output, as ``TensorDictSequential`` does (a key renamed later drops out)."""
-        keys = unravel_key_list(list(keys))
-        if any(k not in self.out_keys for k in keys):
-            raise ValueError(f"cannot select {keys}: the out_keys are {self.out_keys}")
-        self.__dict__["_selected"], self._select_before_return = keys, True
-        return self
-
-    def reset_out_keys(self) -> "PolicySequential":
-        self.__dict__["_selected"], self._select_before_return = None, False
-        return self
-
-    @property
-    def spec(self) -> Composite:
-        """The emitted chunk's space (:attr:`ChunkOutput.spec`)."""
-        return self[-1].spec
-
-    def set_keys(self, **keys) -> "PolicySequential":
-        """Rename policy entries (``observation``, ``pixels``, ``prev_action``, ``num_prev``, ``is_init``,
-        ``action_chunk``, ``params``; ``None`` restores the default) in every part that uses them; returns ``self``."""
-        unknown = set(keys) - set(self.ROUTES)
-        if unknown:
-            raise ValueError(f"a policy sequential has no entries {sorted(unknown)}; its entries are "
-                             f"{sorted(self.ROUTES)}")
-        for name, key in keys.items():
-            for part in self._module_iter():
-                if isinstance(part, self.ROUTES[name]):
-                    part.set_keys(**{name: part.default_keys[name] if key is None else key})
-        return self
-
-
-def policy_sequential(policy, head: TensorDictModuleBase, encoder: nn.Module, decoder: ProDMPDecoder,
-                      latent_shape: Sequence[int], sigma_max: float, *, velocities: bool = False
-                      ) -> PolicySequential:
-    """A chunk policy's parts as one :class:`PolicySequential` (module docstring), sharing its weights.
-
-    ``policy`` gives the normaliser, ``dt``, ``upsample``, which inputs it reads, its keys (``set_keys``), its
-    observation frames and far-observation threshold, its clipping and its deterministic latent; ``head`` maps
-    ``latent, embedding, init conditions -> params``. ``velocities`` also writes the chunk's velocities
-    (``("mp","velocities")`` normalised, ``("mp","chunk_velocity")`` env scale).
-    """
-    k = int(getattr(policy, "upsample", 1))
-    inputs = PolicyInputs(policy.normalizer, policy.dt / k, use_state=policy.use_state, obs_frames=policy.obs_frames,
-                          far_observation=policy.far_observation)
-    enc = ObservationEncoderModule(encoder, use_state=policy.use_state, use_pixels=policy.use_pixels)
-    if policy.use_state:
-        enc.set_keys(observation=OBSERVATION_N)
-    latent = InitialLatent(latent_shape, sigma_max, deterministic=policy.deterministic_latent,
-                           default_interaction_type=policy.default_interaction_type)
-    if policy.generator is not None:
-        latent.generator = policy.generator
-    seq = PolicySequential(inputs, enc, latent, head,
-                           ProDMPDecoderModule(decoder, upsample=k, velocities=velocities, bounds=(-1.0, 1.0)),
-                           ChunkOutput(policy.normalizer, horizon=k * int(latent_shape[0]), clip=policy.clip,
-                                       velocities=velocities))
-    seq.set_keys(**{name: policy.key(name) for name in PolicySequential.ROUTES})
-    return seq.train(policy.training)

@@ -67,7 +67,7 @@ from torchrl_frmd.screen import (FAR_OBSERVATION, POLICY_KEYS, cached_chunk_spac
 
 __all__ = ["ChunkPolicy", "initial_noise", "fixed_latent", "DETERMINISTIC_LATENTS", "NonFiniteActionWarning",
            "ON_NONFINITE", "ZERO_NOISE_TYPES",
-           "normalize_inputs"]
+           "normalize_inputs", "hold_first_target"]
 
 
 #: what a policy does when an input or its output chunk is not finite: raise a ValueError, or hold the last
@@ -151,6 +151,30 @@ def initial_noise(shape: Sequence[int], sigma_max: float, *, device=None, dtype=
     else:
         noise = torch.randn(shape, generator=generator, device=device, dtype=dtype)
     return noise * sigma_max
+
+
+def hold_first_target(positions: torch.Tensor, k: int, num_prev: torch.Tensor, is_init: torch.Tensor | None = None,
+                      velocities: torch.Tensor | None = None):
+    """An upsampled chunk (*B, k*H, D) whose first ``k - 1`` positions hold the first training-rate one where an
+    episode starts (``num_prev < 1`` or ``is_init``; ``num_prev``, ``is_init`` (*B, 1)); ``(positions,
+    velocities)``, the velocities (if given) zero there.
+
+    At an episode start no action has been commanded, so the ProDMP trajectory starts from MPD's convention
+    ``init_pos = 0`` (the middle of the demo range), not from the arm. At the training rate only the chunk's
+    samples at ``dt, 2 dt, ...`` are executed and the controller holds the first from the start; upsampled, the
+    ``k - 1`` samples before it would sweep from the convention toward it, so they hold it as well
+    (``docs/results.md`` §Control-rate upsampling). Every other position is unchanged.
+    """
+    if k == 1:
+        return positions, velocities
+    start = num_prev < 1 if is_init is None else (num_prev < 1) | is_init.bool()
+    start = start.reshape(*positions.shape[:-2], 1, 1)
+    head = positions[..., k - 1:k, :].expand(*positions.shape[:-2], k - 1, positions.shape[-1])
+    positions = torch.cat([torch.where(start, head, positions[..., :k - 1, :]), positions[..., k - 1:, :]], dim=-2)
+    if velocities is not None:
+        velocities = torch.cat([torch.where(start, 0.0, velocities[..., :k - 1, :]), velocities[..., k - 1:, :]],
+                               dim=-2)
+    return positions, velocities
 
 
 def normalize_inputs(normalizer: Normalizer, prev_dt: float, obs: torch.Tensor | None, prev: torch.Tensor,
@@ -347,7 +371,8 @@ class ChunkPolicy(RestoreTemplate, TensorDictModuleBase):
         """Emit the chunk at ``dt / factor``: ``factor * H`` positions from the same ProDMP parameters.
 
         Every ``factor``-th position is the chunk emitted at ``factor = 1``, bit for bit; the ones in between are
-        the same ProDMP trajectory at the finer times (:meth:`~torchrl_frmd.prodmp.ProDMPDecoder.decode_upsampled`).
+        the same ProDMP trajectory at the finer times (:meth:`~torchrl_frmd.prodmp.ProDMPDecoder.decode_upsampled`),
+        except the ``factor - 1`` before the first one of an episode, which hold it (:func:`hold_first_target`).
         The policy then expects its env to step ``factor`` times faster: ``("mp","prev_action")`` holds actions
         ``dt / factor`` apart (the initial velocity uses that spacing) and the observation history stays at the
         training rate (``make_env(..., control_upsample=factor)``, ``docs/design.md`` §Control-rate upsampling).
@@ -422,6 +447,7 @@ class ChunkPolicy(RestoreTemplate, TensorDictModuleBase):
         if self.upsample > 1:  # (B, k*H, D): the same ProDMP trajectory at dt / k (set_upsample)
             chunk_n, _ = self.prodmp_decoder().decode_upsampled(params, init_pos, init_vel, self.upsample,
                                                                 velocities=False)
+            chunk_n, _ = hold_first_target(chunk_n, self.upsample, num_prev, is_init)
         chunk = self.normalizer.unnormalize_action(chunk_n)
         if self.clip:  # Bounded.project of the spec (a clamp to the demo range)
             _, low, high = self._chunk_space(chunk.shape[-2])

@@ -34,7 +34,8 @@ import torch
 from tensordict.nn import InteractionType, TensorDictSequential
 
 from torchrl_frmd import edm
-from torchrl_frmd.modules import DenoisingSampler, policy_sequential
+from torchrl_frmd.modules import DenoisingSampler
+from torchrl_frmd.sequential import policy_sequential
 from torchrl_frmd.networks import MPDDenoiser, conditioned_denoiser
 from torchrl_frmd.normalize import Normalizer
 from torchrl_frmd.policy import ChunkPolicy
