@@ -22,8 +22,8 @@ at its training rate on the test seeds (DETERMINISTIC), and each episode's execu
 the variants above and in one more,
 
 ``own``         100 Hz, the policy's own upsampled chunks: for each call the same ProDMP parameters and initial
-                conditions decoded at ``dt / 5`` (what ``set_upsample(5)`` emits for that chunk; every 5th target is
-                the executed 20 Hz action), open-loop.
+                conditions decoded at ``dt / 5``, as ``set_upsample(5)`` emits them (the first target held from an
+                episode's start, ``hold_first_target``; every 5th target is the executed 20 Hz action), open-loop.
 
 A policy run closed-loop at 100 Hz is rougher than at 20 Hz even sampled at 20 Hz (``docs/results.md``). If ``own``
 is as smooth as ``20hz`` at 20 Hz sampling, the policy's curves between the 20 Hz targets are not the cause and the
@@ -58,6 +58,7 @@ from torchrl_frmd.data.dataset import load_demos
 from torchrl_frmd.envs import make_env
 from torchrl_frmd.evaluation import evaluate, load_policy
 from torchrl_frmd.files import check_writable_arg, json_text, marker
+from torchrl_frmd.policy import hold_first_target
 from torchrl_frmd.prodmp import ProDMPDecoder
 from torchrl_frmd.tasks import eval_seeds, get_task
 
@@ -106,6 +107,7 @@ def policy_episodes(checkpoint: str, task: str, episodes: int, k: int) -> list[d
         chunk, params, obs_n = original(obs, pix, prev, num_prev, is_init)
         _, _, init_pos, init_vel = policy._normalize(obs, pix, prev, num_prev, is_init)
         fine_n, _ = policy.prodmp_decoder().decode_upsampled(params, init_pos, init_vel, k, velocities=False)
+        fine_n, _ = hold_first_target(fine_n, k, num_prev, is_init)  # as set_upsample(k) emits it
         fine = policy.normalizer.unnormalize_action(fine_n)
         if policy.clip:
             _, low, high = policy._chunk_space(fine.shape[-2])

@@ -137,6 +137,7 @@ def test_a_policys_own_actions_replay_its_closed_loop_run_and_its_own_fine_chunk
     (ep,) = crr.policy_episodes("CKPT", TASK, 1, 5)
     assert ep["fine"].shape == (5 * ep["actions"].shape[0], task.action_dim)
     assert torch.allclose(ep["fine"][4::5], ep["actions"], atol=1e-4)  # every 5th fine target was executed
+    assert torch.equal(ep["fine"][:4], ep["fine"][4:5].expand(4, -1))  # as set_upsample emits: the start held
     # the executed actions, replayed open-loop from the episode's seed, are the closed-loop run itself
     again = crr.replay(TASK, ep["seed"], ep["actions"], "20hz", 5, task.dt)
     assert torch.allclose(again["path"], ep["path"], atol=1e-5)
