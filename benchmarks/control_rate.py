@@ -48,8 +48,9 @@ from torchrl.envs.utils import ExplorationType
 from torchrl_frmd import metrics as M
 from torchrl_frmd.evaluation import evaluate, load_policy, wilson_interval
 from torchrl_frmd.checkpoint import atomic_write_text
-from torchrl_frmd.data.dataset import DemoDataset
+from torchrl_frmd.data.dataset import load_demos
 from torchrl_frmd.files import check_writable_arg, json_text, marker
+from torchrl_frmd.policy import episode_starts
 from torchrl_frmd.tasks import eval_seeds, get_task, validation_seeds
 
 
@@ -128,9 +129,7 @@ def record_tracking_lag(policy, dims: int) -> list[float]:
     lags, original = [], policy.chunk_from_raw
 
     def chunk_from_raw(obs, pix, prev, num_prev, is_init=None):
-        inside = num_prev.reshape(-1) >= 1
-        if is_init is not None:
-            inside = inside & ~is_init.reshape(-1).bool()
+        inside = ~episode_starts(num_prev, is_init).reshape(-1)
         q = obs[:, -1, :dims] if obs.dim() == 3 else obs[:, :dims]
         lags.extend((prev[:, -1, :dims] - q).norm(dim=-1)[inside].tolist())
         return original(obs, pix, prev, num_prev, is_init)
@@ -141,7 +140,7 @@ def record_tracking_lag(policy, dims: int) -> list[float]:
 
 def demo_lag(data_dir: str, dims: int) -> dict:
     """The same ``||a_(t-1) - q_t||`` at every step of the demos of ``data_dir`` (the training condition)."""
-    raw = DemoDataset(data_dir, batch_size=1).raw
+    raw, _ = load_demos(data_dir)
     same = raw["episode"][1:] == raw["episode"][:-1]
     lag = (raw["action"][:-1, :dims] - raw["observation"][1:, :dims])[same].norm(dim=-1)
     return {"mean": float(lag.mean()), "median": float(lag.median()), "steps": int(lag.numel())}

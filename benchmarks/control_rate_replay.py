@@ -58,7 +58,7 @@ from torchrl_frmd.data.dataset import load_demos
 from torchrl_frmd.envs import make_env
 from torchrl_frmd.evaluation import evaluate, load_policy
 from torchrl_frmd.files import check_writable_arg, json_text, marker
-from torchrl_frmd.policy import hold_first_target
+from torchrl_frmd.policy import episode_starts, hold_first_target
 from torchrl_frmd.prodmp import ProDMPDecoder
 from torchrl_frmd.tasks import eval_seeds, get_task
 
@@ -112,7 +112,7 @@ def policy_episodes(checkpoint: str, task: str, episodes: int, k: int) -> list[d
         if policy.clip:
             _, low, high = policy._chunk_space(fine.shape[-2])
             fine = torch.clamp(fine, low, high)
-        start = bool(num_prev.reshape(-1)[0] < 1) or (is_init is not None and bool(is_init.reshape(-1)[0]))
+        start = bool(episode_starts(num_prev, is_init).reshape(-1)[0])
         calls.append((start, fine[0]))
         return chunk, params, obs_n
 

@@ -67,7 +67,7 @@ from torchrl_frmd.screen import (FAR_OBSERVATION, POLICY_KEYS, cached_chunk_spac
 
 __all__ = ["ChunkPolicy", "initial_noise", "fixed_latent", "DETERMINISTIC_LATENTS", "NonFiniteActionWarning",
            "ON_NONFINITE", "ZERO_NOISE_TYPES",
-           "normalize_inputs", "hold_first_target"]
+           "normalize_inputs", "episode_starts", "hold_first_target"]
 
 
 #: what a policy does when an input or its output chunk is not finite: raise a ValueError, or hold the last
@@ -153,6 +153,12 @@ def initial_noise(shape: Sequence[int], sigma_max: float, *, device=None, dtype=
     return noise * sigma_max
 
 
+def episode_starts(num_prev: torch.Tensor, is_init: torch.Tensor | None = None) -> torch.Tensor:
+    """Where an episode starts (same shape as ``num_prev``): no previous action, or InitTracker's ``is_init`` (a
+    reset, whatever the count says), the rule :func:`normalize_inputs` applies to the initial conditions."""
+    return num_prev < 1 if is_init is None else (num_prev < 1) | is_init.bool()
+
+
 def hold_first_target(positions: torch.Tensor, k: int, num_prev: torch.Tensor, is_init: torch.Tensor | None = None,
                       velocities: torch.Tensor | None = None):
     """An upsampled chunk (*B, k*H, D) whose first ``k - 1`` positions hold the first training-rate one where an
@@ -167,8 +173,7 @@ def hold_first_target(positions: torch.Tensor, k: int, num_prev: torch.Tensor, i
     """
     if k == 1:
         return positions, velocities
-    start = num_prev < 1 if is_init is None else (num_prev < 1) | is_init.bool()
-    start = start.reshape(*positions.shape[:-2], 1, 1)
+    start = episode_starts(num_prev, is_init).reshape(*positions.shape[:-2], 1, 1)
     head = positions[..., k - 1:k, :].expand(*positions.shape[:-2], k - 1, positions.shape[-1])
     positions = torch.cat([torch.where(start, head, positions[..., :k - 1, :]), positions[..., k - 1:, :]], dim=-2)
     if velocities is not None:
