@@ -315,6 +315,17 @@ def test_fit_report_refuses_what_has_no_window(toy_dataset, tmp_path, capsys):
     assert "ProDMP fit of 7 normalised action chunks (H=20)" in capsys.readouterr().out
 
 
+def test_a_horizon_longer_than_every_episode_is_named(toy_dataset, tmp_path):
+    """Every chunk would end in padding (legal, the last action repeated): the dataset warns, naming the longest
+    episode; a horizon that one episode holds is quiet."""
+    data = toy_dataset(tmp_path / "ds", lengths=(20, 25))
+    with pytest.warns(UserWarning, match="no chunk of horizon 26 fits inside an episode \\(the longest has 25 steps"):
+        DemoDataset(data, batch_size=4, horizon=26)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert DemoDataset(data, batch_size=4, horizon=25).horizon == 25
+
+
 def test_a_partial_dataset_is_refused_unless_allowed(toy_dataset, tmp_path):
     """An interrupted or short collection (what ``frmd collect`` keeps) is refused by load_demos, DemoDataset and
     from_tensordict, naming the path, the demos it has of those requested and the way out; allow_partial uses it."""

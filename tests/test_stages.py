@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 from typing import ClassVar
 
 import pytest
@@ -204,3 +205,17 @@ def test_run_stage_trains_the_plugin_and_frmd_evaluate_loads_it(suite_dir, tmp_p
     assert f"{TASK}: success" in capsys.readouterr().out
     with pytest.raises(TypeError, match="ToyConfig"):
         run_stage("toy", data, tmp_path / "other", get_stage("dp").preset("micro"))
+
+
+def test_more_threads_than_cores_is_named_and_still_trains(suite_dir, tmp_path, monkeypatch):
+    """num_threads above the cores this process may use is legal but slows every step: the run says so."""
+    data = suite_dir / SLUG / "data"
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    before = torch.get_num_threads()
+    try:
+        with pytest.warns(UserWarning, match="num_threads 2 exceeds the 1 cores this process may use"):
+            res = run_stage("toy", data, tmp_path / "run", get_stage("toy").preset("micro", steps=2, num_threads=2,
+                                                                                   eval_episodes=0))
+    finally:
+        torch.set_num_threads(before)
+    assert res.step == 2

@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import sys
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -348,6 +349,10 @@ class DemoDataset(BaseDatasetExperienceReplay):
         self.image_transform = image_transform
 
         obs_idx, act_idx, is_pad, prev_idx, num_prev, step = window_indices(raw["episode"], frame_stack, horizon)
+        if bool(is_pad[:, -1].all()):  # legal (the padding repeats the last action) but almost surely a mistake
+            warnings.warn(f"{self.root or 'the steps'}: no chunk of horizon {horizon} fits inside an episode (the "
+                          f"longest has {int(step.max()) + 1} steps): every training chunk ends in padding; give a "
+                          "smaller horizon", stacklevel=2)
         actions_n = normalizer.normalize_action(raw["action"].float())  # (T, D)
         prev = actions_n[prev_idx]  # (N, 2, D)
         init_pos, init_vel = init_conditions(prev, num_prev, self.dt)  # (N, D) each
@@ -516,7 +521,9 @@ def fit_report(path: str | Path, num_basis=(4, 6, 8, 10, 12, 16), *, horizon: in
     if bad or not num_basis:
         raise ValueError(f"fit_report needs horizon, max_windows and every num_basis to be integers >= 1 (and at "
                          f"least one num_basis), got {', '.join(bad) or 'no num_basis'}")
-    ds = DemoDataset(path, batch_size=1, horizon=horizon)
+    with warnings.catch_warnings():  # a horizon no episode holds is this function's own error, below
+        warnings.filterwarnings("ignore", message=".*no chunk of horizon")
+        ds = DemoDataset(path, batch_size=1, horizon=horizon)
     w = ds.windows()
     keep = (~w[K.ACTION_IS_PAD].any(-1)).nonzero().squeeze(-1)
     if keep.numel() == 0:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import warnings
 
 import torch
 
@@ -151,6 +152,10 @@ def build_engine(stage: Stage | str, data: str | os.PathLike, out: str | os.Path
     check_run_dir(out, data)  # before any work: a new directory or a run this project wrote, never the dataset
     ctx = current_dist()
     if cfg.num_threads > 0:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        if cfg.num_threads > cores:  # legal, but the threads contend for the cores and each step gets slower
+            warnings.warn(f"num_threads {cfg.num_threads} exceeds the {cores} cores this process may use: the "
+                          "threads share them and a step gets slower, not faster", stacklevel=2)
         torch.set_num_threads(cfg.num_threads)
     torch.manual_seed(cfg.seed)  # identical model init on every rank (and for every caller)
     horizon, frame_stack = stage.data_windows(cfg, **inputs)
