@@ -2,6 +2,7 @@
 
 import json
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -187,6 +188,30 @@ def test_chunk_policy_runs_in_the_harness():
     res = evaluate(ZeroChunkPolicy(Normalizer.identity(6, 3), dt=0.1), "toy", seeds=[0],
                    env_factory=toy_factory, dt=0.1, progress=False)
     assert res.lengths == [60] and torch.allclose(res.paths[0], res.paths[0][:1].expand(61, 3))
+
+
+def test_a_policy_evaluated_on_another_task_than_its_demos_warns(tmp_path):
+    """MetaWorld's tasks share their observation and action sizes, so no shape check tells a drawer-open policy
+    from a dial-turn one: a loaded policy knows its demos' task, and evaluate warns on another one."""
+    from torchrl_frmd.checkpoint import save_checkpoint
+    from torchrl_frmd.evaluation import load_policy
+    from torchrl_frmd.networks import MPDDenoiser
+
+    den = MPDDenoiser(6, 3, dt=0.1, n_layers=1, d_model=32)
+    save_checkpoint(tmp_path / "t.pt", {"kind": "teacher", "model_config": den.config, "model": den.state_dict(),
+                                        "ema": den.state_dict(), "metadata": {"dt": 0.1, "task": "mydata/reach"},
+                                        "normalizer": Normalizer.identity(6, 3).state_dict()})
+    assert load_policy(tmp_path / "t.pt")[0].task == "mydata/reach"
+    policy = ZeroChunkPolicy(Normalizer.identity(6, 3), dt=0.1)
+    assert policy.task is None  # built in code: nothing to compare
+    kw = dict(seeds=[0], env_factory=toy_factory, dt=0.1, progress=False, max_steps=5)
+    policy.task = "toy"
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        evaluate(policy, "toy", **kw)
+    policy.task = "mydata/reach"
+    with pytest.warns(UserWarning, match="trained on mydata/reach demos and is evaluated on toy"):
+        evaluate(policy, "toy", **kw)
 
 
 # ----------------------------------------------------------------------------------------------- MetaWorld

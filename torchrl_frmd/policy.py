@@ -264,10 +264,10 @@ class ChunkPolicy(RestoreTemplate, SelectableOutputs, TensorDictModuleBase):
             :meth:`set_deterministic_latent`.
         obs_frames: the observation history length m the network was built for (``None``: any); a ``(*B, S)``
             observation is a single frame, accepted only when m = 1.
-        env_kwargs: the :func:`torchrl_frmd.envs.make_env` arguments of the observations and controller the
-            policy was trained on (``obs``, ``image_size``, ``camera``, ``control_mode``); set when it is loaded from
-            a checkpoint, ``None`` otherwise. :func:`torchrl_frmd.evaluation.evaluate` builds its env from them and
-            refuses other cameras and sizes.
+        env_kwargs, task: the :func:`torchrl_frmd.envs.make_env` arguments of the observations and controller the
+            policy was trained on (``obs``, ``image_size``, ``camera``, ``control_mode``) and its demos' task id; set
+            when it is loaded from a checkpoint, ``None`` otherwise. :func:`torchrl_frmd.evaluation.evaluate` builds
+            its env from them, refuses other cameras and sizes, and warns on another task (of the same dims).
         check_finite: screen every call's inputs and chunk (default True). Turning it off exists to measure what
             the screen costs (``benchmarks/bench_latency.py --check-cost``) and for ``torch.vmap`` over the policy's
             parameters (an ensemble: the screen is a data-dependent branch, which vmap cannot trace); a policy
@@ -277,6 +277,7 @@ class ChunkPolicy(RestoreTemplate, SelectableOutputs, TensorDictModuleBase):
     deterministic_latent: str = "fixed"
     check_finite: bool = True
     env_kwargs: dict | None = None
+    task: str | None = None
     obs_frames: int | None = None
     horizon: int | None = None  # H; subclasses set it (the spec needs it; the clip reads the chunk's own length)
 

@@ -95,6 +95,7 @@ class RestoreTemplate:
         options = {**cls.checkpoint_options(ckpt), **{k: v for k, v in overrides.items() if v is not None}}
         policy = cls(model, normalizer, checkpoint_dt(ckpt), **options).eval()
         policy.env_kwargs = env_setup(ckpt.get("metadata"))
+        policy.task = (ckpt.get("metadata") or {}).get("task")
         return policy
 
     @classmethod

@@ -69,10 +69,6 @@ def cli(argv: list[str] | None = None) -> int:
         task = a.task or _ckpt_task(ckpt)
         if task is None:
             p.error("the checkpoint does not name its task: pass --task")
-        trained_on = _ckpt_task(ckpt)
-        if trained_on is not None and trained_on != task:
-            print(f"frmd evaluate: warning: the checkpoint was trained on {trained_on}, evaluating on {task}",
-                  file=sys.stderr)
         seeds = (validation_seeds if a.split == "validation" else eval_seeds)(a.episodes)
         exploration = ExplorationType.RANDOM if a.exploration == "random" else ExplorationType.DETERMINISTIC
         if a.exploration == "random" and hasattr(policy, "set_seed"):

@@ -32,6 +32,7 @@ from __future__ import annotations
 import functools
 import math
 import time
+import warnings
 from functools import partial
 from typing import Callable, Sequence
 
@@ -95,6 +96,14 @@ def _check_dims(policy, env: EnvBase) -> None:
         if spec is not None and spec.shape[-1] != norm.obs_dim:
             raise ValueError(f"policy was trained on {norm.obs_dim}-D observations but the env emits "
                              f"{spec.shape[-1]}-D ones: the checkpoint was trained on another task")
+
+
+def _task_id(task: str) -> str:
+    """The registered id of ``task`` (an alias or slug resolved), or ``task`` itself when it is not registered."""
+    try:
+        return get_task(task).task_id
+    except ValueError:
+        return task
 
 
 def policy_env_kwargs(policy, obs: str | None = None, image_size: int | None = None,
@@ -316,6 +325,9 @@ def evaluate(policy: TensorDictModuleBase, task: str, episodes: int = 20, seeds:
                          f"stale actions; execute at most {chunk}")
     if int(num_envs) < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    trained_on = getattr(policy, "task", None)
+    if trained_on is not None and _task_id(trained_on) != _task_id(task):  # legal (transfer), rarely meant
+        warnings.warn(f"the policy was trained on {trained_on} demos and is evaluated on {task}", stacklevel=2)
     if max_steps is not None and (isinstance(max_steps, bool) or int(max_steps) != max_steps or max_steps < 1):
         raise ValueError(f"max_steps (the episode limit) must be an integer >= 1, got {max_steps!r}")
     spec = None
