@@ -119,3 +119,26 @@ def test_a_stage_without_a_training_loss_to_report_refuses_heldout_data(tmp_path
     cfg = DistillConfig.preset("micro", heldout_data=str(tmp_path / "elsewhere"))
     with pytest.raises(ValueError, match="this stage has no training loss"):
         heldout_evaluator(lambda model, step: {"success_rate": 0.0}, None, ds, cfg)
+
+
+def test_heldout_logging_leaves_the_training_unchanged(tmp_path, toy_dataset, monkeypatch):
+    """Scoring the held-out and training windows at every evaluation (seeded noise, eval mode) must not move
+    the training: the same run without --heldout-data ends with the same weights, bit for bit."""
+    import torch
+
+    from torchrl_frmd.presets import TeacherConfig
+    from torchrl_frmd.stages import run_stage
+
+    _no_rollouts(monkeypatch)
+    data = _demos(tmp_path / "data", toy_dataset, rng_seed=0, seed_offset=0)
+    held = _demos(tmp_path / "held", toy_dataset, rng_seed=1, seed_offset=1000)
+    weights = []
+    for name, extra in [("run_plain", {}), ("run_held", {"heldout_data": str(held), "heldout_windows": 16})]:
+        cfg = TeacherConfig.preset("micro", steps=6, eval_every=2, eval_episodes=1, ckpt_every=6, progress=False,
+                                   **extra)
+        run_stage("teacher", data, tmp_path / name, cfg)
+        weights.append(torch.load(tmp_path / name / "checkpoints" / "last.pt", weights_only=True))
+    for section in ("model", "ema"):
+        a, b = (w[section] for w in weights)
+        assert a.keys() == b.keys()
+        assert all(torch.equal(a[k], b[k]) for k in a), section
