@@ -7,6 +7,11 @@
 # d_model 256: 4.24 M parameters, 2.4x the step time, docs/benchmarks.md) and regularisation (attention dropout
 # 0.1 and MPD's 0.3; AdamW weight decay 0.1), the two explanations of a curve that falls after its peak: too little
 # capacity or over-fitting 100 demos (the held-out loss of the 30k teachers points at the second, docs/teacher.md).
+# Added 2026-12-25, and run first: a teacher that does not see the previous action. The base row's teacher copies
+# it (with the observation fixed, replacing the previous action by the expert's turns its chunk into the
+# expert's, docs/teacher.md §Copying the previous action); `--no-init-token` hides (y0, dy0) from the denoiser
+# (the chunk still starts at y0 through the ProDMP boundary terms), which needs an absolute goal
+# (`--no-relative-goal`), so the absolute goal alone is a row too.
 # Every evaluation also logs the loss on held-out demos (--heldout-data); at the end: the table, then each row's
 # kept checkpoints scored on both sets (heldout_loss.py).
 # Resumable: a finished row is skipped, an interrupted one resumes from its last.pt (written every 500 steps).
@@ -43,15 +48,17 @@ row() {  # name [field overrides...]
 # evaluation logs beside the training demos' (--heldout-data, docs/data.md §5; the base row ran before it had it)
 B=$(collected "$DATA/metaworld_bin-picking-v3" 0 100)
 H=$(collected "$DATA/heldout_bin-picking-v3" 50000 50)
-# Order: regularisation first (the 30k teacher's training loss falls five-fold after its validation peak,
+# Order (after the two rows above): regularisation first (the 30k teacher's training loss falls five-fold after its validation peak,
 # docs/teacher.md), then the width (the longest row).
 row base                            # baseline: cpu-long (width 128, no dropout, weight decay 1e-6)
+row blind     --no-relative-goal --no-init-token  # the denoiser does not see the previous action (absolute goal)
+row absgoal   --no-relative-goal    # the absolute goal alone (what blind needs; it still sees the previous action)
 row drop01    --dropout-attn 0.1    # regularisation: attention dropout 0.1
 row wd0.1     --weight-decay 0.1    # regularisation: AdamW weight decay 0.1 (at lr 3e-4 over the cosine: ~20 % shrink)
 row drop03    --dropout-attn 0.3    # regularisation: MPD's attention dropout (FRMD Table II)
 row d256      --d-model 256         # width: the paper's 256
 
-ROWS=("$RUNS"/base "$RUNS"/drop01 "$RUNS"/wd0.1 "$RUNS"/drop03 "$RUNS"/d256)
+ROWS=("$RUNS"/base "$RUNS"/blind "$RUNS"/absgoal "$RUNS"/drop01 "$RUNS"/wd0.1 "$RUNS"/drop03 "$RUNS"/d256)
 python "$(dirname "$0")/summarize_runs.py" "${ROWS[@]}"
 # every kept checkpoint's loss on the held-out demos beside the training demos' (benchmarks/heldout_loss.py)
 for r in "${ROWS[@]}"; do

@@ -116,6 +116,23 @@ def test_network_sees_noise_level_observation_and_init_conditions():
     assert not torch.allclose(net(x2, 1.0, obs, y0, dy0)[1], p)
 
 
+@pytest.mark.parametrize("backbone", ["transformer", "encoder"])
+def test_without_the_init_token_the_network_is_blind_to_the_previous_action(backbone):
+    """init_token=False: the parameters depend on the observation and the noisy chunk, not on (y0, dy0); the
+    decoded chunk still meets y(0) = y0 (the boundary terms); a relative goal is refused (Trap 5)."""
+    net = _net(backbone, init_token=False, relative_goal=False).eval()
+    x, obs, y0, dy0 = _inputs()
+    _, p = net(x, 1.0, obs, y0, dy0)
+    torch.testing.assert_close(net(x, 1.0, obs, y0 + 0.5, dy0 - 10)[1], p, atol=0, rtol=0)
+    assert not torch.allclose(net(x, 1.0, obs + 1, y0, dy0)[1], p)
+    pos, _ = net.decoder.decode_at(torch.zeros(1), p, y0, dy0)
+    torch.testing.assert_close(pos[:, 0], y0, atol=1e-5, rtol=0)
+    assert not torch.allclose(net.decoder(p, y0 + 0.5, dy0), net.decoder(p, y0, dy0))  # the chunk starts at y0
+    assert MPDDenoiser.from_config(net.config).init_token is False
+    with pytest.raises(ValueError, match="relative_goal=False"):
+        _net(backbone, init_token=False)
+
+
 @pytest.mark.parametrize("backbone", ["transformer", "mlp", "encoder", "encoder_pool"])
 def test_gradients_reach_every_parameter_and_no_buffer(backbone):
     net = _net(backbone, encoder_kwargs=dict(state_mlp=True, state_hidden=8))

@@ -400,6 +400,7 @@ def test_eval_model_is_ema_and_differs_from_raw(tmp_path):
     (TeacherConfig, {"d_model": 130, "n_heads": 4}, "n_heads"),
     (TeacherConfig, {"dropout_attn": 1.0}, "dropout_attn"),
     (TeacherConfig, {"eval_sampler": "rk4"}, "eval_sampler"),
+    (TeacherConfig, {"init_token": False}, "init_token"),  # a relative goal needs y0 (Trap 5)
     (DistillConfig, {"num_scales": 10, "skip": 10}, "skip"),
     (DistillConfig, {"target_ema": 1.0}, "target_ema"),
 ])
@@ -490,3 +491,25 @@ def test_cli_train_teacher_end_to_end_and_resume_errors(tmp_path, capsys, toy_da
     assert cli_train_teacher(base + ["--steps", "6", "--resume"]) == 0
     # bad config values are rejected before anything runs
     assert cli_train_teacher(base + ["--lr", "-1"]) == 2
+
+
+def test_a_teacher_blind_to_the_previous_action_and_its_student(tmp_path, toy_dataset):
+    """--no-init-token --no-relative-goal reach the denoiser, its checkpoint, the restored policy and the FRMD
+    student distilled from it (the student copies the teacher's architecture)."""
+    from torchrl_frmd.actor import FRMDActor
+    from torchrl_frmd.stages.cli import cli_distill, cli_train_teacher
+    from torchrl_frmd.teacher import MPDTeacher
+
+    data = toy_dataset(tmp_path / "data")
+    common = ["--data", str(data), "--preset", "micro", "--eval-episodes", "0", "--steps", "2", "--warmup-steps", "1"]
+    teacher_dir, student_dir = tmp_path / "teacher", tmp_path / "student"
+    assert cli_train_teacher([*common, "--out", str(teacher_dir), "--no-init-token", "--no-relative-goal"]) == 0
+    ck = load_checkpoint(teacher_dir, "teacher", which="last")
+    assert ck["config"]["init_token"] is False and ck["model_config"]["init_token"] is False
+    assert ck["model_config"]["relative_goal"] is False
+    teacher = MPDTeacher.from_checkpoint(teacher_dir)
+    assert [m.init_token for m in teacher.modules() if hasattr(m, "init_token")] == [False]
+    assert cli_distill([*common, "--out", str(student_dir), "--teacher", str(teacher_dir)]) == 0
+    student = FRMDActor.from_checkpoint(student_dir)
+    nets = [m for m in student.modules() if hasattr(m, "init_token")]  # the student's denoiser
+    assert nets and all(m.init_token is False and not m.decoder.relative_goal for m in nets)

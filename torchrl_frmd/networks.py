@@ -188,6 +188,13 @@ class MPDDenoiser(nn.Module):
             ``state_mlp=True``, ``base_width=...``).
         sigma_data: EDM's sigma_d in ``c_in``. Defaults to 0.5.
         init_vel_scale: factor on ``dy0`` in the init token; ``None`` means ``dt``.
+        init_token: show the network the initial conditions (the init token). ``False`` feeds the token zeros:
+            the network then cannot see the previous action, and only the decoder's boundary terms (Eq. 1) tie
+            the chunk to it, so the observation alone must decide where the chunk goes. A network that sees
+            ``y0`` can learn to continue the previous action instead of reading the observation (copying; on
+            bin-picking the cpu-long teacher does, ``docs/teacher.md`` §Copying the previous action). Needs an
+            absolute goal (``relative_goal=False``): a relative goal is an offset from ``y0``, which the network
+            would have to see (``docs/calibration.md`` §Trap 5).
 
     Returns (forward):
         ``(traj, params)``: the denoised chunk (B, H, D) and its ProDMP parameters (B, D, N+1).
@@ -213,8 +220,12 @@ class MPDDenoiser(nn.Module):
                  dropout_emb: float = 0.0, num_basis: int = 12, alpha: float = 25.0, alpha_phase: float = 2.0,
                  basis_bandwidth_factor: float = 3.0, relative_goal: bool = True, auto_scale_basis: bool = True,
                  image_shape: Sequence[int] | None = None, num_cameras: int = 1, image_feature_dim: int = 128,
-                 encoder_kwargs: dict | None = None, sigma_data: float = 0.5, init_vel_scale: float | None = None):
+                 encoder_kwargs: dict | None = None, sigma_data: float = 0.5, init_vel_scale: float | None = None,
+                 init_token: bool = True):
         super().__init__()
+        if not init_token and relative_goal:
+            raise ValueError("init_token=False needs relative_goal=False: a relative goal is an offset from y0, "
+                             "which the network must then see (docs/calibration.md, Trap 5)")
         backbone = _BACKBONE_ALIASES.get(backbone, backbone)
         if backbone not in BACKBONE_PRESETS:
             raise ValueError(f"backbone must be one of {sorted(BACKBONE_PRESETS)}, got {backbone!r}")
@@ -235,7 +246,8 @@ class MPDDenoiser(nn.Module):
             relative_goal=bool(relative_goal), auto_scale_basis=bool(auto_scale_basis),
             image_shape=None if image_shape is None else list(image_shape), num_cameras=int(num_cameras),
             image_feature_dim=int(image_feature_dim), encoder_kwargs=dict(encoder_kwargs or {}),
-            sigma_data=float(sigma_data), init_vel_scale=init_vel_scale)
+            sigma_data=float(sigma_data), init_vel_scale=init_vel_scale, init_token=bool(init_token))
+        self.init_token = bool(init_token)
         self.obs_dim, self.action_dim = obs_dim, int(action_dim)
         self.horizon, self.obs_frames = int(horizon), int(obs_frames)
         self.image_shape, self.sigma_data, self.dt = image_shape, float(sigma_data), float(dt)
@@ -376,6 +388,8 @@ class MPDDenoiser(nn.Module):
         sigma = as_batch_sigma(sigma, b, x)  # (B,)
         _, _, c_in, c_noise = edm.trajectory_scalings(sigma, self.sigma_data)  # each (B,)
         init = torch.cat([init_pos, init_vel * self.init_vel_scale], dim=-1)  # (B, 2D)
+        if not self.init_token:  # the slot stays (one layout for every variant); its input carries nothing
+            init = torch.zeros_like(init)
         memory = torch.cat([self.sigma_emb(c_noise.reshape(b))[:, None], self.init_emb(init)[:, None],
                             self.obs_emb(features)], dim=1)  # (B, 2 + m, d)
         memory = self.drop(memory + self.memory_pos)

@@ -226,6 +226,11 @@ class _ModelFields:
     num_basis: int = _f(12, "ProDMP basis functions per DoF (plus the goal); 12 fits a 12-step chunk exactly")
     horizon: int = _f(12, "action-chunk length H (must match the dataset windows)")
     frame_stack: int = _f(3, "observation frames m (must match the dataset windows)")
+    relative_goal: bool = _f(True, "the ProDMP goal is an offset from the previous action y0 (MPD's); "
+                             "--no-relative-goal: an absolute goal")
+    init_token: bool = _f(True, "the denoiser sees the initial conditions (y0, dy0); --no-init-token hides the "
+                          "previous action from it (the chunk still starts there), needs --no-relative-goal "
+                          "(docs/teacher.md)")
 
     def _check_model(self):
         _check(self.n_layers >= 1, "n_layers", f"must be >= 1, got {self.n_layers}")
@@ -237,6 +242,9 @@ class _ModelFields:
         _check(self.num_basis >= 1, "num_basis", f"must be >= 1, got {self.num_basis}")
         _check(self.horizon >= 1, "horizon", f"must be >= 1, got {self.horizon}")
         _check(self.frame_stack >= 1, "frame_stack", f"must be >= 1, got {self.frame_stack}")
+        _check(self.init_token or not self.relative_goal, "init_token",
+               "False needs relative_goal False: a relative goal is an offset from y0, which the denoiser must "
+               "then see (docs/calibration.md, Trap 5)")
 
 
 @dataclass

@@ -21,7 +21,8 @@ def build(dataset, cfg: TeacherConfig) -> TrainingSetup:
     denoiser = MPDDenoiser(info.obs_dim if info.use_state else None, info.action_dim, horizon=cfg.horizon,
                            obs_frames=cfg.frame_stack, dt=info.dt, backbone=cfg.backbone, n_layers=cfg.n_layers,
                            n_heads=cfg.n_heads, d_model=cfg.d_model, dropout_attn=cfg.dropout_attn,
-                           num_basis=cfg.num_basis, image_shape=info.image_shape if info.use_pixels else None,
+                           num_basis=cfg.num_basis, relative_goal=cfg.relative_goal, init_token=cfg.init_token,
+                           image_shape=info.image_shape if info.use_pixels else None,
                            **(cfg.image_network_kwargs() if info.use_pixels else {}))
     normalizer = dataset.normalizer
 
