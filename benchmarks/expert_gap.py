@@ -25,6 +25,14 @@ is exact. Prints markdown tables::
         RUNS/long/metaworld_bin-picking-v3/dp_s0 [--episodes 20] [--split validation]
 
 ``--expert`` adds the scripted policy itself as a row (its gap is 0 by construction: a check of the script).
+
+``--probe-copy`` asks, at every chunk start of a policy's own rollout, whether the policy follows its previous
+action rather than the observation: it queries the policy again at the same state with the previous actions
+(``("mp", "prev_action")``, both entries) replaced by the expert's action there, and compares the second half of
+each chunk (steps H/2+1..H, where the ProDMP boundary terms have died out, so what is left is the network's
+choice) with the expert's action at the chunk's start state. If the gap falls when only the previous action is
+the expert's, the policy copies its previous action. A policy that ignores the previous action (Diffusion
+Policy) scores the same gap both ways: the control.
 """
 
 from __future__ import annotations
@@ -39,6 +47,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import MultiStepActorWrapper
 
+from torchrl_frmd import keys as K
 from torchrl_frmd import tasks
 from torchrl_frmd.envs import make_batched_env
 from torchrl_frmd.evaluation import load_policy
@@ -82,13 +91,15 @@ class ExpertActor(TensorDictModuleBase):
         return td.set("action", act)
 
 
-def episode(env, actor, expert, max_steps: int) -> dict:
-    """One episode: its outcome class and, per phase, the summed gap and step count."""
+def episode(env, actor, expert, max_steps: int, probe=None) -> dict:
+    """One episode: its outcome class and, per phase, the summed gap and step count; with ``probe`` (the policy
+    inside ``actor``) also the copy probe's summed gaps over the chunk starts (module docstring)."""
     roll = env.rollout(max_steps, actor, break_when_any_done=True)[0]  # batch [1] -> one episode (T,)
     obs = roll.get("observation")
     cur = obs[:, -1] if obs.dim() == 3 else obs  # the newest frame of the stack
     act = roll.get("action").reshape(cur.shape[0], -1)
-    gap = (act - expert_actions(expert, cur)).abs().mean(-1)
+    ex = expert_actions(expert, cur)
+    gap = (act - ex).abs().mean(-1)
     hand, obj = cur[:, 0:3], cur[:, 4:7]
     lifted = (obj[:, 2] - obj[0, 2]) > LIFT
     near = (hand - obj).norm(dim=-1) < NEAR
@@ -97,12 +108,31 @@ def episode(env, actor, expert, max_steps: int) -> dict:
     phase = torch.where(rose, 2, torch.where(reached, 1, 0))
     success = bool(roll.get(("next", "success")).any())
     outcome = 3 if success else (2 if lifted.any() else (1 if near.any() else 0))
-    return {"success": success, "outcome": outcome,
-            "gap": [float(gap[phase == p].sum()) for p in range(3)],
-            "steps": [int((phase == p).sum()) for p in range(3)]}
+    out = {"success": success, "outcome": outcome,
+           "gap": [float(gap[phase == p].sum()) for p in range(3)],
+           "steps": [int((phase == p).sum()) for p in range(3)]}
+    if probe is not None:
+        out["copy"] = copy_probe(probe, roll, ex)
+    return out
 
 
-def run_rows(actor, task: str, seeds: list[int], frame_stack: int, max_steps: int) -> list[dict]:
+def copy_probe(policy, roll, ex: torch.Tensor) -> tuple[float, float, int]:
+    """``(summed gap as run, summed gap with the previous action := the expert's, chunk starts)``."""
+    starts = (roll.get("counter").reshape(-1) == 1).nonzero().flatten()
+    td = roll[starts].select(*policy.in_keys, strict=False).clone()
+    swapped = td.clone()
+    swapped.set(K.PREV_ACTION, ex[starts].unsqueeze(-2).expand_as(td.get(K.PREV_ACTION)).clone())
+    swapped.set(K.NUM_PREV, torch.full_like(td.get(K.NUM_PREV), 2))  # two equal actions: no initial velocity
+    swapped.set("is_init", torch.zeros_like(td.get("is_init")))
+    gaps = []
+    for batch in (td, swapped):
+        chunk = policy(batch).get(K.ACTION_CHUNK)  # (n, H, D)
+        late = chunk[:, chunk.shape[1] // 2:].mean(1)
+        gaps.append(float((late - ex[starts]).abs().mean(-1).sum()))
+    return gaps[0], gaps[1], int(starts.numel())
+
+
+def run_rows(actor, task: str, seeds: list[int], frame_stack: int, max_steps: int, probe=None) -> list[dict]:
     expert = scripted_policy(task)
     rows = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -110,7 +140,7 @@ def run_rows(actor, task: str, seeds: list[int], frame_stack: int, max_steps: in
             # batched even for one env: MultiStepActorWrapper caches a wrong chunk on an unbatched one (docs/data.md)
             env = make_batched_env(task, 1, seed=seed, frame_stack=frame_stack, max_steps=max_steps)
             try:
-                rows.append(episode(env, actor, expert, max_steps))
+                rows.append(episode(env, actor, expert, max_steps, probe))
             finally:
                 env.close()
     return rows
@@ -136,6 +166,18 @@ def table(results: dict[str, list[dict]]) -> str:
     return "\n".join(lines)
 
 
+def copy_table(results: dict[str, list[dict]]) -> str:
+    lines = ["| run | chunk starts | gap of the chunk's second half, as run | the same, previous action := expert's |",
+             "|---|---|---|---|"]
+    for name, rows in results.items():
+        probes = [r["copy"] for r in rows if "copy" in r]
+        if probes:
+            n = sum(c[2] for c in probes)
+            as_run, swapped = (sum(c[i] for c in probes) / n for i in (0, 1))
+            lines.append(f"| {name} | {n} | {as_run:.3f} | {swapped:.3f} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="*", help="checkpoints or run directories (their best.pt), one row each")
@@ -145,6 +187,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-steps", type=int, default=None, help="episode limit (default: the task's)")
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--expert", action="store_true", help="add the scripted policy itself as a row (gap 0)")
+    p.add_argument("--probe-copy", action="store_true",
+                   help="also re-query each chunk with the previous action replaced by the expert's (copying)")
     args = p.parse_args(argv)
     if not args.runs and not args.expert:
         p.error("name at least one run, or --expert")
@@ -164,11 +208,15 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     for run, policy in zip(args.runs, policies):
         actor = MultiStepActorWrapper(policy, replan_interval=default_n_exec(policy))
-        results[pathlib.Path(run).name] = run_rows(actor, task, seeds, int(getattr(policy, "obs_frames", 3)), limit)
+        results[pathlib.Path(run).name] = run_rows(actor, task, seeds, int(getattr(policy, "obs_frames", 3)), limit,
+                                                   probe=policy if args.probe_copy else None)
     if args.expert:
         results["scripted expert"] = run_rows(ExpertActor(task), task, seeds, 1, limit)
     print(f"{task}, {args.episodes} {args.split} episodes (seeds {seeds[0]}+)\n")
     print(table(results))
+    if args.probe_copy:
+        print("\nCopy probe (mean |chunk - expert| per action dimension, at the chunk starts of each run):\n")
+        print(copy_table(results))
     return 0
 
 

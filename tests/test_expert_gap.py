@@ -1,6 +1,7 @@
 """benchmarks/expert_gap.py: the on-policy gap to MetaWorld's scripted policy, by phase and outcome.
 
-The scripted policy scored against itself must have no gap at all; a barely trained policy must have one; a task
+The scripted policy scored against itself must have no gap at all; a barely trained policy must have one; the copy
+probe moves a teacher (its denoiser sees the previous action) and not Diffusion Policy (it does not); a task
 without a scripted policy is a usage error before any rollout.
 """
 
@@ -9,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_frmd.stages.cli import cli_train_teacher
+from torchrl_frmd.stages.cli import cli_train_dp, cli_train_teacher
 
 _PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "expert_gap.py"
 spec = importlib.util.spec_from_file_location("_expert_gap", _PATH)
@@ -51,3 +52,21 @@ def test_a_task_without_a_scripted_policy_is_a_usage_error(capsys):
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and "maniskill/PushCube-v1" in err and "scripted policy" in err
     assert "Traceback" not in err
+
+
+def test_the_copy_probe_moves_a_policy_that_reads_the_previous_action_and_not_one_that_does_not(tmp_path,
+                                                                                                 toy_dataset, capsys):
+    data = toy_dataset(tmp_path / "data", lengths=(20, 25), obs_dim=39, action_dim=4, task="metaworld/reach-v3",
+                       dt=0.0125)
+    args = ["--data", str(data), "--preset", "micro", "--steps", "2", "--warmup-steps", "1", "--eval-episodes", "0",
+            "--no-progress"]
+    assert cli_train_teacher([*args, "--out", str(tmp_path / "teacher")]) == 0
+    assert cli_train_dp([*args, "--out", str(tmp_path / "dp")]) == 0
+    capsys.readouterr()
+    assert eg.main([str(tmp_path / "teacher"), str(tmp_path / "dp"), "--episodes", "1", "--max-steps", "24",
+                    "--probe-copy"]) == 0
+    probe = capsys.readouterr().out.split("Copy probe")[1]
+    teacher, dp = _row(probe, "teacher"), _row(probe, "dp")
+    assert int(teacher[1]) == int(dp[1]) == 2  # 24 steps, 12-step chunks
+    assert teacher[2] != teacher[3]
+    assert dp[2] == dp[3]
