@@ -11,7 +11,8 @@
 # it (with the observation fixed, replacing the previous action by the expert's turns its chunk into the
 # expert's, docs/teacher.md §Copying the previous action); `--no-init-token` hides (y0, dy0) from the denoiser
 # (the chunk still starts at y0 through the ProDMP boundary terms), which needs an absolute goal
-# (`--no-relative-goal`), so the absolute goal alone is a row too.
+# (`--no-relative-goal`), so the absolute goal alone is a row too. Since blind became the cpu-long default
+# (2026-12-25), every other row names the base recipe explicitly (--relative-goal --init-token).
 # Every evaluation also logs the loss on held-out demos (--heldout-data); at the end: the table, then each row's
 # kept checkpoints scored on both sets (heldout_loss.py).
 # Resumable: a finished row is skipped, an interrupted one resumes from its last.pt (written every 500 steps).
@@ -50,13 +51,15 @@ B=$(collected "$DATA/metaworld_bin-picking-v3" 0 100)
 H=$(collected "$DATA/heldout_bin-picking-v3" 50000 50)
 # Order (after the two rows above): regularisation first (the 30k teacher's training loss falls five-fold after its validation peak,
 # docs/teacher.md), then the width (the longest row).
-row base                            # baseline: cpu-long (width 128, no dropout, weight decay 1e-6)
-row blind     --no-relative-goal --no-init-token  # the denoiser does not see the previous action (absolute goal)
-row absgoal   --no-relative-goal    # the absolute goal alone (what blind needs; it still sees the previous action)
-row drop01    --dropout-attn 0.1    # regularisation: attention dropout 0.1
-row wd0.1     --weight-decay 0.1    # regularisation: AdamW weight decay 0.1 (at lr 3e-4 over the cosine: ~20 % shrink)
-row drop03    --dropout-attn 0.3    # regularisation: MPD's attention dropout (FRMD Table II)
-row d256      --d-model 256         # width: the paper's 256
+row base    --relative-goal --init-token  # baseline: the cpu-long teacher before 2026-12-25 (width 128, no
+                                          # dropout, weight decay 1e-6, relative goal, the previous action seen)
+row blind                                 # cpu-long as it is since 2026-12-25: --no-relative-goal --no-init-token
+row absgoal --no-relative-goal --init-token  # the absolute goal alone (blind needs it; the previous action seen)
+# the levers below change one thing against the base row (the recipe the study started from)
+row drop01  --relative-goal --init-token --dropout-attn 0.1  # regularisation: attention dropout 0.1
+row wd0.1   --relative-goal --init-token --weight-decay 0.1  # regularisation: AdamW weight decay 0.1 (~20 % shrink)
+row drop03  --relative-goal --init-token --dropout-attn 0.3  # regularisation: MPD's attention dropout (Table II)
+row d256    --relative-goal --init-token --d-model 256       # width: the paper's 256
 
 ROWS=("$RUNS"/base "$RUNS"/blind "$RUNS"/absgoal "$RUNS"/drop01 "$RUNS"/wd0.1 "$RUNS"/drop03 "$RUNS"/d256)
 python "$(dirname "$0")/summarize_runs.py" "${ROWS[@]}"

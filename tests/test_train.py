@@ -431,11 +431,14 @@ def test_presets_cover_every_stage_and_have_help():
 
 
 def test_cpu_long_is_cpu_small_at_five_times_the_budget():
-    """docs/teacher.md §Budget: only the budget changes, the same for the teacher and Diffusion Policy."""
-    for cls in (TeacherConfig, DPConfig):
+    """docs/teacher.md §Budget: the budget changes, the same for the teacher and Diffusion Policy; and the long
+    teacher does not see the previous action (§Copying the previous action)."""
+    blind = {"relative_goal": False, "init_token": False}
+    for cls, recipe in ((TeacherConfig, blind), (DPConfig, {})):
         small, long_ = dataclasses.asdict(cls.preset("cpu-small")), dataclasses.asdict(cls.preset("cpu-long"))
         changed = {k for k in small if small[k] != long_[k]}
-        assert changed == {"steps", "eval_every"} and (long_["steps"], long_["eval_every"]) == (15_000, 2500)
+        assert changed == {"steps", "eval_every", *recipe} and (long_["steps"], long_["eval_every"]) == (15_000, 2500)
+        assert all(long_[k] == v for k, v in recipe.items())
     assert DistillConfig.preset("cpu-long") == DistillConfig.preset("cpu-small")
     suite = SUITE_PRESETS["cpu-long"]
     assert suite.stage_preset == "cpu-long" and suite.episodes == 40 and suite.num_demos == 100

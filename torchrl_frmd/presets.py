@@ -26,7 +26,9 @@ cpu-small  smaller than the paper, for a small CPU: the teacher is a 4-layer 128
            (64, 128, 256). Step times: ``docs/benchmarks.md``.
 cpu-long   cpu-small at five times the budget: 15 000 optimiser steps for the teacher and Diffusion Policy (one
            cosine schedule over them), evaluation every 2500 steps; distillation as in cpu-small. Chosen from the
-           30k-step curves of ``docs/teacher.md`` §Budget, where both teacher curves peak at 15k.
+           30k-step curves of ``docs/teacher.md`` §Budget, where both teacher curves peak at 15k. Its teacher does
+           not see the previous action (``relative_goal=False, init_token=False``; the chunk still starts at it):
+           with it, the long-trained teacher copies the previous action (§Copying the previous action).
 cpu-pixels cpu-small for RGB + proprioception datasets (``--obs proprio+pixels``, 64 px): 2 frames, the small
            :class:`~torchrl_frmd.encoders.ConvEncoder` (16 channels, 32 keypoints, 64 features per camera)
            instead of the paper's ResNet-18, and a 4 px random-shift augmentation of training images.
@@ -95,6 +97,9 @@ _CPU_LONG = dict(steps=15_000, eval_every=2500)
 # student first
 _CPU_DISTILL = dict(steps=2000, lr=1e-4, eval_every=500, eval_at_start=True)
 _CPU_TEACHER_NET = dict(n_layers=4, n_heads=4, d_model=128, backbone="encoder", dropout_attn=0.0)
+# the teacher at the long budget does not see the previous action (docs/teacher.md §Copying the previous action: on
+# bin-picking the relative-goal teacher copies it and fails after the grasp; blind, it learns several times faster)
+_BLIND = dict(relative_goal=False, init_token=False)
 # pixels on a CPU (FRMD Sec. III-A observations at a CPU's size): 2 frames, the small conv encoder, 4 px shifts
 _CPU_PIXELS = dict(frame_stack=2, image_encoder="conv", image_width=16, image_keypoints=32, image_feature_dim=64,
                    crop_pad=4)
@@ -260,7 +265,7 @@ class TeacherConfig(_ImageFields, _ModelFields, TrainConfig):
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "micro": {**_MICRO, **_MICRO_NET, "eval_num_steps": 2},
         "cpu-small": {**_CPU, **_CPU_TEACHER_NET},
-        "cpu-long": {**_CPU, **_CPU_LONG, **_CPU_TEACHER_NET},
+        "cpu-long": {**_CPU, **_CPU_LONG, **_CPU_TEACHER_NET, **_BLIND},
         "cpu-pixels": {**_CPU, **_CPU_TEACHER_NET, **_CPU_PIXELS},
         "paper": {**_PAPER, **_PAPER_NET, "ema_decay": 0.999}}
 

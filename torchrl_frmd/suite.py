@@ -45,8 +45,9 @@ cpu-small  a small CPU: 100 demos, cpu-small stage presets with teacher 3000 ste
            40 test episodes, 1 training seed, isolated latency (30 + 300 calls, 1 thread). Its time per task:
            ``docs/results.md``.
 cpu-long   the medium and hard tiers' budget: cpu-small with the cpu-long stage presets, teacher and Diffusion
-           Policy 15 000 steps each (validation every 2500), distillation 1000 on top of the teacher; 50
-           held-out demos per task, whose loss the teacher and Diffusion Policy log at each validation.
+           Policy 15 000 steps each (validation every 2500; the teacher blind to the previous action), distillation
+           1000 on top of the teacher; 50 held-out demos per task, whose loss the teacher and Diffusion Policy log
+           at each validation.
 cpu-pixels cpu-small's budget and sizes from RGB + proprioception: 100 demos recorded with ``--obs
            proprio+pixels --image-size 64`` (the simulator's default camera), the ``cpu-pixels`` stage presets
            (small conv encoder, 2 frames, 4 px random shifts), 40 test episodes.
