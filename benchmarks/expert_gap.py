@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import argparse
 import pathlib
-import warnings
 
 import numpy as np
 import torch
@@ -49,6 +48,7 @@ from torchrl.modules import MultiStepActorWrapper
 
 from torchrl_frmd import keys as K
 from torchrl_frmd import tasks
+from torchrl_frmd.data.collect import expert_action, metaworld_expert
 from torchrl_frmd.envs import make_batched_env
 from torchrl_frmd.evaluation import load_policy
 from torchrl_frmd.evaluation.rollout import default_n_exec
@@ -60,28 +60,23 @@ NEAR, LIFT = 0.05, 0.02  # metres: hand-object distance of "at object", object r
 
 def scripted_policy(task: str):
     """MetaWorld's scripted policy of ``task`` (``"metaworld/bin-picking-v3"``), the one behind its demos."""
-    from metaworld.policies import ENV_POLICY_MAP
-
-    name = task.split("/", 1)[-1]
-    if not task.startswith("metaworld/") or name not in ENV_POLICY_MAP:
-        raise ValueError(f"{task}: no MetaWorld scripted policy (metaworld.policies.ENV_POLICY_MAP) for it")
-    return ENV_POLICY_MAP[name]()
+    spec = tasks.get_task(task)
+    if spec.simulator != "metaworld":
+        raise ValueError(f"{task}: no MetaWorld scripted policy for it (a {spec.simulator} task)")
+    return metaworld_expert(spec)
 
 
 def expert_actions(expert, obs: torch.Tensor) -> torch.Tensor:
     """The scripted policy's actions (T, D) at the current frames ``obs`` (T, S), clipped as demos are."""
-    with warnings.catch_warnings():  # "Constant(s) may be too high": clipped right here, as frmd collect does
-        warnings.simplefilter("ignore", UserWarning)
-        acts = [np.clip(expert.get_action(o.double().numpy()), -1.0, 1.0) for o in obs]
-    return torch.as_tensor(np.stack(acts), dtype=torch.float32)
+    return torch.as_tensor(np.stack([expert_action(expert, o.double().numpy()) for o in obs]))
 
 
 class ExpertActor(TensorDictModuleBase):
     """The scripted policy as a TorchRL actor (``--expert``): reads the newest frame of ``observation``."""
 
-    def __init__(self, task: str):
+    def __init__(self, expert):
         super().__init__()
-        self.expert = scripted_policy(task)
+        self.expert = expert
         self.in_keys, self.out_keys = ["observation"], ["action"]
 
     def forward(self, td):
@@ -132,8 +127,8 @@ def copy_probe(policy, roll, ex: torch.Tensor) -> tuple[float, float, int]:
     return gaps[0], gaps[1], int(starts.numel())
 
 
-def run_rows(actor, task: str, seeds: list[int], frame_stack: int, max_steps: int, probe=None) -> list[dict]:
-    expert = scripted_policy(task)
+def run_rows(actor, expert, task: str, seeds: list[int], frame_stack: int, max_steps: int,
+             probe=None) -> list[dict]:
     rows = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for seed in seeds:
@@ -201,17 +196,17 @@ def main(argv: list[str] | None = None) -> int:
     if task is None:
         p.error("the checkpoints name no task (or --expert alone): pass --task")
     try:
-        scripted_policy(task)  # a task without a scripted expert is named before any rollout
+        expert = scripted_policy(task)  # a task without a scripted expert is named before any rollout
     except ValueError as e:
         p.error(str(e))
     limit = args.max_steps or tasks.get_task(task).max_steps
     results = {}
     for run, policy in zip(args.runs, policies):
         actor = MultiStepActorWrapper(policy, replan_interval=default_n_exec(policy))
-        results[pathlib.Path(run).name] = run_rows(actor, task, seeds, int(getattr(policy, "obs_frames", 3)), limit,
-                                                   probe=policy if args.probe_copy else None)
+        results[pathlib.Path(run).name] = run_rows(actor, expert, task, seeds, int(getattr(policy, "obs_frames", 3)),
+                                                   limit, probe=policy if args.probe_copy else None)
     if args.expert:
-        results["scripted expert"] = run_rows(ExpertActor(task), task, seeds, 1, limit)
+        results["scripted expert"] = run_rows(ExpertActor(expert), expert, task, seeds, 1, limit)
     print(f"{task}, {args.episodes} {args.split} episodes (seeds {seeds[0]}+)\n")
     print(table(results))
     if args.probe_copy:

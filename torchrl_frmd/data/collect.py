@@ -53,7 +53,8 @@ from torchrl_frmd.interrupt import children_ignore_sigint, exit_code, signal_poi
 from torchrl_frmd.keys import OBS_MODES
 from torchrl_frmd.tasks import DEFAULT_CAMERA, DEMO_SEED_BASE, EVAL_SEED_BASE, TaskSpec, get_task
 
-__all__ = ["collect_demos", "cli", "run_expert_episode", "CollectionShortfall", "CollectionInterrupted"]
+__all__ = ["collect_demos", "cli", "run_expert_episode", "metaworld_expert", "expert_action", "CollectionShortfall",
+           "CollectionInterrupted"]
 
 class CollectionInterrupted(KeyboardInterrupt):
     """Ctrl-C during :func:`collect_demos`; ``path`` is the dataset written from the demos so far, or ``None``.
@@ -111,21 +112,30 @@ def run_expert_episode(task: TaskSpec, seed: int, *, obs: str = "state", max_ste
     raise ValueError(f"no expert for simulator {task.simulator!r}")  # pragma: no cover
 
 
-def _metaworld_episode(env, task: TaskSpec, seed: int, max_steps: int, extra_steps: int) -> dict | None:
+def metaworld_expert(task: TaskSpec):
+    """MetaWorld's scripted policy of ``task`` (``metaworld.policies``), the expert behind its demos."""
     from metaworld.policies import ENV_POLICY_MAP
 
+    return ENV_POLICY_MAP[task.name]()
+
+
+def expert_action(policy, raw_obs: np.ndarray) -> np.ndarray:
+    """The scripted ``policy``'s action at the observation ``raw_obs``, clipped to [-1, 1] as the demos record it."""
+    with warnings.catch_warnings():  # "Constant(s) may be too high": the action is clipped right here
+        warnings.simplefilter("ignore", UserWarning)
+        return np.clip(policy.get_action(raw_obs), -1.0, 1.0).astype(np.float32)
+
+
+def _metaworld_episode(env, task: TaskSpec, seed: int, max_steps: int, extra_steps: int) -> dict | None:
     from torchrl.envs.utils import step_mdp
 
-    policy = ENV_POLICY_MAP[task.name]()
+    policy = metaworld_expert(task)
     base = env.base_env
     env.set_seed(seed)
     td = env.reset()
     steps, succeeded_at = [], None
     for t in range(max_steps):
-        with warnings.catch_warnings():  # "Constant(s) may be too high": the action is clipped right here
-            warnings.simplefilter("ignore", UserWarning)
-            action = np.clip(policy.get_action(base.last_raw_obs), -1.0, 1.0).astype(np.float32)
-        td["action"] = torch.from_numpy(action)
+        td["action"] = torch.from_numpy(expert_action(policy, base.last_raw_obs))
         td = env.step(td)
         steps.append(step_record(td))
         if succeeded_at is None and bool(td["next", "success"]):
