@@ -49,8 +49,8 @@ row() {  # name [field overrides...]
 # evaluation logs beside the training demos' (--heldout-data, docs/data.md §5; the base row ran before it had it)
 B=$(collected "$DATA/metaworld_bin-picking-v3" 0 100)
 H=$(collected "$DATA/heldout_bin-picking-v3" 50000 50)
-# Order (after the two rows above): regularisation first (the 30k teacher's training loss falls five-fold after its validation peak,
-# docs/teacher.md), then the width (the longest row).
+# Order: base, then the copying rows (blind, absgoal), then regularisation (the 30k teacher's training loss falls
+# five-fold after its validation peak, docs/teacher.md), then the width (the longest row).
 row base    --relative-goal --init-token  # baseline: the cpu-long teacher before 2026-12-25 (width 128, no
                                           # dropout, weight decay 1e-6, relative goal, the previous action seen)
 row blind                                 # cpu-long as it is since 2026-12-25: --no-relative-goal --no-init-token
