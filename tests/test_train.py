@@ -425,20 +425,22 @@ def test_presets_cover_every_stage_and_have_help():
     # docs/teacher.md: the cpu-small teacher is the full-attention encoder without dropout; the paper keeps MPD's
     assert (small.backbone, small.dropout_attn) == ("encoder", 0.0)
     assert (paper.backbone, TeacherConfig.preset("micro").backbone) == ("transformer", "transformer")
+    # §Copying the previous action: the CPU teachers do not see it; cpu-pixels and the paper keep MPD's convention
+    sees = {name: (TeacherConfig.preset(name).relative_goal, TeacherConfig.preset(name).init_token)
+            for name in TeacherConfig.PRESETS}
+    assert sees == {"micro": (True, True), "cpu-small": (False, False), "cpu-long": (False, False),
+                    "cpu-pixels": (True, True), "paper": (True, True)}
     assert DPConfig.preset("cpu-small").d_model == 128
     with pytest.raises(ValueError, match="unknown preset"):
         TeacherConfig.preset("huge")
 
 
 def test_cpu_long_is_cpu_small_at_five_times_the_budget():
-    """docs/teacher.md §Budget: the budget changes, the same for the teacher and Diffusion Policy; and the long
-    teacher does not see the previous action (§Copying the previous action)."""
-    blind = {"relative_goal": False, "init_token": False}
-    for cls, recipe in ((TeacherConfig, blind), (DPConfig, {})):
+    """docs/teacher.md §Budget: only the budget changes, the same for the teacher and Diffusion Policy."""
+    for cls in (TeacherConfig, DPConfig):
         small, long_ = dataclasses.asdict(cls.preset("cpu-small")), dataclasses.asdict(cls.preset("cpu-long"))
         changed = {k for k in small if small[k] != long_[k]}
-        assert changed == {"steps", "eval_every", *recipe} and (long_["steps"], long_["eval_every"]) == (15_000, 2500)
-        assert all(long_[k] == v for k, v in recipe.items())
+        assert changed == {"steps", "eval_every"} and (long_["steps"], long_["eval_every"]) == (15_000, 2500)
     assert DistillConfig.preset("cpu-long") == DistillConfig.preset("cpu-small")
     suite = SUITE_PRESETS["cpu-long"]
     assert suite.stage_preset == "cpu-long" and suite.episodes == 40 and suite.num_demos == 100

@@ -22,16 +22,17 @@ micro      seconds on a CPU: tests and CI smoke runs (2-layer 32-wide transforme
 cpu-small  smaller than the paper, for a small CPU: the teacher is a 4-layer 128-wide 4-head full-attention
            encoder read out at the sigma token, without dropout (``backbone="encoder"``; ``docs/teacher.md``
            shows why it replaces MPD's causal decoder at this budget), batch 128, lr 3e-4, 3000 steps, eval every
-           1000 steps on 20 validation episodes. Diffusion Policy keeps d_model 128 for its U-Net widths
-           (64, 128, 256). Step times: ``docs/benchmarks.md``.
+           1000 steps on 20 validation episodes. The teacher does not see the previous action
+           (``relative_goal=False, init_token=False``; the chunk still starts at it): seeing it, the teacher learns
+           to copy it (``docs/teacher.md`` §Copying the previous action). Diffusion Policy keeps d_model 128 for
+           its U-Net widths (64, 128, 256). Step times: ``docs/benchmarks.md``.
 cpu-long   cpu-small at five times the budget: 15 000 optimiser steps for the teacher and Diffusion Policy (one
            cosine schedule over them), evaluation every 2500 steps; distillation as in cpu-small. Chosen from the
-           30k-step curves of ``docs/teacher.md`` §Budget, where both teacher curves peak at 15k. Its teacher does
-           not see the previous action (``relative_goal=False, init_token=False``; the chunk still starts at it):
-           with it, the long-trained teacher copies the previous action (§Copying the previous action).
+           30k-step curves of ``docs/teacher.md`` §Budget, where both teacher curves peak at 15k.
 cpu-pixels cpu-small for RGB + proprioception datasets (``--obs proprio+pixels``, 64 px): 2 frames, the small
            :class:`~torchrl_frmd.encoders.ConvEncoder` (16 channels, 32 keypoints, 64 features per camera)
-           instead of the paper's ResNet-18, and a 4 px random-shift augmentation of training images.
+           instead of the paper's ResNet-18, and a 4 px random-shift augmentation of training images. Its
+           teacher keeps MPD's convention (it sees the previous action): the pixel study was made with it.
            Step times beside the paper-size encoder: ``docs/benchmarks.md`` §Pixels.
 paper      FRMD Sec. IV: 6 layers, 4 heads, 256 wide, attention dropout 0.3, batch 128, AdamW lr 1e-4,
            wd 1e-6, 30k steps, cosine with 500 warm-up steps, EMA 0.999 (teacher), target mu 0.95 (student);
@@ -97,8 +98,9 @@ _CPU_LONG = dict(steps=15_000, eval_every=2500)
 # student first
 _CPU_DISTILL = dict(steps=2000, lr=1e-4, eval_every=500, eval_at_start=True)
 _CPU_TEACHER_NET = dict(n_layers=4, n_heads=4, d_model=128, backbone="encoder", dropout_attn=0.0)
-# the teacher at the long budget does not see the previous action (docs/teacher.md §Copying the previous action: on
-# bin-picking the relative-goal teacher copies it and fails after the grasp; blind, it learns several times faster)
+# the CPU teacher does not see the previous action (docs/teacher.md §Copying the previous action: on bin-picking the
+# relative-goal teacher copies it and fails after the grasp; blind, it learns several times faster, and no easy task
+# got worse). cpu-pixels keeps MPD's convention: its study was made with it
 _BLIND = dict(relative_goal=False, init_token=False)
 # pixels on a CPU (FRMD Sec. III-A observations at a CPU's size): 2 frames, the small conv encoder, 4 px shifts
 _CPU_PIXELS = dict(frame_stack=2, image_encoder="conv", image_width=16, image_keypoints=32, image_feature_dim=64,
@@ -264,7 +266,7 @@ class TeacherConfig(_ImageFields, _ModelFields, TrainConfig):
 
     PRESETS: ClassVar[dict[str, dict[str, Any]]] = {
         "micro": {**_MICRO, **_MICRO_NET, "eval_num_steps": 2},
-        "cpu-small": {**_CPU, **_CPU_TEACHER_NET},
+        "cpu-small": {**_CPU, **_CPU_TEACHER_NET, **_BLIND},
         "cpu-long": {**_CPU, **_CPU_LONG, **_CPU_TEACHER_NET, **_BLIND},
         "cpu-pixels": {**_CPU, **_CPU_TEACHER_NET, **_CPU_PIXELS},
         "paper": {**_PAPER, **_PAPER_NET, "ema_decay": 0.999}}
