@@ -447,6 +447,18 @@ def test_cpu_long_is_cpu_small_at_five_times_the_budget():
     assert suite.stage_overrides["frmd"]["steps"] == SUITE_PRESETS["cpu-small"].stage_overrides["frmd"]["steps"]
 
 
+def test_the_sighted_teacher_from_the_blind_presets():
+    """cpu-small hides the previous action: --relative-goal alone is refused with the flag that completes it, and
+    --relative-goal --init-token gives MPD's convention back (docs/teacher.md §Copying the previous action)."""
+    p = argparse.ArgumentParser()
+    add_config_args(p, TeacherConfig)
+    with pytest.raises(ValueError, match="give --init-token too"):
+        config_from_args(TeacherConfig.preset("cpu-small"), p.parse_args(["--relative-goal"]))
+    cfg = config_from_args(TeacherConfig.preset("cpu-small"), p.parse_args(["--relative-goal", "--init-token"]))
+    assert (cfg.relative_goal, cfg.init_token) == (True, True)
+    assert cfg.steps == TeacherConfig.preset("cpu-small").steps
+
+
 def test_argparse_exposes_every_field():
     p = argparse.ArgumentParser()
     add_config_args(p, DistillConfig)

@@ -251,7 +251,8 @@ class _ModelFields:
         _check(self.frame_stack >= 1, "frame_stack", f"must be >= 1, got {self.frame_stack}")
         _check(self.init_token or not self.relative_goal, "init_token",
                "False needs relative_goal False: a relative goal is an offset from y0, which the denoiser must "
-               "then see (docs/calibration.md, Trap 5)")
+               "then see (docs/calibration.md, Trap 5); with --relative-goal give --init-token too (the "
+               "cpu-small and cpu-long presets hide it)")
 
 
 @dataclass
