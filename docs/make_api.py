@@ -29,7 +29,8 @@ MODULES = [  # by floor, bottom first (docs/design.md, Module graph)
     "torchrl_frmd.engine", "torchrl_frmd.engine.loop", "torchrl_frmd.engine.state", "torchrl_frmd.engine.history",
     "torchrl_frmd.engine.optim", "torchrl_frmd.engine.distributed", "torchrl_frmd.stages", "torchrl_frmd.stages.base",
     "torchrl_frmd.stages.run", "torchrl_frmd.stages.teacher", "torchrl_frmd.stages.distill", "torchrl_frmd.stages.dp",
-    "torchrl_frmd.stages.cli", "torchrl_frmd.bench", "torchrl_frmd.report", "torchrl_frmd.suite",
+    "torchrl_frmd.stages.cli", "torchrl_frmd.bench", "torchrl_frmd.report", "torchrl_frmd.suite_presets",
+    "torchrl_frmd.suite",
     "torchrl_frmd.cli",
 ]
 OUT = Path(__file__).parent / "api.md"

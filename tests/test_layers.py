@@ -30,7 +30,7 @@ FLOORS = [
     ("evaluation", ["evaluation"]),
     ("engine", ["engine"]),
     ("stages", ["stages", "registry"]),
-    ("top", ["bench", "plots", "report", "suite", "cli", ""]),  # "" is the package's own __init__
+    ("top", ["bench", "plots", "report", "suite_presets", "suite", "cli", ""]),  # "" is the package's own __init__
 ]
 MAX_LINES = 600
 #: the modules that resolve names to modules at run time (their tables of module-name strings are the point)

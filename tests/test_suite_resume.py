@@ -1,4 +1,4 @@
-"""``frmd bench suite`` resumed with other settings, ``--out`` a file, ``--teacher-run`` for a task not run.
+"""``frmd bench suite`` resumed with other settings, ``--out`` a file, ``--<stage>-run`` for a task not run.
 
 Every piece of work is stubbed (demos, training writes an empty ``best.pt``, evaluation, latency, the report), so
 these tests check only the suite's bookkeeping: what it refuses before any work, and what it redoes on a resume.
@@ -73,12 +73,13 @@ def test_a_resume_with_other_stages_or_teacher_runs_is_refused_naming_them(work,
     out = tmp_path / "S"
     run_suite([TASK], out, "micro", stages=["teacher"], **_quiet())
     meta = json.loads((out / "suite.json").read_text())
-    assert meta["stages"] == ["teacher"] and meta["teacher_runs"] == {}
+    assert meta["stages"] == ["teacher"] and meta["teacher_runs"] == meta["dp_runs"] == {}
     before = {k: list(v) if isinstance(v, list) else v for k, v in work.items()}
     with pytest.raises(SuiteError, match=rf"stages \['teacher'\], now \{ALL}"):  # not: teacher rows only
         run_suite([TASK], out, "micro", **_quiet())
     with pytest.raises(SuiteError, match=re.escape(f"teacher_runs.{TASK} 'unset', now '{tmp_path / 'T'}'")):
-        run_suite([TASK], out, "micro", stages=["teacher"], teacher_runs={"reach-v3": str(tmp_path / "T")}, **_quiet())
+        run_suite([TASK], out, "micro", stages=["teacher"], reuse_runs={"teacher": {"reach-v3": str(tmp_path / "T")}},
+                  **_quiet())
     assert work == before  # refused before any work
 
 
@@ -86,7 +87,7 @@ def test_an_old_results_dir_counts_as_all_stages_and_no_teacher_runs(work, tmp_p
     out = tmp_path / "S"
     run_suite([TASK], out, "micro", **_quiet())
     meta = json.loads((out / "suite.json").read_text())
-    for key in ("stages", "teacher_runs"):  # written before these were recorded
+    for key in ("stages", "teacher_runs", "frmd_runs", "dp_runs"):  # written before these were recorded
         meta.pop(key)
     (out / "suite.json").write_text(json.dumps(meta))
     trained = list(work["train"])
@@ -157,6 +158,10 @@ def test_out_that_is_a_file_is_refused_by_name(work, tmp_path, capsys):
     (["--teacher-run", "metaworld/drawer-open-v3=T"],
      f"'metaworld/drawer-open-v3' is not among the tasks being run (tasks being run: {TASK})"),
     (["--teacher-run", f"{TASK}=T", "--stages", "dp"], "the stages trained (dp) do not include the teacher"),
+    (["--dp-run", f"{TASK}=T", "--stages", "teacher"], "the stages trained (teacher) do not include the dp"),
+    (["--frmd-run", f"{TASK}=S"], f"--frmd-run {TASK}=S: the frmd trains from the teacher, which this suite would "
+                                  f"train anew for {TASK}; give the teacher run it was trained from too"),
+    (["--dp-run", f"{TASK}=A", "--dp-run", "reach-v3=B"], f"--dp-run reach-v3=B: {TASK} is given a dp run twice"),
 ])
 def test_a_teacher_run_that_would_be_ignored_is_refused_before_any_work(work, tmp_path, capsys, flags, message):
     out = tmp_path / "S"
@@ -173,4 +178,20 @@ def test_a_teacher_run_given_by_its_bare_task_name_is_used_and_recorded(work, tm
                 f"reach-v3={teacher}"]) == 0
     assert [s for s, _ in work["train"]] == ["dp", "frmd"]  # the teacher is reused, not trained
     assert json.loads((out / "suite.json").read_text())["teacher_runs"] == {TASK: str(teacher)}
-    assert json.loads((out / SLUG / "task_result.json").read_text())["teacher_run"] == str(teacher)
+    assert json.loads((out / SLUG / "task_result.json").read_text())["reused_runs"] == {"teacher": str(teacher)}
+
+
+def test_a_dp_run_is_reused_and_a_resume_without_it_is_refused(work, tmp_path):
+    """Diffusion Policy kept from an earlier run while the teacher is trained again (a new teacher recipe)."""
+    out, dp = tmp_path / "S", tmp_path / "D"
+    args = ["suite", "--preset", "micro", "--tasks", TASK, "--out", str(out), "--no-progress"]
+    assert cli([*args, "--dp-run", f"{TASK}={dp}"]) == 0
+    assert [s for s, _ in work["train"]] == ["teacher", "frmd"]  # the dp is reused, not trained
+    assert sorted(os.path.basename(os.path.dirname(os.path.dirname(p))) for p in work["eval"]) == [
+        "D", "frmd_s0", "teacher_s0", "teacher_s0"]  # its row evaluates the reused checkpoint
+    meta = json.loads((out / "suite.json").read_text())
+    assert meta["dp_runs"] == {TASK: str(dp)} and meta["teacher_runs"] == {}
+    assert json.loads((out / SLUG / "task_result.json").read_text())["reused_runs"] == {"dp": str(dp)}
+    with pytest.raises(SuiteError, match=re.escape(f"dp_runs.{TASK} '{dp}', now 'unset'")):
+        run_suite([TASK], out, "micro", **_quiet())  # it would train a dp and mix the two in one table
+    assert [s for s, _ in work["train"]] == ["teacher", "frmd"]

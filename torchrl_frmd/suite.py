@@ -25,8 +25,9 @@ evaluated falls back to ``last.pt``. The student is distilled from its teacher's
 Resumability: every stage is skipped when its output exists (training resumes from ``last.pt`` when
 interrupted), and a finished task is never recomputed; the report is regenerated after every task from
 all ``task_result.json`` files, so a crash loses at most the task in progress. ``OUT/suite.json`` records
-the format versions, the preset, the stages and the ``--teacher-run`` runs: a results directory written by another
-version or with other settings is rejected with an error naming what differs. An ``eval/`` file is reused only when
+the format versions, the preset, the stages and the finished runs reused with ``--<stage>-run`` (``--teacher-run``,
+``--dp-run``, ...): a results directory written by another version or with other settings is rejected with an error
+naming what differs. An ``eval/`` file is reused only when
 it evaluated the checkpoint evaluated now.
 
 Report (``OUT/``): ``success_table.md`` (per task with Wilson 95 % intervals; per tier; overall as **both**
@@ -35,24 +36,7 @@ mean ± std over seeds beside the pooled interval), ``latency_table.md``, ``smoo
 per-episode values of ``eval/``: successful and all episodes, FRMD / DP ratio), ``results.json``, ``report.md``
 and the plots ``learning_curves_<slug>.png``, ``trajectories_<slug>.png``, ``latency_<slug>.png``.
 
-Presets (:data:`SUITE_PRESETS`; stage presets from :mod:`torchrl_frmd.presets`):
-
-=========  ======================================================================================
-micro      seconds per task: 3 demos, micro networks (30 steps), 2 episodes of <= 40 steps, in-process
-           latency with 5 calls. Tests and smoke runs only; its numbers mean nothing.
-cpu-small  a small CPU: 100 demos, cpu-small stage presets with teacher 3000 steps, Diffusion Policy
-           3000 (the same optimiser steps), distillation 1000 on top of the teacher; batch 128, 1 thread;
-           40 test episodes, 1 training seed, isolated latency (30 + 300 calls, 1 thread). Its time per task:
-           ``docs/results.md``.
-cpu-long   the medium and hard tiers' budget: cpu-small with the cpu-long stage presets, teacher and Diffusion
-           Policy 15 000 steps each (validation every 2500; the teacher blind to the previous action), distillation
-           1000 on top of the teacher; 50 held-out demos per task, whose loss the teacher and Diffusion Policy log
-           at each validation.
-cpu-pixels cpu-small's budget and sizes from RGB + proprioception: 100 demos recorded with ``--obs
-           proprio+pixels --image-size 64`` (the simulator's default camera), the ``cpu-pixels`` stage presets
-           (small conv encoder, 2 frames, 4 px random shifts), 40 test episodes.
-paper      GPU: 100 demos, paper stage presets (30k steps, batch 128), 20 episodes, seeds 0, 1, 2.
-=========  ======================================================================================
+Presets: :mod:`torchrl_frmd.suite_presets` (``micro``, ``cpu-small``, ``cpu-long``, ``cpu-pixels``, ``paper``).
 """
 
 from __future__ import annotations
@@ -81,6 +65,7 @@ from torchrl_frmd.registry import STAGE_TARGETS, get_stage, stage_names
 from torchrl_frmd.report import (METHODS, aggregate_success, check_outputs, latency_table, report_outputs,
                                  smoothness_table, success_table, write_json, write_report)
 from torchrl_frmd.stages import finish_stage
+from torchrl_frmd.suite_presets import SUITE_PRESETS, SuitePreset
 from torchrl_frmd.tasks import DEMO_SEED_BASE, HELDOUT_SEED_BASE, SUITE, eval_seeds, get_task, task_slug
 
 __all__ = ["SuitePreset", "SUITE_PRESETS", "METHODS", "SuiteError", "run_suite", "run_task", "write_report",
@@ -93,65 +78,6 @@ SUITE_FORMAT_VERSION = 1
 
 class SuiteError(RuntimeError):
     """The results directory cannot be used (other version/preset) or a stage failed."""
-
-
-@dataclasses.dataclass(frozen=True)
-class SuitePreset:
-    """One suite preset (module docstring).
-
-    Attributes:
-        stage_preset: the :mod:`torchrl_frmd.presets` preset of every training stage.
-        num_demos: demos collected per task. episodes: final evaluation episodes per method and seed.
-        seeds: training seeds. eval_max_steps: episode limit of every evaluation (``None``: the task's).
-        threads: ``torch.set_num_threads`` for training and evaluation.
-        latency_warmup, latency_iters, latency_rounds: latency protocol sizes (``docs/protocol.md`` §Timing
-        procedure); latency_isolated: fresh process.
-        stage_overrides: ``{"teacher"|"frmd"|"dp": {field: value}}`` on top of the stage presets.
-        obs, image_size, camera: what the demos record (``frmd collect --obs --image-size --camera``; the camera
-            ``None`` is the simulator's default); a frozen dataset (``--data-root``) must have the same ``obs``.
-        heldout_demos: demos of other seeds (from ``HELDOUT_SEED_BASE``) collected per task (or found frozen as
-            ``DATA_ROOT/<task slug>_heldout``); the stages that train from demos alone (teacher, Diffusion
-            Policy) log their loss on them at every evaluation (``--heldout-data``, ``docs/data.md`` §5); 0: none.
-    """
-
-    stage_preset: str
-    num_demos: int
-    episodes: int
-    seeds: tuple = (0,)
-    eval_max_steps: int | None = None
-    threads: int = 1
-    latency_warmup: int = 30
-    latency_iters: int = 300
-    latency_rounds: int = 10
-    latency_isolated: bool = True
-    stage_overrides: dict = dataclasses.field(default_factory=dict)
-    obs: str = "state"
-    image_size: int = 84
-    camera: str | None = None
-    heldout_demos: int = 0
-
-
-_MICRO_STAGE = {"eval_max_steps": 40, "progress": False}
-# the CPU presets distil 1000 steps on top of the teacher
-_CPU_FRMD = {"steps": 1000, "warmup_steps": 100, "eval_every": 500}
-SUITE_PRESETS = {
-    "micro": SuitePreset("micro", num_demos=3, episodes=2, seeds=(0,), eval_max_steps=40, latency_warmup=2,
-                         latency_iters=5, latency_rounds=1, latency_isolated=False,
-                         stage_overrides={"teacher": dict(_MICRO_STAGE), "frmd": dict(_MICRO_STAGE),
-                                          "dp": dict(_MICRO_STAGE)}),
-    # sized for a small CPU: teacher and Diffusion Policy 3000 optimiser steps each, CD 1000 on top of the
-    # teacher, plus training-time (validation) and final (40 test episodes) evaluations (docs/results.md)
-    "cpu-small": SuitePreset("cpu-small", num_demos=100, episodes=40, seeds=(0,),
-                             stage_overrides={"frmd": dict(_CPU_FRMD)}),
-    # cpu-small at five times the teacher and Diffusion Policy steps (docs/teacher.md §Budget)
-    "cpu-long": SuitePreset("cpu-long", num_demos=100, episodes=40, seeds=(0,), heldout_demos=50,
-                            stage_overrides={"frmd": dict(_CPU_FRMD)}),
-    # cpu-small's budget from RGB + proprioception (FRMD Sec. III-A): 64 px images of the default camera
-    "cpu-pixels": SuitePreset("cpu-pixels", num_demos=100, episodes=40, seeds=(0,), obs="proprio+pixels",
-                              image_size=64,
-                              stage_overrides={"frmd": dict(_CPU_FRMD)}),
-    "paper": SuitePreset("paper", num_demos=100, episodes=20, seeds=(0, 1, 2), threads=0),
-}
 
 
 def _log(msg: str) -> None:
@@ -169,9 +95,11 @@ def _versions() -> dict:
 
 
 def _settings(preset_name, fields: dict, stages, runs: dict) -> dict:
-    """The settings a results directory is resumed with, flat (``stage_overrides.teacher.steps``) and as JSON
-    stores them, so that a difference names its field; ``progress`` changes no result and does not count."""
-    flat = {"preset": preset_name, "stages": sorted(stages), **{f"teacher_runs.{t}": r for t, r in runs.items()}}
+    """The settings a results directory is resumed with, flat (``stage_overrides.teacher.steps``,
+    ``dp_runs.<task>``) and as JSON stores them, so that a difference names its field; ``progress`` changes no
+    result and does not count. ``runs``: the reused runs, ``{stage: {task id: run}}``."""
+    flat = {"preset": preset_name, "stages": sorted(stages),
+            **{f"{st}_runs.{t}": r for st, by_task in runs.items() for t, r in by_task.items()}}
 
     def walk(d, prefix):
         for k, v in d.items():
@@ -184,15 +112,16 @@ def _settings(preset_name, fields: dict, stages, runs: dict) -> dict:
 
 
 def _check_out_dir(out: pathlib.Path, preset_name: str, preset: SuitePreset, stages: Sequence[str] | None = None,
-                   teacher_runs: dict | None = None) -> None:
+                   reuse_runs: dict | None = None) -> None:
     """Create ``suite.json`` or check that the existing one holds the same settings: versions, preset (its
-    fields), the trained ``stages`` (default: all) and the reused ``teacher_runs`` (``{task id: run}``)."""
+    fields), the trained ``stages`` (default: all) and the reused runs (``reuse_runs``: ``{stage: {task id:
+    run}}``, kept as ``<stage>_runs``)."""
     if out.exists() and not out.is_dir():
         raise SuiteError(f"--out {out} is a file, not a results directory: give a new or a suite results directory")
     meta_path = out / "suite.json"
-    runs = {t: os.path.abspath(r) for t, r in (teacher_runs or {}).items()}
+    runs = {st: {t: os.path.abspath(r) for t, r in (reuse_runs or {}).get(st, {}).items()} for st in stage_names()}
     want = {**_versions(), "preset": preset_name, "preset_fields": dataclasses.asdict(preset),
-            "stages": sorted(stages or stage_names()), "teacher_runs": runs}
+            "stages": sorted(stages or stage_names()), **{f"{st}_runs": r for st, r in runs.items()}}
     if meta_path.exists():
         try:
             have = json.loads(meta_path.read_text())
@@ -205,7 +134,7 @@ def _check_out_dir(out: pathlib.Path, preset_name: str, preset: SuitePreset, sta
         # a setting added after the directory was written counts as its default: preset fields, stages (all), no runs
         defaults = {f.name: f.default for f in dataclasses.fields(SuitePreset) if f.default is not dataclasses.MISSING}
         old = _settings(have.get("preset"), {**defaults, **(have.get("preset_fields") or {})},
-                        have.get("stages", stage_names()), have.get("teacher_runs", {}))
+                        have.get("stages", stage_names()), {st: have.get(f"{st}_runs", {}) for st in stage_names()})
         new = _settings(preset_name, want["preset_fields"], want["stages"], runs)
         diff = [f"{k} {old.get(k, 'unset')!r}, now {new.get(k, 'unset')!r}" for k in {**old, **new}
                 if old.get(k, "unset") != new.get(k, "unset")]
@@ -282,7 +211,7 @@ def _policy_specs(rows: dict, ckpts: dict) -> dict:
 
 
 def _external_run(run: str, stage, min_steps: int) -> pathlib.Path:
-    """The selected checkpoint (``best.pt``) of an existing, finished run of ``stage`` (``--teacher-run``)."""
+    """The selected checkpoint (``best.pt``) of an existing, finished run of ``stage`` (``--<stage>-run``)."""
     last = resolve_checkpoint(run, "last")
     step = int(load_checkpoint(last, stage.kind)["step"])
     if step < min_steps:
@@ -297,19 +226,18 @@ def _same_path(a, b) -> bool:
 
 def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_root: str | None = None,
              extra_overrides: dict | None = None, progress: bool = True, log: Callable[[str], None] = _log,
-             teacher_run: str | None = None, stages: Sequence[str] | None = None,
-             reuse_runs: dict | None = None) -> dict:
+             stages: Sequence[str] | None = None, reuse_runs: dict | None = None) -> dict:
     """Run (or finish) every stage of one task; returns (and writes) ``task_result.json``.
 
     ``stages``: the registered stages to train (default: all; their inputs are added). ``reuse_runs``:
-    ``{stage: RUN_DIR}`` of finished runs (seed 0) used instead of training them (e.g. a teacher the user already
-    trained with the same stage preset); ``teacher_run`` is ``reuse_runs={"teacher": ...}``. Reused runs are
-    recorded in the result. An existing ``task_result.json`` is returned as it is when it holds the same stages
+    ``{stage: RUN_DIR}`` of finished runs (seed 0) used instead of training them (a teacher the user already
+    trained with the same stage preset, the Diffusion Policy of an earlier suite run kept while the teacher's recipe
+    changes); a reused stage's inputs are reused too (:func:`run_suite` checks it). Reused runs are recorded in the
+    result. An existing ``task_result.json`` is returned as it is when it holds the same stages
     and reused runs; otherwise the task is finished again (what exists is reused where it still applies).
     """
     spec = get_task(task)
-    reuse = {k: v for k, v in {**({"teacher": teacher_run} if teacher_run else {}), **(reuse_runs or {})}.items()
-             if v is not None}
+    reuse = {k: v for k, v in (reuse_runs or {}).items() if v is not None}
     trained = suite_stages(stages)
     task_dir.mkdir(parents=True, exist_ok=True)
     done = task_dir / "task_result.json"
@@ -350,7 +278,7 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
         ckpts_s0 = ckpts_s0 or ckpts
         for method, pspec in _policy_specs(rows, ckpts).items():
             out = task_dir / "eval" / f"{method}_s{seed}.json"
-            # the suite's own file: reused only when it evaluated this checkpoint (a --teacher-run added since)
+            # the suite's own file: reused only when it evaluated this checkpoint (a --<stage>-run added since)
             if not out.exists() or not _same_path(EvalResult.from_json(str(out)).info.get("checkpoint"), pspec["path"]):
                 if preset.threads:
                     torch.set_num_threads(preset.threads)
@@ -376,7 +304,7 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
                for k, v in json.loads(lat_path.read_text()).items()}
     methods = {stage.name: stage.method for stage in trained}
     result = {"task": task, "tier": spec.tier, "episodes": preset.episodes, "seeds": list(preset.seeds),
-              "first_seed": seeds[0], "teacher_run": reuse.get("teacher"), "reused_runs": reuse,
+              "first_seed": seeds[0], "reused_runs": reuse,
               "checkpoints": {methods[k]: str(v) for k, v in (ckpts_s0 or {}).items()},
               "labels": {row: spec.get("label", row) for row, (_, spec) in rows.items()},
               "methods": per_seed, "latency": latency, "curves": curves, "data_dir": str(data_dir),
@@ -437,13 +365,15 @@ def measure_latency(specs: dict, preset: SuitePreset, *, log=_log, task: str | N
     return bench.time_interleaved(pols, example, threads=threads, **kw)
 
 
-def _check_settings(preset: SuitePreset, trained: Sequence, extra: dict | None, teacher_runs: dict | None,
+def _check_settings(preset: SuitePreset, trained: Sequence, extra: dict | None, reuse_runs: dict | None,
                     tasks: Sequence[str]) -> dict:
     """Refuse, before any task runs, what would fail only later: a preset's episode and thread counts, every stage
     config of every seed (its ``__post_init__`` names the bad field: ``--teacher-steps 0``, ``--frmd-steps -2``, a
-    negative ``--eval-every``), and every reused run (missing, of another kind, unfinished), or one that would be
-    ignored: for a task not among ``tasks`` (a typo, a slug) or with no teacher trained (``--stages``). Returns the
-    teacher runs by task id (``get_task(t).task_id``), as :func:`run_suite` looks them up."""
+    negative ``--eval-every``), and every reused run (``reuse_runs``: ``{stage: {task: run}}``) that is missing, of
+    another kind or unfinished, or that would be ignored or mismatched: for a task not among ``tasks`` (a typo, a
+    slug), of a stage not trained (``--stages``), or of a stage whose inputs are trained anew (a student reused
+    beside a new teacher would be scored next to a teacher it was not distilled from). Returns the reused runs as
+    ``{stage: {task id: run}}`` (``get_task(t).task_id``), as :func:`run_suite` looks them up."""
     if int(preset.episodes) < 1:
         raise ValueError(f"episodes must be >= 1 (the test episodes per cell), got {preset.episodes}")
     if int(preset.num_demos) < 1:
@@ -451,35 +381,47 @@ def _check_settings(preset: SuitePreset, trained: Sequence, extra: dict | None, 
     if int(preset.threads) < 0:
         raise ValueError(f"threads must be >= 0 (0: torch's default), got {preset.threads}")
     configs = {stage.name: [_stage_config(stage, preset, seed, extra) for seed in preset.seeds] for stage in trained}
-    teacher = next((stage for stage in trained if stage.name == "teacher"), None)
-    ids, runs = [get_task(t).task_id for t in tasks], {}
-    for task, run in ((t, r) for t, r in (teacher_runs or {}).items() if r is not None):
-        try:
-            tid = get_task(task).task_id
-        except (ValueError, ImportError):
-            tid = None
-        if tid not in ids:
-            what = "is not a task id" if tid is None else "is not among the tasks being run"
-            raise SuiteError(f"--teacher-run {task}={run}: {task!r} {what} (tasks being run: {', '.join(tasks)}), "
-                             "so the run would be ignored")
-        if teacher is None:
-            raise SuiteError(f"--teacher-run {task}={run}: the stages trained ({', '.join(st.name for st in trained)})"
-                             " do not include the teacher, so the run would be ignored")
-        try:  # reused for the first seed, as run_task does
-            _external_run(run, teacher, configs["teacher"][0].steps)
-        except CheckpointError as e:
-            raise SuiteError(f"--teacher-run {task}={run}: {e}") from None
-        runs[tid] = run
+    by_name = {stage.name: stage for stage in trained}
+    ids, runs, given = [get_task(t).task_id for t in tasks], {}, {}
+    for name, by_task in (reuse_runs or {}).items():  # the task ids first, so that the inputs can be looked up
+        for task, run in ((t, r) for t, r in by_task.items() if r is not None):
+            try:
+                tid = get_task(task).task_id
+            except (ValueError, ImportError):
+                tid = None
+            if tid not in ids:
+                what = "is not a task id" if tid is None else "is not among the tasks being run"
+                raise SuiteError(f"--{name}-run {task}={run}: {task!r} {what} (tasks being run: {', '.join(tasks)}), "
+                                 "so the run would be ignored")
+            if tid in runs.get(name, {}):
+                raise SuiteError(f"--{name}-run {task}={run}: {tid} is given a {name} run twice "
+                                 f"({given[name, tid]}={runs[name][tid]} too)")
+            runs.setdefault(name, {})[tid], given[name, tid] = run, task
+    for name, by_task in runs.items():
+        for tid, run in by_task.items():
+            flag = f"--{name}-run {given[name, tid]}={run}"
+            if name not in by_name:
+                raise SuiteError(f"{flag}: the stages trained ({', '.join(st.name for st in trained)}) do not include "
+                                 f"the {name}, so the run would be ignored")
+            for need in by_name[name].inputs:
+                if tid not in runs.get(need, {}):
+                    raise SuiteError(f"{flag}: the {name} trains from the {need}, which this suite would train anew "
+                                     f"for {tid}; give the {need} run it was trained from too (--{need}-run {tid}=...)")
+            try:  # reused for the first seed, as run_task does
+                _external_run(run, by_name[name], configs[name][0].steps)
+            except CheckpointError as e:
+                raise SuiteError(f"{flag}: {e}") from None
     return runs
 
 
 def run_suite(tasks: Sequence[str] | None, out: str | os.PathLike, preset: str | SuitePreset = "cpu-small", *,
               data_root: str | None = None, extra_overrides: dict | None = None, progress: bool = True,
               preset_name: str | None = None, log: Callable[[str], None] = _log,
-              teacher_runs: dict | None = None, stages: Sequence[str] | None = None) -> dict:
+              reuse_runs: dict | None = None, stages: Sequence[str] | None = None) -> dict:
     """Run the suite task by task (resumable; module docstring) and write the report after each task.
 
-    ``stages``: the registered stages to train (default: all, see :func:`suite_stages`).
+    ``stages``: the registered stages to train (default: all, see :func:`suite_stages`). ``reuse_runs``:
+    ``{stage: {task: RUN_DIR}}``, finished runs (seed 0) used instead of training them (``--<stage>-run``).
     Returns the file map of :func:`write_report`. A task that fails is logged and skipped (its partial
     outputs stay for a later resume); the error is re-raised after the remaining tasks ran.
     """
@@ -492,9 +434,9 @@ def run_suite(tasks: Sequence[str] | None, out: str | os.PathLike, preset: str |
     for t in tasks:
         get_task(t)  # fail fast on a typo, before anything runs
     trained = suite_stages(stages)  # and on an unknown stage
-    teacher_runs = _check_settings(preset, trained, extra_overrides, teacher_runs, tasks)
+    reuse_runs = _check_settings(preset, trained, extra_overrides, reuse_runs, tasks)
     out = pathlib.Path(out)
-    _check_out_dir(out, preset_name, preset, [st.name for st in trained], teacher_runs)
+    _check_out_dir(out, preset_name, preset, [st.name for st in trained], reuse_runs)
     finished = [json.loads(p.read_text())["task"] for p in out.glob("*/task_result.json")]
     try:  # the report written after each task replaces only its own files: refused now, before any task runs
         check_outputs(report_outputs(out, [*tasks, *finished]))
@@ -504,7 +446,9 @@ def run_suite(tasks: Sequence[str] | None, out: str | os.PathLike, preset: str |
     for task in tasks:
         try:
             run_task(task, out / task_slug(task), preset, data_root=data_root, extra_overrides=extra_overrides,
-                     progress=progress, log=log, teacher_run=teacher_runs.get(get_task(task).task_id), stages=stages)
+                     progress=progress, log=log, stages=stages,
+                     reuse_runs={st: r[get_task(task).task_id] for st, r in reuse_runs.items()
+                                 if get_task(task).task_id in r})
         except KeyboardInterrupt:
             raise
         except Exception as e:  # keep going: finished tasks stay, this one resumes next time
@@ -541,8 +485,9 @@ def cli(argv: list[str] | None = None) -> int:
         s.add_argument(f"--{stage}-steps", type=int, default=None, dest=f"steps_{stage}",
                        help=f"override the {stage} training steps")
     s.add_argument("--eval-every", type=int, default=None, help="training-time evaluation interval (all stages)")
-    s.add_argument("--teacher-run", action="append", default=[], metavar="TASK=RUN_DIR",
-                   help="reuse a finished teacher run for TASK (seed 0) instead of training one; repeatable")
+    for stage in stage_names():
+        s.add_argument(f"--{stage}-run", action="append", default=[], metavar="TASK=RUN_DIR", dest=f"run_{stage}",
+                       help=f"reuse a finished {stage} run for TASK (seed 0) instead of training one; repeatable")
     s.add_argument("--no-progress", action="store_true")
     r = sub.add_parser("report", help="rebuild the tables and plots of a results directory")
     r.add_argument("out")
@@ -570,18 +515,19 @@ def cli(argv: list[str] | None = None) -> int:
         if a.eval_every is not None:
             over[st]["eval_every"] = a.eval_every
     preset = dataclasses.replace(preset, stage_overrides=over, **changes)
-    teacher_runs = {}
-    for item in a.teacher_run:
-        task, sep, path = item.partition("=")
-        if not sep:
-            p.error(f"--teacher-run wants TASK=RUN_DIR, got {item!r}")
-        if task in teacher_runs:
-            p.error(f"--teacher-run {task}= is given twice ({teacher_runs[task]!r} and {path!r})")
-        teacher_runs[task] = path
+    reuse_runs = {}
+    for stage in stage_names():
+        for item in getattr(a, f"run_{stage}"):
+            task, sep, path = item.partition("=")
+            if not sep:
+                p.error(f"--{stage}-run wants TASK=RUN_DIR, got {item!r}")
+            if task in reuse_runs.get(stage, {}):
+                p.error(f"--{stage}-run {task}= is given twice ({reuse_runs[stage][task]!r} and {path!r})")
+            reuse_runs.setdefault(stage, {})[task] = path
     out = a.out or os.path.join("results", datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d"))
     try:
         files = run_suite(a.tasks, out, preset, data_root=a.data_root, progress=not a.no_progress,
-                          preset_name=a.preset, teacher_runs=teacher_runs, stages=a.stages)
+                          preset_name=a.preset, reuse_runs=reuse_runs, stages=a.stages)
     except (SuiteError, ValueError) as e:
         print(f"frmd bench suite: error: {e}", file=sys.stderr)
         return 1
