@@ -59,7 +59,8 @@ def work(monkeypatch):
     monkeypatch.setattr(suite, "load_policy", lambda path, kind, **kw: (path, None))  # the "policy" is its path
     monkeypatch.setattr(suite, "evaluate", evaluate)
     monkeypatch.setattr(suite, "measure_latency", latency)
-    monkeypatch.setattr(suite, "_external_run", lambda run, stage, steps: pathlib.Path(run) / "checkpoints" / "best.pt")
+    monkeypatch.setattr(suite, "_external_run",
+                        lambda run, stage, steps, task, preset: pathlib.Path(run) / "checkpoints" / "best.pt")
     monkeypatch.setattr(suite, "write_report", lambda out: {})
     yield done
     torch.set_num_threads(prev)
@@ -195,3 +196,23 @@ def test_a_dp_run_is_reused_and_a_resume_without_it_is_refused(work, tmp_path):
     with pytest.raises(SuiteError, match=re.escape(f"dp_runs.{TASK} '{dp}', now 'unset'")):
         run_suite([TASK], out, "micro", **_quiet())  # it would train a dp and mix the two in one table
     assert [s for s, _ in work["train"]] == ["teacher", "frmd"]
+
+
+@pytest.mark.parametrize("preset, trained_on, message", [
+    ("micro", "metaworld/drawer-open-v3", f"was trained on 'metaworld/drawer-open-v3', not {TASK}"),
+    ("cpu-pixels", TASK, "was trained on 'state' observations but the preset trains on 'proprio+pixels'"),
+])
+def test_a_reused_run_of_another_task_or_other_observations_is_refused_before_any_work(
+        tmp_path, capsys, monkeypatch, toy_dataset, preset, trained_on, message):
+    """A real (2-step) Diffusion Policy run, not a stub: its rows would score it on what it never saw."""
+    from torchrl_frmd.presets import DPConfig
+    from torchrl_frmd.stages import run_stage
+
+    data = toy_dataset(tmp_path / "data", obs_dim=39, action_dim=4, task=trained_on)
+    run_stage("dp", data, tmp_path / "D", DPConfig.preset("micro", steps=2, eval_episodes=0, progress=False))
+    monkeypatch.setattr(suite, "run_task", lambda *a, **k: pytest.fail("a task ran before the refusal"))
+    out = tmp_path / "S"
+    assert cli(["suite", "--preset", preset, "--tasks", TASK, "--out", str(out), "--no-progress",
+                "--dp-run", f"{TASK}={tmp_path / 'D'}"]) == 1
+    assert f"--dp-run {TASK}={tmp_path / 'D'}: dp run {tmp_path / 'D'} {message}" in capsys.readouterr().err
+    assert not out.exists()

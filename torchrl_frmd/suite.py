@@ -210,10 +210,18 @@ def _policy_specs(rows: dict, ckpts: dict) -> dict:
     return out
 
 
-def _external_run(run: str, stage, min_steps: int) -> pathlib.Path:
-    """The selected checkpoint (``best.pt``) of an existing, finished run of ``stage`` (``--<stage>-run``)."""
+def _external_run(run: str, stage, min_steps: int, task: str, preset: SuitePreset) -> pathlib.Path:
+    """The selected checkpoint (``best.pt``) of an existing, finished run of ``stage`` (``--<stage>-run``), refused
+    when it was trained on another task or on observations other than the preset's (its rows would score it on
+    what it never saw)."""
     last = resolve_checkpoint(run, "last")
-    step = int(load_checkpoint(last, stage.kind)["step"])
+    ckpt = load_checkpoint(last, stage.kind)
+    step, meta = int(ckpt["step"]), ckpt.get("metadata") or {}
+    if meta.get("task") != task:
+        raise SuiteError(f"{stage.name} run {run} was trained on {meta.get('task')!r}, not {task}")
+    bad = _observation_mismatch(meta, preset)
+    if bad:
+        raise SuiteError(f"{stage.name} run {run} was trained on {bad}")
     if step < min_steps:
         raise SuiteError(f"{stage.name} run {run} is not finished ({step}/{min_steps} steps); resume the suite later")
     return resolve_checkpoint(last.parent, "best")
@@ -265,7 +273,7 @@ def run_task(task: str, task_dir: pathlib.Path, preset: SuitePreset, *, data_roo
             run_dir = task_dir / f"{stage.method}_s{seed}"
             cfg = _stage_config(stage, preset, seed, extra_overrides, heldout, progress)
             if reuse.get(stage.name) is not None and seed == preset.seeds[0]:
-                ckpts[stage.name] = _external_run(reuse[stage.name], stage, cfg.steps)
+                ckpts[stage.name] = _external_run(reuse[stage.name], stage, cfg.steps, spec.task_id, preset)
                 run_dir = ckpts[stage.name].parent.parent
                 log(f"{task}: reusing the {stage.name} run {run_dir}")
             else:
@@ -337,18 +345,24 @@ def _task_demos(task: str, task_dir: pathlib.Path, preset: SuitePreset, data_roo
     return out
 
 
-def _check_observations(data_dir: pathlib.Path, preset: SuitePreset) -> None:
-    """Refuse a (frozen) dataset whose observations are not the preset's: another mode, image size or camera."""
-    have = env_setup(json.loads((data_dir / "metadata.json").read_text()))
+def _observation_mismatch(meta: dict, preset: SuitePreset) -> str | None:
+    """How the observations a dataset's ``meta`` records differ from the preset's (another mode, image size or
+    camera), or None."""
+    have = env_setup(meta)
     if have["obs"] != preset.obs:
-        raise SuiteError(f"{data_dir} holds {have['obs']!r} observations but the preset trains on {preset.obs!r}: "
-                         "collect a dataset with that --obs, or give another --data-root")
+        return f"{have['obs']!r} observations but the preset trains on {preset.obs!r}"
     want = {"image_size": preset.image_size, "camera": preset.camera}
     bad = [f"{k} {have.get(k)!r} (the preset's {v!r})" for k, v in want.items()
            if "pixels" in preset.obs and v is not None and have.get(k) != v]
+    return f"images of {', '.join(bad)}" if bad else None
+
+
+def _check_observations(data_dir: pathlib.Path, preset: SuitePreset) -> None:
+    """Refuse a (frozen) dataset whose observations are not the preset's: another mode, image size or camera."""
+    bad = _observation_mismatch(json.loads((data_dir / "metadata.json").read_text()), preset)
     if bad:
-        raise SuiteError(f"{data_dir} has images of {', '.join(bad)}: collect a dataset with the preset's, or give "
-                         "another --data-root")
+        raise SuiteError(f"{data_dir} holds {bad}: collect a dataset with the preset's (--obs, --image-size, "
+                         "--camera), or give another --data-root")
 
 
 def measure_latency(specs: dict, preset: SuitePreset, *, log=_log, task: str | None = None) -> dict:
@@ -408,8 +422,8 @@ def _check_settings(preset: SuitePreset, trained: Sequence, extra: dict | None, 
                     raise SuiteError(f"{flag}: the {name} trains from the {need}, which this suite would train anew "
                                      f"for {tid}; give the {need} run it was trained from too (--{need}-run {tid}=...)")
             try:  # reused for the first seed, as run_task does
-                _external_run(run, by_name[name], configs[name][0].steps)
-            except CheckpointError as e:
+                _external_run(run, by_name[name], configs[name][0].steps, tid, preset)
+            except (CheckpointError, SuiteError) as e:
                 raise SuiteError(f"{flag}: {e}") from None
     return runs
 
