@@ -458,11 +458,11 @@ def run_suite(tasks: Sequence[str] | None, out: str | os.PathLike, preset: str |
         raise SuiteError(str(e)) from None
     failures = []
     for task in tasks:
+        tid = get_task(task).task_id  # how _check_settings keys the reused runs
         try:
             run_task(task, out / task_slug(task), preset, data_root=data_root, extra_overrides=extra_overrides,
                      progress=progress, log=log, stages=stages,
-                     reuse_runs={st: r[get_task(task).task_id] for st, r in reuse_runs.items()
-                                 if get_task(task).task_id in r})
+                     reuse_runs={st: r[tid] for st, r in reuse_runs.items() if tid in r})
         except KeyboardInterrupt:
             raise
         except Exception as e:  # keep going: finished tasks stay, this one resumes next time

@@ -1,7 +1,7 @@
 """The presets of ``frmd bench suite`` (:mod:`torchrl_frmd.suite`): how many demos, test episodes and training
 seeds per task, which stage preset every stage trains with, and the latency protocol's sizes.
 
-Presets (:data:`SUITE_PRESETS`; the stage presets they train with are :mod:`torchrl_frmd.presets`'):
+Presets (:data:`SUITE_PRESETS`; the stage presets they name are in :mod:`torchrl_frmd.presets`):
 
 =========  ======================================================================================
 micro      seconds per task: 3 demos, micro networks (30 steps), 2 episodes of <= 40 steps, in-process
